@@ -1,0 +1,1 @@
+"""Pipeline stages: one module (or small package) per stage, each exposing ``Params`` and ``run``."""

@@ -1,0 +1,258 @@
+"""Artifact I/O shared by stages: index JSON, 8-bit RGB PNG, single-channel masks, float32 EXR, PLY.
+
+Every artifact is a folder holding an index file (``index.json`` unless the schema says otherwise)
+plus the payload files it lists. Shapes: images [H, W, 3] uint8 RGB; masks [H, W] uint8;
+depth / confidence [H, W] float32.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+# -- JSON ---------------------------------------------------------------------------------------
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically (temp file + rename), with sorted keys for stable digests."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1, sort_keys=True, default=_json_default)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_json(path: Path) -> Any:
+    with open(path) as f:
+        return json.load(f)
+
+
+def read_index(folder: Path, name: str = "index.json") -> dict:
+    """Read an artifact's index file."""
+    return read_json(Path(folder) / name)
+
+
+# -- images -------------------------------------------------------------------------------------
+def write_rgb(path: Path, rgb: np.ndarray) -> None:
+    """Write [H, W, 3] uint8 RGB as PNG."""
+    import cv2
+    assert rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.dtype == np.uint8, (rgb.shape, rgb.dtype)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write image {path}")
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """Read an 8-bit image as [H, W, 3] uint8 RGB."""
+    import cv2
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise OSError(f"could not read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def write_mask(path: Path, mask: np.ndarray) -> None:
+    """Write a [H, W] mask (bool or uint8; foreground 255) as single-channel PNG."""
+    import cv2
+    m = mask.astype(np.uint8) * 255 if mask.dtype == bool else mask.astype(np.uint8)
+    assert m.ndim == 2, m.shape
+    if not cv2.imwrite(str(path), m):
+        raise OSError(f"could not write mask {path}")
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """Read a single-channel mask as [H, W] uint8."""
+    import cv2
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise OSError(f"could not read mask {path}")
+    if m.ndim == 3:
+        m = m[..., 0]
+    return m
+
+
+def read_image_set(folder: Path) -> tuple[dict, list[np.ndarray]]:
+    """Index and all images of an image_set artifact."""
+    idx = read_index(folder)
+    return idx, [read_rgb(Path(folder) / e["file"]) for e in idx["images"]]
+
+
+def write_image_set(folder: Path, ids: list[str], images: list[np.ndarray], extra: dict | None = None) -> dict:
+    """Write images as ``<id>.png`` plus the index; returns the index."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for i, im in zip(ids, images):
+        write_rgb(folder / f"{i}.png", im)
+        entries.append({"id": i, "file": f"{i}.png", "width": int(im.shape[1]), "height": int(im.shape[0])})
+    idx = {"schema": "image_set", "color": "srgb8", "images": entries, **(extra or {})}
+    write_json(folder / "index.json", idx)
+    return idx
+
+
+def read_mask_set(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """Index and {id: [H, W] uint8 mask} of a mask_set artifact."""
+    idx = read_index(folder)
+    return idx, {e["id"]: read_mask(Path(folder) / e["file"]) for e in idx["masks"]}
+
+
+# -- EXR ----------------------------------------------------------------------------------------
+def write_exr(path: Path, arr: np.ndarray) -> None:
+    """Write a [H, W] float32 array as a single-channel EXR (OpenImageIO; (H, W, 1) layout)."""
+    import OpenImageIO as oiio
+    a = np.ascontiguousarray(np.asarray(arr, dtype=np.float32).reshape(arr.shape[0], arr.shape[1], 1))
+    spec = oiio.ImageSpec(a.shape[1], a.shape[0], 1, oiio.FLOAT)
+    spec.attribute("compression", "zip")
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), spec):
+        raise OSError(f"could not open EXR for writing {path}: {oiio.geterror()}")
+    ok = out.write_image(a)
+    out.close()
+    if not ok:
+        raise OSError(f"could not write EXR {path}: {oiio.geterror()}")
+
+
+def read_exr(path: Path) -> np.ndarray:
+    """Read the first channel of an EXR as [H, W] float32."""
+    import OpenImageIO as oiio
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(f"could not read EXR {path}: {oiio.geterror()}")
+    try:
+        a = inp.read_image(0, 0, 0, 1, oiio.FLOAT)
+    finally:
+        inp.close()
+    if a is None:
+        raise OSError(f"could not read EXR pixels {path}")
+    return np.asarray(a, dtype=np.float32).reshape(a.shape[0], a.shape[1])
+
+
+# -- PLY ----------------------------------------------------------------------------------------
+_PLY_TYPES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int", "u4": "uint", "i2": "short", "u2": "ushort"}
+_PLY_NP = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8", "uchar": "u1", "uint8": "u1",
+           "char": "i1", "int8": "i1", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+           "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2"}
+
+
+def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray | None = None,
+              vertex_attrs: dict[str, np.ndarray] | None = None) -> None:
+    """Binary little-endian PLY. vertices [N, 3] float; faces [F, 3] int; attrs {name: [N]} arrays
+    (uint8 ``red/green/blue``, float ``nx/ny/nz``, int ``track_length``...)."""
+    v = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+    attrs = dict(vertex_attrs or {})
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    for k, a in attrs.items():
+        fields.append((k, np.asarray(a).dtype.newbyteorder("<").str))
+    rec = np.empty(len(v), dtype=fields)
+    rec["x"], rec["y"], rec["z"] = v[:, 0], v[:, 1], v[:, 2]
+    for k, a in attrs.items():
+        rec[k] = np.asarray(a).reshape(-1)
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
+    for k, dt in fields:
+        header.append(f"property {_PLY_TYPES[np.dtype(dt).str[1:]]} {k}")
+    f_arr = None
+    if faces is not None:
+        f = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+        f_arr = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        f_arr["n"] = 3
+        f_arr["i"] = f
+        header += [f"element face {len(f)}", "property list uchar int vertex_indices"]
+    header.append("end_header")
+    tmp = Path(str(path) + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(rec.tobytes())
+        if f_arr is not None:
+            fh.write(f_arr.tobytes())
+    os.replace(tmp, path)
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """Read a PLY (binary little-endian or ASCII) -> (vertices [N, 3] float64, faces [F, 3] or None,
+    vertex attributes). Faces with more than 3 corners are fan-triangulated."""
+    with open(path, "rb") as fh:
+        data = fh.read()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ValueError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
+    header = data[:end].decode("ascii", "replace").splitlines()
+    body = data[data.index(b"\n", end) + 1:]
+    fmt = next((l.split()[1] for l in header if l.startswith("format")), "ascii")
+    elements: list[tuple[str, int, list]] = []
+    for line in header:
+        t = line.split()
+        if not t:
+            continue
+        if t[0] == "element":
+            elements.append((t[1], int(t[2]), []))
+        elif t[0] == "property" and elements:
+            elements[-1][2].append(t[1:])
+    verts = None
+    faces = None
+    attrs: dict[str, np.ndarray] = {}
+    if fmt == "ascii":
+        tokens = body.split()
+        pos = 0
+        for name, count, props in elements:
+            if name == "vertex":
+                n = len(props)
+                arr = np.array(tokens[pos:pos + n * count], dtype=np.float64).reshape(count, n)
+                pos += n * count
+                names = [p[-1] for p in props]
+                for j, k in enumerate(names):
+                    attrs[k] = arr[:, j]
+            elif name == "face":
+                tri = []
+                for _ in range(count):
+                    k = int(tokens[pos]); idx = [int(x) for x in tokens[pos + 1:pos + 1 + k]]; pos += 1 + k
+                    tri += [[idx[0], idx[j], idx[j + 1]] for j in range(1, k - 1)]
+                faces = np.array(tri, dtype=np.int64).reshape(-1, 3)
+            else:
+                pos += len(props) * count
+    else:
+        if fmt != "binary_little_endian":
+            raise ValueError(f"{path}: PLY format {fmt} not supported (use binary_little_endian or ascii)")
+        off = 0
+        for name, count, props in elements:
+            if props and props[0][0] == "list":
+                _, ct, it, _pname = props[0]
+                ct_dt, it_dt = np.dtype(_PLY_NP[ct]), np.dtype(_PLY_NP[it])
+                # fast path: all triangles
+                rec_dt = np.dtype([("n", ct_dt), ("i", it_dt, (3,))])
+                if len(props) == 1 and count > 0 and len(body) >= off + count * rec_dt.itemsize:
+                    rec = np.frombuffer(body, dtype=rec_dt, count=count, offset=off)
+                    if np.all(rec["n"] == 3):
+                        if name == "face":
+                            faces = rec["i"].astype(np.int64)
+                        off += count * rec_dt.itemsize
+                        continue
+                tri = []
+                for _ in range(count):
+                    k = int(np.frombuffer(body, ct_dt, 1, off)[0]); off += ct_dt.itemsize
+                    idx = np.frombuffer(body, it_dt, k, off); off += k * it_dt.itemsize
+                    tri += [[idx[0], idx[j], idx[j + 1]] for j in range(1, k - 1)]
+                if name == "face":
+                    faces = np.array(tri, dtype=np.int64).reshape(-1, 3)
+            else:
+                dt = np.dtype([(p[-1], _PLY_NP[p[0]]) for p in props])
+                rec = np.frombuffer(body, dtype=dt, count=count, offset=off)
+                off += count * dt.itemsize
+                if name == "vertex":
+                    for k in dt.names:
+                        attrs[k] = rec[k].copy()
+    if "x" not in attrs:
+        raise ValueError(f"{path}: PLY has no vertex x/y/z")
+    verts = np.stack([attrs.pop("x"), attrs.pop("y"), attrs.pop("z")], 1).astype(np.float64)
+    return verts, faces, attrs
