@@ -34,7 +34,7 @@ stages:
   depth:
     run: stages.depth
     description: per-view depth prior (multi-view plane sweep or an ONNX model), scale-aligned to SfM points
-    inputs: {images: sfm.images, cameras: sfm.cameras, points: sfm.points, masks: masks.masks?, gt: ingest.gt}
+    inputs: {images: sfm.images, cameras: sfm.cameras, points: sfm.points, masks: "masks.masks?", gt: ingest.gt}
     outputs: {depth: depth_set, figures: figures}
     params: {}
     resources: {cpus: 2, gpu: 1}
@@ -51,7 +51,7 @@ stages:
     run: stages.sdf
     description: wavelet-conditioned triplane SDF fitted by NeuS volume rendering
     inputs: {images: sfm.images, cameras: sfm.cameras, depth: depth.depth, wavelet: wavelet_ae.features,
-             masks: masks.masks?, inpainted: masks.images?}
+             masks: "masks.masks?", inpainted: "masks.images?"}
     outputs: {model: sdf_model, figures: figures}
     params: {}
     resources: {cpus: 2, gpu: 1}
@@ -59,7 +59,7 @@ stages:
   mesh:
     run: stages.mesh
     description: marching cubes of the SDF, cleanup, back to the input's world frame
-    inputs: {model: sdf.model, cameras: sfm.cameras, masks: masks.masks?}
+    inputs: {model: sdf.model, cameras: sfm.cameras, masks: "masks.masks?"}
     outputs: {mesh: mesh, figures: figures}
     params: {}
     resources: {cpus: 2, gpu: 1}
@@ -67,8 +67,8 @@ stages:
   evaluate:
     run: stages.evaluate
     description: DTU Chamfer, Tanks-and-Temples F1, pose and depth errors against GT when it exists
-    inputs: {gt: ingest.gt, mesh: mesh.mesh?, cameras: sfm.cameras?, depth: depth.depth?, sdf: sdf.model?,
-             masks: masks.masks?}
+    inputs: {gt: ingest.gt, mesh: "mesh.mesh?", cameras: "sfm.cameras?", depth: "depth.depth?", sdf: "sdf.model?",
+             masks: "masks.masks?"}
     outputs: {metrics: metrics, figures: figures}
     params: {}
     resources: {cpus: 2}
@@ -76,10 +76,10 @@ stages:
   report:
     run: stages.report
     description: one self-contained HTML page with inputs, figures, mesh renders, metrics and stage table
-    inputs: {images: ingest.images, gt: ingest.gt, metrics: evaluate.metrics?, mesh: mesh.mesh?,
-             fig_ingest: ingest.figures?, fig_sfm: sfm.figures?, fig_masks: masks.figures?,
-             fig_depth: depth.figures?, fig_wavelet_ae: wavelet_ae.figures?, fig_sdf: sdf.figures?,
-             fig_mesh: mesh.figures?, fig_evaluate: evaluate.figures?}
+    inputs: {images: ingest.images, gt: ingest.gt, metrics: "evaluate.metrics?", mesh: "mesh.mesh?",
+             fig_ingest: "ingest.figures?", fig_sfm: "sfm.figures?", fig_masks: "masks.figures?",
+             fig_depth: "depth.figures?", fig_wavelet_ae: "wavelet_ae.figures?", fig_sdf: "sdf.figures?",
+             fig_mesh: "mesh.figures?", fig_evaluate: "evaluate.figures?"}
     outputs: {report: report}
     params: {}
     resources: {cpus: 1}

@@ -1,0 +1,167 @@
+"""Resolve and check stage params against the stage's frozen ``Params`` dataclass.
+
+Precedence: dataclass defaults < pipeline.yaml ``params`` < profile < scene.yaml ``params``.
+Unknown keys are refused with "did you mean"; values are type-checked (int, float, bool, str,
+``X | None``, ``Literal``, ``tuple``/``list``) and normalised to canonical JSON values.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import difflib
+import inspect
+import types
+import typing
+from typing import Any, Literal, Union, get_args, get_origin
+
+
+class ParamError(Exception):
+    """(key, message): the caller adds file:line."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key = key
+
+
+def did_you_mean(name: str, options) -> str:
+    m = difflib.get_close_matches(str(name), [str(o) for o in options], n=1, cutoff=0.5)
+    return f"; did you mean {m[0]!r}?" if m else f"; known: {', '.join(sorted(map(str, options))) or 'none'}"
+
+
+def _type_name(hint: Any) -> str:
+    if hint is type(None):
+        return "null"
+    if isinstance(hint, type):
+        return hint.__name__
+    return str(hint).replace("typing.", "")
+
+
+def check_value(value: Any, hint: Any, where: str) -> Any:
+    """Return ``value`` converted to the JSON-canonical form of ``hint`` or raise TypeError."""
+    origin = get_origin(hint)
+    if hint is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        errors = []
+        for h in get_args(hint):
+            try:
+                return check_value(value, h, where)
+            except TypeError as e:
+                errors.append(str(e))
+        raise TypeError(f"{where}: expected {_type_name(hint)}, got {value!r}")
+    if hint is type(None):
+        if value is None:
+            return None
+        raise TypeError(f"{where}: expected null, got {value!r}")
+    if origin is Literal:
+        if value in get_args(hint) and type(value) in {type(a) for a in get_args(hint)}:
+            return value
+        raise TypeError(f"{where}: expected one of {list(get_args(hint))}, got {value!r}")
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise TypeError(f"{where}: expected true/false, got {value!r}")
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise TypeError(f"{where}: expected an integer, got {value!r}")
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise TypeError(f"{where}: expected a number, got {value!r}")
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise TypeError(f"{where}: expected a string, got {value!r}")
+    if origin in (tuple, list) or hint in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{where}: expected a list, got {value!r}")
+        args = get_args(hint)
+        if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+            if len(value) != len(args):
+                raise TypeError(f"{where}: expected {len(args)} items, got {len(value)}")
+            return [check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        item = args[0] if args else Any
+        return [check_value(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected a mapping, got {value!r}")
+        return {str(k): v for k, v in value.items()}
+    raise TypeError(f"{where}: unsupported Params type {_type_name(hint)}")
+
+
+def field_hints(params_cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(params_cls)
+
+
+def field_docs(params_cls: type) -> dict[str, str]:
+    """The docstring line under each dataclass field (the string literal after it)."""
+    try:
+        tree = ast.parse(inspect.getsource(params_cls))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    cls = next((n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)), None)
+    docs: dict[str, str] = {}
+    if cls is None:
+        return docs
+    body = cls.body
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
+                and isinstance(getattr(b, "value", None), ast.Constant) and isinstance(b.value.value, str):
+            docs[a.target.id] = b.value.value.strip().splitlines()[0]
+    return docs
+
+
+def defaults(params_cls: type | None) -> dict[str, Any]:
+    """Default values of every field as canonical JSON values."""
+    if params_cls is None:
+        return {}
+    out = {}
+    hints = field_hints(params_cls)
+    for f in dataclasses.fields(params_cls):
+        if f.default is not dataclasses.MISSING:
+            v = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            v = f.default_factory()  # type: ignore[misc]
+        else:
+            continue
+        out[f.name] = check_value(v, hints[f.name], f.name) if v is not None or True else v
+    return out
+
+
+def check_overrides(params_cls: type | None, overrides: dict, stage: str) -> dict[str, Any]:
+    """Check one layer of overrides; returns canonical values. Raises ParamError(key, msg)."""
+    if not isinstance(overrides, dict):
+        raise ParamError("", f"params of stage {stage!r} must be a mapping, got {overrides!r}")
+    if params_cls is None:  # stages without a Params dataclass (shell commands) take free params
+        return dict(overrides)
+    hints = field_hints(params_cls)
+    out = {}
+    for k, v in overrides.items():
+        if k not in hints:
+            raise ParamError(k, f"stage {stage!r} has no param {k!r}{did_you_mean(k, hints)}")
+        try:
+            out[k] = check_value(v, hints[k], f"{stage}.{k}")
+        except TypeError as e:
+            raise ParamError(k, str(e)) from None
+    return out
+
+
+def build(params_cls: type | None, resolved: dict[str, Any]) -> Any:
+    """Instantiate the Params dataclass from resolved canonical values (lists -> tuples)."""
+    if params_cls is None:
+        return dict(resolved)
+    hints = field_hints(params_cls)
+    kw = {}
+    for k, v in resolved.items():
+        h = hints.get(k)
+        if isinstance(v, list) and h is not None and (get_origin(h) is tuple or tuple in get_args(h)
+                                                      or any(get_origin(a) is tuple for a in get_args(h))):
+            v = tuple(v)
+        kw[k] = v
+    missing = [f.name for f in dataclasses.fields(params_cls)
+               if f.name not in kw and f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING]  # type: ignore[misc]
+    if missing:
+        raise ParamError(missing[0], f"required param {missing[0]!r} has no value; set it in pipeline.yaml or scene.yaml")
+    return params_cls(**kw)

@@ -1,0 +1,84 @@
+"""Scenes: ``scenes/NAME/`` (images/, optional scene.yaml) or a built-in scene (runner/builtin_scenes.yaml)."""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import SpecError
+from .params import did_you_mean
+from .yamlio import Lines, line_of, load_yaml
+
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+SCENE_KEYS = {
+    "source", "poses", "cameras", "masks", "gt_mesh", "gt_cameras", "profile", "params", "stages",
+    "bounds", "intrinsics", "camera_model", "gt_depth", "dtu_crop", "description",
+    # synthetic scenes
+    "object", "views", "resolution", "seed", "distractors", "background", "fov_deg", "distance",
+    "elevation", "texture", "light", "supersample", "n_distractors",
+}
+PATH_KEYS = ("cameras", "masks", "gt_mesh", "gt_cameras", "gt_depth")
+
+
+@dataclass
+class Scene:
+    name: str
+    dir: Path
+    config: dict[str, Any]
+    lines: Lines = field(default_factory=dict)
+    label: str = "scene.yaml"
+    builtin: bool = False
+
+
+def check_name(name: str) -> None:
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        raise SpecError(f"scene name {name!r}: use letters, digits, '-' and '_' only (no '/', '..' or spaces)")
+
+
+def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
+    """Resolve a scene by name and validate its scene.yaml keys and paths."""
+    check_name(name)
+    root = scenes_root or repo / "scenes"
+    sdir = root / name
+    yml = sdir / "scene.yaml"
+    if yml.is_file():
+        label = f"scenes/{name}/scene.yaml"
+        data, lines = load_yaml(yml, label)
+        data = data or {}
+        builtin = False
+    else:
+        bpath = repo / "runner" / "builtin_scenes.yaml"
+        builtins, blines = load_yaml(bpath, "runner/builtin_scenes.yaml") if bpath.is_file() else ({}, {})
+        builtins = builtins or {}
+        if name in builtins:
+            data = dict(builtins[name] or {})
+            lines = {k[1:]: v for k, v in blines.items() if k[:1] == (name,)}
+            label = "runner/builtin_scenes.yaml"
+            builtin = True
+        elif (sdir / "images").is_dir():
+            data, lines, label, builtin = {}, {}, label, False
+        else:
+            known = sorted(list(builtins) + [p.name for p in root.glob("*") if p.is_dir()]) if root.is_dir() else sorted(builtins)
+            raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
+                            f"built-in scene of that name{did_you_mean(name, known)}; put photos in scenes/{name}/images/")
+    if not isinstance(data, dict):
+        raise SpecError(f"{label}:1: a scene.yaml must be a mapping of keys (source, poses, params, ...)")
+    for k, v in data.items():
+        if k not in SCENE_KEYS:
+            raise SpecError(f"{label}:{line_of(lines, (k,))}: unknown key {k!r}{did_you_mean(k, SCENE_KEYS)}")
+    for k in PATH_KEYS:
+        if k in data and data[k] is not None:
+            rel = data[k]
+            if not isinstance(rel, str) or Path(rel).is_absolute() or not _inside(sdir, rel):
+                raise SpecError(f"{label}:{line_of(lines, (k,))}: {k}: {rel!r} points outside the scene folder; "
+                                f"use a path relative to scenes/{name}/ that stays inside it")
+    if "params" in data and not isinstance(data["params"], dict):
+        raise SpecError(f"{label}:{line_of(lines, ('params',))}: params must map stage -> {{param: value}}")
+    return Scene(name, sdir, data, lines, label, builtin)
+
+
+def _inside(root: Path, rel: str) -> bool:
+    p = (root / rel).resolve()
+    r = root.resolve()
+    return p == r or r in p.parents
