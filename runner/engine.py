@@ -414,25 +414,29 @@ class SceneRun:
                     break
         if cause is not None:
             return self._fail(stage, kp, cause, log_path, duration)
-        outputs = {}
-        for oname, schema in spec.outputs.items():
-            d, fp, _ = folder_digest(scratch / oname)
-            outputs[oname] = {"schema": schema, "digest": d, "files": fp}
-        for junk in (job_path, result_path):
-            junk.unlink(missing_ok=True)
-        receipt = {
-            "stage": stage, "key": kp.key, "code_digest": kp.code, "code_files": kp.code_files,
-            "params": kp.params, "inputs": kp.inputs,
-            "input_refs": {k: r.label for k, r in spec.inputs.items()}, "outputs": outputs,
-            "versions": _versions(), "start": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_ts": time.time(),
-            "duration_s": round(duration, 3), "peak_mem_mb": round(peak_mb, 1), "profile": self.profile,
-            "scene": self.scene.name, "host": platform.node(), "resources": spec.resources,
-            "extra": res.get("extra", {}),
-        }
-        _write_json(scratch / RECEIPT, receipt)
-        self._publish(stage, scratch)
-        shutil.rmtree(self.runs / ".checkpoints" / stage, ignore_errors=True)
+        try:
+            outputs = {}
+            for oname, schema in spec.outputs.items():
+                d, fp, _ = folder_digest(scratch / oname)
+                outputs[oname] = {"schema": schema, "digest": d, "files": fp}
+            for junk in (job_path, result_path):
+                junk.unlink(missing_ok=True)
+            receipt = {
+                "stage": stage, "key": kp.key, "code_digest": kp.code, "code_files": kp.code_files,
+                "params": kp.params, "inputs": kp.inputs,
+                "input_refs": {k: r.label for k, r in spec.inputs.items()}, "outputs": outputs,
+                "versions": _versions(), "start": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_ts": time.time(),
+                "duration_s": round(duration, 3), "peak_mem_mb": round(peak_mb, 1), "profile": self.profile,
+                "scene": self.scene.name, "host": platform.node(), "resources": spec.resources,
+                "extra": res.get("extra", {}),
+            }
+            _write_json(scratch / RECEIPT, receipt)
+            self._publish(stage, scratch)
+            shutil.rmtree(self.runs / ".checkpoints" / stage, ignore_errors=True)
+        except OSError as e:  # disk full or unwritable runs/: nothing is published
+            why = "disk full" if e.errno == 28 else "could not write"
+            return self._fail(stage, kp, f"{why} while publishing ({e.filename or e}); free space and rerun", log_path, duration)
         return StageResult(stage, "ran", "", duration)
 
     def _snapshot_outside(self, stage: str) -> dict:
@@ -452,6 +456,8 @@ class SceneRun:
         if final.exists():
             trash.parent.mkdir(parents=True, exist_ok=True)
             os.rename(final, trash)          # a kill here leaves no stage folder: 'missing', rerun
+        if os.environ.get("RUNNER_TEST_PUBLISH_PAUSE"):   # lets the kill soak hit mid-publish
+            time.sleep(float(os.environ["RUNNER_TEST_PUBLISH_PAUSE"]))
         os.rename(scratch, final)
         _fsync_dir(final.parent)
         if trash.exists():

@@ -1,0 +1,103 @@
+"""Multi-view geometric consistency, fusion, confidence and image-guided hole filling.
+
+A reference pixel is consistent with a neighbour view when its 3D point, projected into the
+neighbour, read back at the neighbour's depth (nearest pixel) and reprojected, lands within
+``px`` pixels and ``rel`` relative depth of where it started (COLMAP / MVSNet style). The depth
+of consistent pixels is averaged with the reprojected neighbour depths (cheap multi-view fusion);
+confidence = min(1, consistent views / ``full_views``) for pixels whose NCC passes ``min_ncc``, so
+confidence >= 0.5 means agreement with at least one other view when full_views = 2. Pixels that
+fail are refilled from consistent ones by an edge-aware fill in inverse depth and get a low,
+fixed confidence.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .ops import edge_aware_fill
+from .views import View
+
+
+def _rays(view: View, device: str) -> torch.Tensor:
+    h, w = view.hw
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    r = np.linalg.inv(view.K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    return torch.tensor(r, dtype=torch.float32, device=device)  # [3, HW]
+
+
+def _t(m: np.ndarray, device: str) -> torch.Tensor:
+    return torch.tensor(m, dtype=torch.float32, device=device)
+
+
+def check_pair(ref: View, src: View, d_ref: torch.Tensor, d_src: torch.Tensor, px: float, rel: float,
+               device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(consistent [H, W] bool, depth of the neighbour's point along the reference axis [H, W])."""
+    h, w = ref.hw
+    hs, ws = src.hw
+    rays = _rays(ref, device)
+    X = rays * d_ref.reshape(1, -1)                                  # ref camera frame, [3, HW]
+    rel_m = _t(src.pose @ np.linalg.inv(ref.pose), device)          # src_from_ref
+    Xs = rel_m[:3, :3] @ X + rel_m[:3, 3:4]
+    p = _t(src.K, device) @ Xs
+    zs = p[2]
+    us, vs = p[0] / zs.clamp_min(1e-8), p[1] / zs.clamp_min(1e-8)
+    inside = (zs > 1e-6) & (us >= 0) & (us < ws) & (vs >= 0) & (vs < hs) & (d_ref.reshape(-1) > 0)
+    ui = us.clamp(0, ws - 1).long()
+    vi = vs.clamp(0, hs - 1).long()
+    dn = d_src[vi, ui]                                                # neighbour depth, nearest pixel
+    ray_s = torch.linalg.inv(_t(src.K, device)) @ torch.stack([ui + 0.5, vi + 0.5, torch.ones_like(us)])
+    Xn = ray_s * dn[None]                                             # neighbour camera frame
+    inv_rel = torch.linalg.inv(rel_m)
+    Xr = inv_rel[:3, :3] @ Xn + inv_rel[:3, 3:4]
+    q = _t(ref.K, device) @ Xr
+    zr = q[2]
+    ur, vr = q[0] / zr.clamp_min(1e-8), q[1] / zr.clamp_min(1e-8)
+    u0 = torch.arange(w, device=device).repeat(h) + 0.5
+    v0 = torch.arange(h, device=device).repeat_interleave(w) + 0.5
+    err = torch.sqrt((ur - u0) ** 2 + (vr - v0) ** 2)
+    d0 = d_ref.reshape(-1)
+    ok = inside & (dn > 0) & (err < px) & ((zr - d0).abs() < rel * d0)
+    return ok.reshape(h, w), zr.reshape(h, w)
+
+
+def consistency_confidence(views: list[View], depths: list[torch.Tensor], nccs: list[torch.Tensor],
+                           neighbours: list[list[int]], px: float, rel: float, full_views: int,
+                           min_ncc: float, fuse: bool, device: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Fused depths and confidences [H, W] for all views (before hole filling)."""
+    out_d, out_c = [], []
+    for i, v in enumerate(views):
+        d = depths[i]
+        count = torch.zeros_like(d)
+        acc = d.clone()
+        for j in neighbours[i]:
+            ok, zr = check_pair(v, views[j], d, depths[j], px, rel, device)
+            count += ok.float()
+            acc += torch.where(ok, zr, torch.zeros_like(zr))
+        fused = acc / (1 + count) if fuse else d
+        conf = (count / max(1, full_views)).clamp(0, 1) * (nccs[i] >= min_ncc).float() * (d > 0).float()
+        out_d.append(torch.where(d > 0, fused, d))
+        out_c.append(conf)
+    return out_d, out_c
+
+
+def fill_holes(view: View, depth: torch.Tensor, conf: torch.Tensor, fill_conf: float,
+               device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Replace unconfident pixels (conf < 0.5) inside the region of interest (mask, else the image) by
+    an edge-aware fill from confident ones, in inverse depth. Returns (depth, confidence)."""
+    roi = torch.ones_like(depth, dtype=torch.bool) if view.mask is None else torch.from_numpy(view.mask).to(device)
+    known = (conf >= 0.5) & roi
+    if not bool(known.any()):
+        return depth * roi, conf * roi
+    guide = torch.from_numpy(view.image).to(device=device, dtype=torch.float32).permute(2, 0, 1) / 255.0
+    inv = torch.where(known, 1.0 / depth.clamp_min(1e-8), torch.zeros_like(depth))
+    todo = roi & ~known
+    filled_inv, filled = edge_aware_fill(inv, known, guide, todo)
+    d = torch.where(known, depth, torch.where(filled, 1.0 / filled_inv.clamp_min(1e-8), torch.zeros_like(depth)))
+    c = torch.where(known, conf, torch.where(filled, torch.full_like(conf, fill_conf), torch.zeros_like(conf)))
+    return d * roi, c * roi
+
+
+def dilate(mask: torch.Tensor, r: int) -> torch.Tensor:
+    """Binary dilation of mask [H, W] by a (2r+1)^2 square."""
+    return F.max_pool2d(mask[None, None].float(), 2 * r + 1, stride=1, padding=r)[0, 0] > 0

@@ -1,0 +1,97 @@
+"""The depth stage's typed core: load the inputs, run the chosen backend, write depth_set + figures."""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+
+from .consistency import consistency_confidence, fill_holes
+from .figures import write_figures
+from .plane_sweep import SweepConfig, depth_bounds, select_sources, sweep_view
+from .views import View, load_points, load_views, visible_points, write_depth_set
+
+
+def plane_sweep_depths(views: list[View], pts: np.ndarray, cfg: SweepConfig, *, margin: float,
+                       check_px: float, check_rel: float, full_views: int, min_ncc: float, fuse: bool,
+                       fill: bool, fill_conf: float, device: str,
+                       progress: Callable[[Iterable, str], Iterable] = lambda it, d: it,
+                       ) -> tuple[list[np.ndarray], list[np.ndarray], list[dict]]:
+    """Depth [H, W] (unit frame z) and confidence [H, W] per view, plus per-view stats."""
+    center = np.median(pts, 0) if len(pts) >= 20 else np.zeros(3)
+    srcs = [select_sources(views, i, cfg.num_sources, center) for i in range(len(views))]
+    depths, nccs, stats = [], [], []
+    with torch.no_grad():
+        for i in progress(range(len(views)), "plane sweep"):
+            v = views[i]
+            _, zp = visible_points(v, pts)
+            near, far = depth_bounds(v, zp, margin)
+            if not srcs[i]:
+                d = torch.zeros(v.hw, device=device)
+                n = torch.zeros(v.hw, device=device)
+            else:
+                d, n, _ = sweep_view(v, [views[j] for j in srcs[i]], near, far, cfg, device)
+            depths.append(d)
+            nccs.append(n)
+            stats.append({"near": near, "far": far, "sources": [views[j].id for j in srcs[i]]})
+        fused, confs = consistency_confidence(views, depths, nccs, srcs, check_px, check_rel, full_views,
+                                              min_ncc, fuse, device)
+        out_d, out_c = [], []
+        for v, d, c, st in zip(views, fused, confs, stats):
+            roi = np.ones(v.hw, bool) if v.mask is None else v.mask
+            st["coverage"] = float((c.cpu().numpy()[roi] >= 0.5).mean()) if roi.any() else 0.0
+            if fill:
+                d, c = fill_holes(v, d, c, fill_conf, device)
+            elif v.mask is not None:
+                m = torch.from_numpy(v.mask).to(device)
+                d, c = d * m, c * m
+            d_np, c_np = d.cpu().numpy(), c.cpu().numpy()
+            st.update(_point_agreement(v, pts, d_np))
+            out_d.append(d_np)
+            out_c.append(c_np)
+    return out_d, out_c, stats
+
+
+def _point_agreement(v: View, pts: np.ndarray, depth: np.ndarray) -> dict:
+    """Median relative difference between the map and the view's visible sparse points."""
+    uv, z = visible_points(v, pts)
+    if len(z) == 0:
+        return {"points": 0, "points_median_relerr": None}
+    d = depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    ok = d > 0
+    rel = np.abs(d[ok] - z[ok]) / z[ok]
+    return {"points": int(ok.sum()), "points_median_relerr": float(np.median(rel)) if ok.any() else None}
+
+
+def run_depth(images: Path, cameras: Path, points: Path, masks: Path | None, gt: Path, out: Path,
+              figures: Path, *, backend: str, sweep: SweepConfig, sweep_opts: dict, onnx_opts: dict,
+              min_track: int, figure_views: int, device: str, log: logging.Logger | None = None,
+              progress: Callable[[Iterable, str], Iterable] = lambda it, d: it) -> dict:
+    """Compute the depth_set for all posed views with the chosen backend; returns the index."""
+    log = log or logging.getLogger("stage.depth")
+    t0 = time.monotonic()
+    views, world_from_unit = load_views(images, cameras, masks)
+    pts = load_points(points, world_from_unit, min_track)
+    extra: dict = {"backend": backend, "world_from_unit": world_from_unit.tolist()}
+    if backend == "plane_sweep":
+        depths, confs, stats = plane_sweep_depths(views, pts, sweep, device=device, progress=progress, **sweep_opts)
+    elif backend == "onnx":
+        from .onnx_backend import onnx_depths
+        depths, confs, stats, info = onnx_depths(views, pts, device=device, progress=progress, **onnx_opts)
+        extra.update(info)
+    elif backend == "gt":
+        from .gt_backend import gt_depths
+        depths, confs, stats, info = gt_depths(views, gt, cameras)
+        extra.update(info)
+    else:  # Params' Literal already refuses this; kept for direct callers
+        raise ValueError(f"unknown depth backend {backend!r}")
+    extra["seconds"] = round(time.monotonic() - t0, 3)
+    idx = write_depth_set(out, views, depths, confs, stats, extra)
+    write_figures(figures, views, depths, confs, figure_views)
+    cov = [s.get("coverage") for s in stats if s.get("coverage") is not None]
+    log.info("depth (%s): %d views in %.1fs%s", backend, len(views), extra["seconds"],
+             f", mean coverage {np.mean(cov):.1%}" if cov else "")
+    return idx

@@ -1,0 +1,193 @@
+"""The implicit surface of an object's radius map, its ray tracer and its GT mesh.
+
+f(x) = rho - R(theta, z) capped by z0 <= z <= z1 (cyl) or |x| - R(theta, phi) (sph), where R is the
+piecewise-linear interpolation of the map on the mesh's own triangulation: per cell, triangles
+(00, 10, 01) and (11, 01, 10). The mesh's vertices are the map samples, so mesh and rendered
+surface differ only by the flat-vs-curved patch error (~R * cell_angle^2 / 8 ~ 1e-5).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .objects import ObjectMaps
+
+MIN_STEP = 0.003       # world units; smaller than any relief feature
+BISECT = 12
+MAX_ITERS = 400
+
+
+class Field:
+    def __init__(self, maps: ObjectMaps):
+        self.maps = maps
+        self.R = torch.from_numpy(maps.R)
+        R = maps.R
+        R1 = np.roll(R, -1, axis=1)                      # column i+1 (periodic)
+        self.C4 = torch.from_numpy(np.stack([R[:-1], R1[:-1], R[1:], R1[1:]], -1).reshape(-1, 4).copy())
+        self.nv, self.nu = maps.R.shape
+        self.v0, self.v1 = maps.v_range
+        self.L = maps.lipschitz
+        self.bound = float(np.sqrt(maps.R.max() ** 2 + (max(abs(self.v0), abs(self.v1)) if maps.family == "cyl"
+                                                        else 0.0) ** 2)) * 1.02 + 0.01
+
+    # -- evaluation --------------------------------------------------------------------------
+    def _param(self, P: torch.Tensor):
+        """(u in [0, nu), v in [0, nv-1], rho_or_r, cap) for points [M, 3]."""
+        x, y, z = P[:, 0], P[:, 1], P[:, 2]
+        th = torch.atan2(y, x)
+        u = torch.remainder((th + np.pi) / (2 * np.pi) * self.nu, float(self.nu))
+        if self.maps.family == "cyl":
+            rho = torch.sqrt(x * x + y * y)
+            v = (z - self.v0) / (self.v1 - self.v0) * (self.nv - 1)
+            cap = torch.maximum(self.v0 - z, z - self.v1)
+        else:
+            rho = torch.sqrt(x * x + y * y + z * z)
+            v = torch.acos(torch.clamp(z / torch.clamp(rho, min=1e-12), -1, 1)) / np.pi * (self.nv - 1)
+            cap = None
+        return u, torch.clamp(v, 0, self.nv - 1), rho, cap
+
+    def _radius(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Piecewise-linear R at map coordinates (u periodic, v clamped), on the mesh's triangles."""
+        i0f = torch.floor(u)
+        j0f = torch.clamp(torch.floor(v), 0, self.nv - 2)
+        a, b = u - i0f, v - j0f
+        cell = (j0f * self.nu + i0f).long() % (self.nu * (self.nv - 1))
+        c = self.C4.index_select(0, cell)                # [M, 4]: r00, r10, r01, r11
+        r00, r10, r01, r11 = c.unbind(1)
+        lower = a + b <= 1
+        return torch.where(lower, r00 + a * (r10 - r00) + b * (r01 - r00),
+                           r11 + (1 - a) * (r01 - r11) + (1 - b) * (r10 - r11))
+
+    def f(self, P: torch.Tensor) -> torch.Tensor:
+        u, v, rho, cap = self._param(P)
+        val = rho - self._radius(u, v)
+        return val if cap is None else torch.maximum(val, cap)
+
+    def f_np(self, pts: np.ndarray) -> np.ndarray:
+        return self.f(torch.as_tensor(np.asarray(pts, np.float64)).double()).numpy()
+
+    def normal(self, P: torch.Tensor, h: float = 2e-4) -> torch.Tensor:
+        """World unit normals [M, 3] by central differences (float64 for accuracy)."""
+        P = P.double()
+        g = torch.stack([self.f(P + h * e) - self.f(P - h * e) for e in torch.eye(3, dtype=P.dtype)], 1) / (2 * h)
+        return (g / torch.clamp(g.norm(dim=1, keepdim=True), min=1e-12)).to(torch.float32)
+
+    def sdf_np(self, pts: np.ndarray, h: float = 2e-4) -> np.ndarray:
+        P = torch.as_tensor(np.asarray(pts, np.float64)).double()
+        g = torch.stack([self.f(P + h * e) - self.f(P - h * e) for e in torch.eye(3, dtype=P.dtype)], 1) / (2 * h)
+        return (self.f(P) / torch.clamp(g.norm(dim=1), min=1e-6)).numpy()
+
+    def albedo(self, tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """Bilinear albedo [M, 3] from texture [Tv, Tu, 3] at map coordinates uv [M, 2]."""
+        tv, tu = tex.shape[:2]
+        x = uv[:, 0] / self.nu * tu - 0.5
+        y = uv[:, 1] / (self.nv - 1) * (tv - 1)
+        x0 = torch.floor(x)
+        y0 = torch.clamp(torch.floor(y), 0, tv - 2)
+        a, b = (x - x0)[:, None], torch.clamp(y - y0, 0, 1)[:, None]
+        xi0, xi1 = x0.long() % tu, (x0.long() + 1) % tu
+        yi0 = y0.long()
+        T = tex
+        return ((1 - a) * (1 - b) * T[yi0, xi0] + a * (1 - b) * T[yi0, xi1]
+                + (1 - a) * b * T[yi0 + 1, xi0] + a * b * T[yi0 + 1, xi1])
+
+    # -- tracing ---------------------------------------------------------------------------
+    def _entry_exit(self, O: torch.Tensor, D: torch.Tensor):
+        """Entry/exit t [M] of each ray with the bounding volume (cylinder + slab, or sphere)."""
+        if self.maps.family == "cyl":
+            rb = float(self.maps.R.max()) * 1.01 + 1e-3
+            a = D[:, 0] ** 2 + D[:, 1] ** 2
+            b = O[:, 0] * D[:, 0] + O[:, 1] * D[:, 1]
+            c = O[:, 0] ** 2 + O[:, 1] ** 2 - rb * rb
+            a = torch.clamp(a, min=1e-12)
+            disc = torch.clamp(b * b - a * c, min=0)
+            sq = torch.sqrt(disc)
+            t0, t1 = (-b - sq) / a, (-b + sq) / a
+            t1 = torch.where(b * b - a * c > 0, t1, torch.full_like(t1, -1.0))
+            dz = torch.where(D[:, 2].abs() < 1e-12, torch.full_like(D[:, 2], 1e-12), D[:, 2])
+            za, zb = (self.v0 - 1e-3 - O[:, 2]) / dz, (self.v1 + 1e-3 - O[:, 2]) / dz
+            t0 = torch.maximum(t0, torch.minimum(za, zb))
+            t1 = torch.minimum(t1, torch.maximum(za, zb))
+        else:
+            rb = float(self.maps.R.max()) * 1.01 + 1e-3
+            b = (O * D).sum(1)
+            disc = b * b - ((O * O).sum(1) - rb * rb)
+            sq = torch.sqrt(torch.clamp(disc, min=0))
+            t0 = -b - sq
+            t1 = torch.where(disc > 0, -b + sq, torch.full_like(b, -1.0))
+        return torch.clamp(t0, min=0), t1
+
+    def trace(self, O: torch.Tensor, D: torch.Tensor):
+        """First hit of rays O + t D (D unit) [M, 3]: (t [M] (0 on miss), hit [M] bool, uv [M, 2])."""
+        t = torch.zeros(len(O), dtype=O.dtype)
+        hit = torch.zeros(len(O), dtype=torch.bool)
+        uv = torch.zeros(len(O), 2, dtype=O.dtype)
+        tn, tf = self._entry_exit(O, D)
+        idx = torch.nonzero(tf > tn).squeeze(1)
+        tn, tf = tn[idx], tf[idx]
+        o, d = O[idx], D[idx]
+        cur, prev = tn.clone(), tn.clone()
+        lo_list, hi_list, id_list = [], [], []
+        for _ in range(MAX_ITERS):
+            if len(idx) == 0:
+                break
+            fv = self.f(o + cur[:, None] * d)
+            crossed = fv <= 0
+            if crossed.any():
+                lo_list.append(prev[crossed]); hi_list.append(cur[crossed]); id_list.append(idx[crossed])
+            nxt = cur + torch.clamp(fv / self.L, min=MIN_STEP)
+            keep = (~crossed) & (cur <= tf)
+            idx, o, d, prev, cur, tf = idx[keep], o[keep], d[keep], cur[keep], nxt[keep], tf[keep]
+        if not id_list:
+            return t, hit, uv
+        lo, hi, ids = torch.cat(lo_list), torch.cat(hi_list), torch.cat(id_list)
+        o, d = O[ids], D[ids]
+        for _ in range(BISECT):  # invariant: f(lo) > 0 >= f(hi)
+            mid = 0.5 * (lo + hi)
+            inside = self.f(o + mid[:, None] * d) <= 0
+            hi = torch.where(inside, mid, hi)
+            lo = torch.where(inside, lo, mid)
+        flo, fhi = self.f(o + lo[:, None] * d), self.f(o + hi[:, None] * d)
+        w = torch.clamp(flo / torch.clamp(flo - fhi, min=1e-20), 0, 1)   # final secant step
+        th = lo + w * (hi - lo)
+        t[ids] = th
+        hit[ids] = True
+        u, v, _, _ = self._param(o + th[:, None] * d)
+        uv[ids] = torch.stack([u, v], 1)
+        return t, hit, uv
+
+    # -- mesh ----------------------------------------------------------------------------------
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """Watertight GT mesh on the map grid: vertices [V, 3] float64, faces [F, 3] int64 (outward)."""
+        nv, nu = self.nv, self.nu
+        R = self.maps.R.astype(np.float64)
+        th = -np.pi + 2 * np.pi * np.arange(nu) / nu
+        vv = np.linspace(self.v0, self.v1, nv)
+        TH, VV = np.meshgrid(th, vv)
+        ii, jj = np.meshgrid(np.arange(nu), np.arange(nv - 1))
+        i1 = (ii + 1) % nu
+        g = lambda j, i: j * nu + i  # noqa: E731
+        quads = [np.stack([g(jj, ii), g(jj, i1), g(jj + 1, ii)], -1),
+                 np.stack([g(jj + 1, i1), g(jj + 1, ii), g(jj, i1)], -1)]
+        F = np.concatenate([q.reshape(-1, 3) for q in quads])
+        if self.maps.family == "cyl":
+            V = np.stack([R * np.cos(TH), R * np.sin(TH), VV], -1).reshape(-1, 3)
+            nvert = len(V)
+            V = np.concatenate([V, [[0, 0, self.v0], [0, 0, self.v1]]])
+            ring = np.arange(nu)
+            bot = np.stack([np.full(nu, nvert), (ring + 1) % nu, ring], 1)
+            top = np.stack([np.full(nu, nvert + 1), g(nv - 1, ring), g(nv - 1, (ring + 1) % nu)], 1)
+            F = np.concatenate([F, bot, top])
+        else:
+            V = (R[..., None] * np.stack([np.sin(VV) * np.cos(TH), np.sin(VV) * np.sin(TH), np.cos(VV)], -1)).reshape(-1, 3)
+            remap = np.arange(len(V))
+            remap[:nu] = 0                              # north pole row -> one vertex
+            remap[(nv - 1) * nu:] = (nv - 1) * nu       # south pole row -> one vertex
+            F = remap[F]
+            F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+            used = np.unique(F)
+            new = np.full(len(V), -1)
+            new[used] = np.arange(len(used))
+            V, F = V[used], new[F]
+            F = F[:, ::-1].copy()                       # azimuth x polar points inwards: flip
+        return V, F.astype(np.int64)

@@ -1,0 +1,176 @@
+"""Built-in synthetic scenes: procedural objects with fine relief, rendered with exact GT.
+
+Usage (other stages' tests may import this; it needs only numpy/torch/cv2/scipy/skimage)::
+
+    from stages.ingest.synthetic import render_synthetic, OBJECTS
+    sc = render_synthetic("vase", views=8, resolution=96, seed=0)      # ~1-2 s on 2 cores
+    sc.images            # [N, H, W, 3] uint8 sRGB RGB          sc.ids: ["view_000", ...]
+    sc.K                 # [3, 3] pixels, pixel centres at +0.5 (shared by all views)
+    sc.cam_from_world    # [N, 4, 4] rigid, OpenCV axes (x right, y down, z forward)
+    sc.depth             # [N, H, W] float32 z-depth along the camera axis at pixel centres, 0 = background
+    sc.masks             # [N, H, W] bool object at the pixel centre (== depth > 0; ignores distractors)
+    sc.normals           # [N, H, W, 3] float32 world unit normals (0 on background)
+    sc.coverage          # [N, H, W] float32 share of the 2x2 colour sub-samples that hit the object
+    sc.distractor_masks  # [N, H, W] bool distractor alpha >= 0.5 (all False without distractors)
+    sc.vertices, sc.faces  # GT mesh (world), watertight; sc.center [3], sc.radius (bounding, world)
+    sc.implicit(pts)     # [M] f(x): 0 on the surface, > 0 outside, |f| <= lipschitz * distance
+    sc.sdf(pts)          # [M] first-order signed distance f / |grad f| (exact to ~1e-4 near the surface)
+    render_synthetic(obj, views, resolution, seed, distractors=False, background="black")
+    background: "black" (DTU-like) | "white" | "sky" (a sky/ground backdrop at infinity).
+
+Choices: the surface is an analytic star-shaped implicit (objects.py); rays are sphere-traced with
+the map's Lipschitz bound, a minimum step and 24 bisection steps, so depth is exact to float32
+precision. Colour: photo albedo x (ambient + Lambert with a fixed world light) in linear light, 2x2
+supersampled; depth/mask/normals come from an extra ray through each pixel centre. World: z up,
+object within a sphere of radius ~1 about the origin, cameras at 2.6-3.0 on an orbit with
+elevations -5..55 degrees. Everything is deterministic given (object, views, resolution, seed).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from stages.common.cameras import look_at, pixel_rays
+
+from .objects import OBJECTS, ObjectMaps, build_object
+from .texture import albedo_map, linear_to_srgb, sky_colour
+from .field import Field
+from .distractors import add_distractors
+
+__all__ = ["OBJECTS", "SyntheticScene", "render_synthetic", "orbit_cameras", "object_mesh"]
+LIGHT = np.array([0.55, -0.35, 0.76]) / np.linalg.norm([0.55, -0.35, 0.76])  # world, towards the light
+AMBIENT = 0.3
+
+
+@dataclass
+class SyntheticScene:
+    object: str
+    ids: list[str]
+    images: np.ndarray
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    depth: np.ndarray
+    masks: np.ndarray
+    normals: np.ndarray
+    coverage: np.ndarray
+    distractor_masks: np.ndarray
+    distractor_alpha: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    center: np.ndarray
+    radius: float
+    background: str = "black"
+    field: Field | None = field(default=None, repr=False)
+
+    def implicit(self, pts: np.ndarray) -> np.ndarray:
+        return self.field.f_np(pts)
+
+    def sdf(self, pts: np.ndarray) -> np.ndarray:
+        return self.field.sdf_np(pts)
+
+
+def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = (-5.0, 55.0)) -> np.ndarray:
+    """[n, 4, 4] cam_from_world on a golden-angle orbit with rising elevation, looking at ~origin."""
+    rng = np.random.default_rng([seed, 1])
+    golden = np.pi * (3 - np.sqrt(5))
+    az0 = rng.uniform(0, 2 * np.pi)
+    out = np.zeros((n, 4, 4))
+    for i in range(n):
+        el = np.deg2rad(elev_deg[0] + (elev_deg[1] - elev_deg[0]) * (i + 0.5 + rng.uniform(-0.3, 0.3)) / n)
+        az = az0 + i * golden
+        d = dist * (1 + rng.uniform(-0.07, 0.07))
+        c = d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        out[i] = look_at(c, rng.normal(0, 0.02, 3))
+    return out
+
+
+def _intrinsics(res: int) -> np.ndarray:
+    f = 1.15 * res
+    return np.array([[f, 0, res / 2], [0, f, res / 2], [0, 0, 1.0]])
+
+
+def _render_views(fld: Field, tex: torch.Tensor, K: np.ndarray, Ms: np.ndarray, res: int,
+                  background: str, seed: int):
+    """A batch of views (one trace call, so per-op overhead is shared): lists of rgb linear
+    [H,W,3], depth [H,W], normal [H,W,3], coverage [H,W]."""
+    K2 = K.copy()
+    K2[:2] *= 2                                                   # 2x2 sub-samples at +0.25/+0.75
+    npx = res * res
+    per = 5 * npx                                                 # centre ray + 4 sub-samples per pixel
+    Os, Ds = [], []
+    for M in Ms:
+        o, d = pixel_rays(K, M, res, res)
+        o2, d2 = pixel_rays(K2, M, 2 * res, 2 * res)
+        Os += [o, o2]
+        Ds += [d, d2]
+    O = torch.from_numpy(np.concatenate(Os)).float()
+    D = torch.from_numpy(np.concatenate(Ds)).float()
+    t, hit, uv = fld.trace(O, D)
+    P = O + t[:, None] * D
+    n = torch.zeros_like(P)
+    n[hit] = fld.normal(P[hit])
+    col = torch.zeros_like(P)
+    shade = AMBIENT + (1 - AMBIENT) * torch.clamp(n[hit] @ torch.from_numpy(LIGHT).float(), min=0)
+    col[hit] = fld.albedo(tex, uv[hit]) * shade[:, None]
+    miss = ~hit
+    if background == "sky":
+        col[miss] = torch.from_numpy(sky_colour(D[miss].numpy(), seed))
+    elif background == "white":
+        col[miss] = 1.0
+    out = []
+    for k, M in enumerate(Ms):
+        s0 = k * per
+        R = torch.from_numpy(M[:3, :3]).float()
+        zc = (D[s0:s0 + npx] @ R[2]) * t[s0:s0 + npx]             # z-depth = t * (d . z_cam)
+        depth = torch.where(hit[s0:s0 + npx], zc, torch.zeros_like(zc)).reshape(res, res)
+        sub = col[s0 + npx:s0 + per].reshape(res, 2, res, 2, 3).mean((1, 3))
+        cov = hit[s0 + npx:s0 + per].float().reshape(res, 2, res, 2).mean((1, 3))
+        out.append((sub.numpy(), depth.numpy(), n[s0:s0 + npx].reshape(res, res, 3).numpy(), cov.numpy()))
+    return out
+
+
+def object_mesh(obj: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """GT mesh (vertices [V, 3] float64 world, faces [F, 3] int64) of a built-in object."""
+    return Field(build_object(obj, seed)).mesh()
+
+
+def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, distractors: bool = False,
+                     background: str = "black", threads: int | None = None) -> SyntheticScene:
+    """Render ``views`` images of ``object`` (one of OBJECTS) at ``resolution`` px square, with GT."""
+    if background not in ("black", "white", "sky"):
+        raise ValueError(f"background {background!r}: choose black, white or sky")
+    if views < 1 or resolution < 8:
+        raise ValueError("views must be >= 1 and resolution >= 8")
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads or min(2, os.cpu_count() or 1))
+    try:
+        maps: ObjectMaps = build_object(object, seed)
+        fld = Field(maps)
+        tex = torch.from_numpy(albedo_map(object, int(np.clip(2.5 * resolution, 256, 2048)) // 2 * 2))
+        K = _intrinsics(resolution)
+        Ms = orbit_cameras(views, seed)
+        imgs, deps, nors, covs = [], [], [], []
+        batch = max(1, int(1_200_000 // (5 * resolution * resolution)))
+        for b0 in range(0, views, batch):
+            for c, dpt, nrm, cov in _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed):
+                imgs.append(c); deps.append(dpt); nors.append(nrm); covs.append(cov)
+    finally:
+        torch.set_num_threads(old)
+    lin = np.stack(imgs)
+    dalpha = np.zeros(lin.shape[:3], np.float32)
+    if distractors:
+        lin, dalpha = add_distractors(lin, np.stack(covs), seed)
+    images = np.round(linear_to_srgb(lin) * 255).astype(np.uint8)
+    V, F = fld.mesh()
+    lo, hi = V.min(0), V.max(0)
+    center = (lo + hi) / 2
+    depth = np.stack(deps).astype(np.float32)
+    return SyntheticScene(
+        object=object, ids=[f"view_{i:03d}" for i in range(views)], images=images, K=K, cam_from_world=Ms,
+        depth=depth, masks=depth > 0, normals=np.stack(nors).astype(np.float32),
+        coverage=np.stack(covs).astype(np.float32), distractor_masks=dalpha >= 0.5, distractor_alpha=dalpha,
+        vertices=V, faces=F, center=center, radius=float(np.linalg.norm(V - center, axis=1).max()),
+        background=background, field=fld)

@@ -1,0 +1,112 @@
+"""Appearance for the synthetic scenes: photo textures, sky backdrop and distractor sprites.
+
+Albedo comes from scikit-image's bundled sample photos (no download), two photos side by side
+around the object (no mirrored repeats, so SfM features stay unique). Colours are handled in linear
+light: ``srgb_to_linear`` / ``linear_to_srgb`` (IEC 61966-2-1).
+Distractors are people-like (ellipses + limbs) and animal-like (scikit-image's horse silhouette)
+sprites with their own photo texture, drawn at 2x and area-downsampled into a soft alpha.
+"""
+from __future__ import annotations
+
+import functools
+
+import cv2
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+# object -> (left photo, right photo); all bundled with scikit-image
+_PHOTOS = {"vase": ("astronaut", "coffee"), "column": ("rocket", "immunohistochemistry"),
+           "bust": ("chelsea", "astronaut"), "totem": ("coffee", "rocket"), "urn": ("immunohistochemistry", "chelsea")}
+_SPRITE_PHOTOS = ("cat", "hubble_deep_field", "colorwheel", "retina")
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    x = np.clip(np.asarray(x, np.float32), 0, 1)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=16)
+def _photo(name: str) -> np.ndarray:
+    import skimage.data
+    im = getattr(skimage.data, name)()
+    if im.ndim == 2:
+        im = np.repeat(im[..., None], 3, -1)
+    return np.ascontiguousarray(im[..., :3])
+
+
+def albedo_map(obj: str, width: int) -> np.ndarray:
+    """[width // 2, width, 3] float32 linear albedo over (v, u) of the object's parameter grid."""
+    a, b = _PHOTOS.get(obj, ("astronaut", "coffee"))
+    h = width // 2
+    halves = [cv2.resize(_photo(n), (width // 2, h), interpolation=cv2.INTER_AREA) for n in (a, b)]
+    tex = np.concatenate(halves, 1)[::-1]  # row 0 = bottom (cyl v grows with z)
+    lin = srgb_to_linear(tex.astype(np.float32) / 255.0)
+    return (0.12 + 0.83 * lin).astype(np.float32)  # keep away from pure black so shading stays visible
+
+
+@functools.lru_cache(maxsize=4)
+def _cloud_map(seed: int) -> np.ndarray:
+    rng = np.random.default_rng([seed, 77])
+    n = sum(gaussian_filter(rng.standard_normal((128, 512)), s, mode="wrap") * w for s, w in ((12, 1.0), (4, 0.4)))
+    n = (n - n.mean()) / n.std()
+    return np.clip(n - 0.3, 0, None).astype(np.float32)
+
+
+def sky_colour(dirs: np.ndarray, seed: int = 0) -> np.ndarray:
+    """[M, 3] linear colour of a sky/ground backdrop at infinity for world ray directions [M, 3]."""
+    el = np.arcsin(np.clip(dirs[:, 2], -1, 1))
+    az = np.arctan2(dirs[:, 1], dirs[:, 0])
+    t = np.clip(el / (np.pi / 2), 0, 1)[:, None]
+    sky = (1 - t) * np.array([0.75, 0.82, 0.95]) + t * np.array([0.15, 0.3, 0.75])
+    clouds = _cloud_map(seed)
+    iy = np.clip((el / (np.pi / 2) * 127).astype(int), 0, 127)
+    ix = ((az + np.pi) / (2 * np.pi) * 512).astype(int) % 512
+    c = np.clip(clouds[iy, ix], 0, 1)[:, None] * (el > 0)[:, None]
+    sky = sky * (1 - c) + c * np.array([0.95, 0.95, 0.95])
+    g = np.clip(-el / 0.3, 0, 1)[:, None]
+    ground = np.array([0.25, 0.22, 0.16])
+    return ((1 - g) * sky + g * ground).astype(np.float32)
+
+
+def _person(canvas: np.ndarray, rng: np.random.Generator) -> None:
+    h, w = canvas.shape
+    cx = w // 2
+    u = h / 8.0
+    cv2.circle(canvas, (cx, int(u)), int(0.75 * u), 255, -1, cv2.LINE_AA)                       # head
+    cv2.ellipse(canvas, (cx, int(3.1 * u)), (int(1.1 * u), int(1.6 * u)), 0, 0, 360, 255, -1, cv2.LINE_AA)
+    sw = rng.uniform(-0.6, 0.6)
+    for s in (-1, 1):
+        hand = (int(cx + s * 1.9 * u), int((3.6 + s * sw) * u))
+        cv2.line(canvas, (int(cx + s * 0.9 * u), int(2.0 * u)), hand, 255, max(2, int(0.45 * u)), cv2.LINE_AA)
+        foot = (int(cx + s * rng.uniform(0.4, 1.4) * u), int(7.8 * u))
+        cv2.line(canvas, (int(cx + s * 0.5 * u), int(4.4 * u)), foot, 255, max(2, int(0.55 * u)), cv2.LINE_AA)
+
+
+def sprite(kind: str, height: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A textured distractor: (linear rgb [h, w, 3] float32, alpha [h, w] float32), drawn at 2x."""
+    H = 2 * height
+    if kind == "person":
+        canvas = np.zeros((H, H * 5 // 8), np.uint8)
+        _person(canvas, rng)
+    else:
+        import skimage.data
+        horse = ~skimage.data.horse()  # True on the horse
+        W = int(H * horse.shape[1] / horse.shape[0])
+        canvas = cv2.resize(horse.astype(np.uint8) * 255, (W, H), interpolation=cv2.INTER_LINEAR)
+        if rng.random() < 0.5:
+            canvas = canvas[:, ::-1]
+    alpha = cv2.resize(canvas.astype(np.float32) / 255, (canvas.shape[1] // 2, height), interpolation=cv2.INTER_AREA)
+    photo = _photo(_SPRITE_PHOTOS[int(rng.integers(len(_SPRITE_PHOTOS)))])
+    ph, pw = alpha.shape
+    y0 = int(rng.integers(0, max(1, photo.shape[0] - ph))) if photo.shape[0] > ph else 0
+    x0 = int(rng.integers(0, max(1, photo.shape[1] - pw))) if photo.shape[1] > pw else 0
+    crop = photo[y0:y0 + ph, x0:x0 + pw]
+    crop = cv2.resize(crop, (pw, ph)) if crop.shape[:2] != (ph, pw) else crop
+    tint = rng.uniform(0.6, 1.0, 3)
+    rgb = srgb_to_linear(crop.astype(np.float32) / 255.0) * tint
+    return rgb.astype(np.float32), np.clip(alpha, 0, 1).astype(np.float32)

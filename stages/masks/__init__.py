@@ -1,0 +1,167 @@
+"""Foreground masks (distractors, background, sky) and inpainted images for the colour loss.
+
+Per view, composable steps (seed Sec. 3.2, Fig. 2-3): detect distractors (HOG people detector +
+NMS, or a YOLO-style ONNX model for person / animal / vehicle) -> segment each box (GrabCut, or a
+box-prompted SAM ONNX pair) -> optional multi-view check (plane-sweep photo-consistency: pixels no
+other view confirms are transient) -> background (``dark``: the SparseNeuS DTU recipe; ``sky``:
+bright low-texture region touching the top border, or an ONNX segmenter; ``auto`` picks per scene)
+-> combine, dilate the distractors and feather the border -> inpaint the distractor pixels
+(cv2 Telea / NS, xphoto FSR, or a LaMa-style ONNX model). User masks (``<scene>/masks/`` or
+scene.yaml ``masks:``) override everything. mask_set PNGs: 255 = object; the index also lists
+per-view distractor masks (255 = distractor) and the detections.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from runner.context import StageContext, StageInputError
+
+from . import core
+from .core import process_view, read_inputs, read_user_masks, soft_foreground  # noqa: F401  (re-exports)
+
+MODEL_FIELDS = ("detector_model", "sam_encoder", "sam_decoder", "sky_model", "inpaint_model")
+
+
+@dataclass(frozen=True)
+class Params:
+    background: Literal["none", "dark", "sky", "auto"] = "auto"
+    """Background step: none, dark (SparseNeuS DTU recipe), sky (outdoor), auto (dark if mostly black, else sky)."""
+    dark_threshold: int = 10
+    """DTU recipe: grey intensity below this is background (0..255)."""
+    dark_kernel: int = 5
+    """DTU recipe: size of the dilation / erosion kernel, pixels."""
+    dark_min_area: float = 0.10
+    """DTU recipe: keep background components larger than this share of the image."""
+    sky_bright: float = 0.55
+    """Sky: minimum mean brightness in [0, 1] (blue pixels pass regardless)."""
+    sky_texture: float = 0.035
+    """Sky: maximum local 7x7 grey standard deviation in [0, 1] at ~320 px."""
+    sky_model: str | None = None
+    """Optional ONNX semantic segmentation model for sky (path; relative paths are in the scene folder)."""
+    sky_class: int = 2
+    """Sky label of the ONNX segmentation model (2 = sky in ADE20K)."""
+    sky_norm: Literal["imagenet", "unit"] = "imagenet"
+    """Input normalisation of the ONNX sky model: ImageNet mean/std, or plain [0, 1]."""
+    detect: bool = True
+    """Run distractor detection at all."""
+    detector_model: str | None = None
+    """Optional YOLO-style ONNX detector (path); OpenCV HOG people detector when empty."""
+    detect_classes: tuple[str, ...] = ("person", "animal", "vehicle")
+    """Distractor groups an ONNX detector reports (COCO ids); HOG finds people only."""
+    detector_class_ids: tuple[int, ...] = ()
+    """Explicit class ids for a non-COCO ONNX detector (overrides detect_classes)."""
+    detector_score: float = 0.35
+    """ONNX detector: minimum class score."""
+    hog_threshold: float = 0.5
+    """HOG: minimum SVM score of a kept window."""
+    hog_min_support: int = 2
+    """HOG: minimum number of overlapping raw windows behind a kept box."""
+    person_min_height: int = 64
+    """HOG: smallest person height to find, pixels (the image is upscaled to match the 128 px window)."""
+    max_background_around_box: float = 0.3
+    """Drop detections whose surrounding ring (box grown 25 %) is more than this share background (turrets)."""
+    grabcut_iters: int = 4
+    """GrabCut iterations per detection box."""
+    sam_encoder: str | None = None
+    """Optional SAM image encoder ONNX (path); GrabCut when empty."""
+    sam_decoder: str | None = None
+    """Optional SAM prompt decoder ONNX (path), box prompts."""
+    multiview: bool = False
+    """Flag pixels no other view confirms (plane-sweep photo-consistency) as transient distractors."""
+    mv_threshold: float = 0.12
+    """Multi-view: minimum colour disagreement (exposure-normalised, 0..1) that marks a transient."""
+    mv_planes: int = 32
+    """Multi-view: depth planes swept in inverse depth over the unit sphere."""
+    mv_sources: int = 4
+    """Multi-view: nearest views compared with each view (the best 2 count)."""
+    mv_side: int = 192
+    """Multi-view: working resolution, longest side in pixels."""
+    dilate_px: int = 4
+    """Dilation of distractor masks, pixels (removes halo and shadow edges)."""
+    feather_px: int = 2
+    """Soft border: the foreground ramps from 0 to 255 over this many pixels next to removed pixels."""
+    inpaint: Literal["telea", "ns", "fsr", "none"] = "telea"
+    """Inpainting of distractor pixels: cv2 Telea, Navier-Stokes, xphoto FSR, or none."""
+    inpaint_model: str | None = None
+    """Optional LaMa-style ONNX inpainting model (path); overrides inpaint."""
+    inpaint_radius: int = 5
+    """Radius of cv2.inpaint, pixels."""
+    figure_views: int = 4
+    """Views shown in the overlay figures (those with most detections first)."""
+    threads: int = 2
+    """CPU threads for ONNX sessions."""
+
+
+def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out: Path, figures_out: Path,
+               params: Params, models: dict[str, Path | None] | None = None, user_masks: Path | None = None,
+               log: logging.Logger | None = None, progress=lambda it, desc="": it) -> dict:
+    """Run the masks stage on plain folders; returns a summary (counts per view, chosen background)."""
+    log = log or logging.getLogger("stage.masks")
+    idx, images, cam = read_inputs(images_dir, cameras_dir)
+    entries = idx["images"]
+    if user_masks is not None:
+        user = read_user_masks(user_masks, entries)
+        log.info("user masks from %s override the masks stage for %d views", user_masks, len(user))
+        import numpy as np
+        results = [core.ViewResult(e["id"], user[e["id"]], np.zeros(im.shape[:2], bool), user[e["id"]] < 128, im)
+                   for e, im in zip(entries, images)]
+        core.write_outputs(results, entries, images, masks_out, images_out, figures_out, "user", params.figure_views,
+                           {"source": "user", "background": "user"})
+        return {"source": "user", "background": "user", "counts": [0] * len(results)}
+    detector, segmenter, sky_model, inpainter = core.build_steps(params, models or {})
+    mode = bgm_mode = params.background
+    if mode == "auto":
+        bgm_mode = core.bgm.choose_background("auto", images, params.dark_threshold)
+    log.info("background: %s%s", bgm_mode, " (auto)" if mode == "auto" else "")
+    transients = [None] * len(images)
+    if params.multiview:
+        have = [i for i, e in enumerate(entries) if e["id"] in cam["cameras"]]
+        if len(have) < 2:
+            raise StageInputError(f"{cameras_dir}/index.json: masks.multiview needs >= 2 posed views, got {len(have)}")
+        tm = core.transient_masks([images[i] for i in have], [cam["cameras"][entries[i]["id"]] for i in have],
+                                  cam["world_from_unit"], params.mv_planes, params.mv_sources, 2,
+                                  params.mv_threshold, params.mv_side)
+        for i, m in zip(have, tm):
+            transients[i] = m
+    bg_fn = core.background_fn(bgm_mode, params, sky_model)
+    results = []
+    for i in progress(range(len(images)), "views"):
+        r = process_view(images[i], detector, segmenter, bg_fn, inpainter, transients[i], params.dilate_px,
+                         params.feather_px, entries[i]["id"], params.max_background_around_box)
+        results.append(r)
+    counts = [len(r.detections) for r in results]
+    log.info("distractors per view: %s", counts)
+    core.write_outputs(results, entries, images, masks_out, images_out, figures_out, bgm_mode, params.figure_views,
+                       {"source": "computed", "background": bgm_mode})
+    return {"source": "computed", "background": bgm_mode, "counts": counts,
+            "distractor_fraction": [float(r.distractor.mean()) for r in results]}
+
+
+def resolve_models(ctx: StageContext, params: Params) -> dict[str, Path | None]:
+    """Model params -> absolute paths (relative ones are inside the scene folder)."""
+    out = {}
+    for f in MODEL_FIELDS:
+        v = getattr(params, f)
+        out[f] = None if not v else (Path(v) if Path(v).is_absolute() else ctx.scene.path(v, f"masks.{f}"))
+    return out
+
+
+def user_mask_dir(ctx: StageContext) -> Path | None:
+    """scene.yaml ``masks:`` or ``<scene>/masks/`` when present."""
+    rel = ctx.scene.config.get("masks")
+    if rel:
+        p = ctx.scene.path(rel, "masks")
+        if not p.is_dir():
+            raise StageInputError(f"scene.yaml: masks {rel!r} is not a folder in the scene; create it or drop the key")
+        return p
+    p = Path(ctx.scene.dir) / "masks"
+    return p if p.is_dir() and any(p.iterdir()) else None
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    mask_scene(ctx.input("images"), ctx.input("cameras"), ctx.output("masks"), ctx.output("images"),
+               ctx.output("figures"), params, models=resolve_models(ctx, params), user_masks=user_mask_dir(ctx),
+               log=ctx.log, progress=ctx.progress)

@@ -1,0 +1,122 @@
+"""Background masks: the SparseNeuS/DTU dark-background recipe, a sky estimate, or an ONNX segmenter.
+
+All functions return a boolean [H, W] *background* mask (True = not the object).
+- ``dark_background``: SparseNeuS supplementary, "Data preparation": pixels with intensity < tau
+  (10) are background; the mask is closed (dilation then erosion) to drop isolated outliers; only
+  connected components larger than 10 % of the image are kept.
+- ``sky_background``: sky = bright (or blue), low-texture pixels whose component touches the top
+  border, found at ~320 px, holes smaller than 0.5 % of the image filled, then brought back to full
+  resolution with a guided filter on the grey image so the skyline follows the real edge.
+- ``OnnxSky``: a semantic segmentation model [1, 3, H, W] -> [1, C, h, w]; sky = argmax == class
+  (C > 1) or probability / logit > 0.5 / 0 (C == 1).
+- ``choose_background``: ``auto`` picks ``dark`` when the median view is > 15 % near-black, else sky.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .onnx_models import load_model, to_nchw
+
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    import cv2
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 5, min_area: float = 0.10) -> np.ndarray:
+    """SparseNeuS DTU recipe -> background [H, W] bool."""
+    import cv2
+    bg = (_gray(rgb) < tau).astype(np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
+    bg = cv2.erode(cv2.dilate(bg, k), k)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(bg, connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] > min_area * bg.size
+    return keep[lab]
+
+
+def dark_fraction(rgb: np.ndarray, tau: int = 10) -> float:
+    return float((_gray(rgb) < tau).mean())
+
+
+def _fill_small_holes(m: np.ndarray, max_area: int) -> np.ndarray:
+    import cv2
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~m).astype(np.uint8), connectivity=4)
+    h, w = m.shape
+    out = m.copy()
+    for i in range(1, n):
+        x, y, bw, bh, a = stats[i]
+        touches = x == 0 or y == 0 or x + bw == w or y + bh == h
+        if a <= max_area and not touches:
+            out[lab == i] = True
+    return out
+
+
+def sky_background(rgb: np.ndarray, bright: float = 0.55, texture: float = 0.035, work_side: int = 320,
+                   min_area: float = 0.01, refine_radius: int = 8) -> np.ndarray:
+    """Bright (or blue), low-texture region connected to the top border -> background [H, W] bool."""
+    import cv2
+    h, w = rgb.shape[:2]
+    s = min(1.0, work_side / max(h, w))
+    small = cv2.resize(rgb, (max(8, round(w * s)), max(8, round(h * s))), interpolation=cv2.INTER_AREA)
+    f = small.astype(np.float32) / 255.0
+    g = f.mean(2)
+    mu = cv2.blur(g, (7, 7))
+    std = np.sqrt(np.clip(cv2.blur(g * g, (7, 7)) - mu * mu, 0, None))
+    blue = (f[..., 2] > f[..., 0] + 0.06) & (f[..., 2] > 0.35)
+    cand = ((g > bright) | blue) & (std < texture)
+    cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand, connectivity=4)
+    top = set(np.unique(lab[0])) - {0}
+    keep = np.zeros(n, bool)
+    for i in top:
+        keep[i] = stats[i, cv2.CC_STAT_AREA] >= min_area * cand.size
+    sky = keep[lab]
+    if not sky.any():
+        return np.zeros((h, w), bool)
+    sky = cv2.morphologyEx(sky.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)).astype(bool)
+    sky = _fill_small_holes(sky, int(0.005 * sky.size))
+    up = cv2.resize(sky.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    if refine_radius > 0 and hasattr(cv2, "ximgproc"):
+        guide = _gray(rgb).astype(np.float32) / 255.0
+        up = cv2.ximgproc.guidedFilter(guide, up, max(1, round(refine_radius / max(s, 1e-3) * 0.25)), 1e-3)
+    return up > 0.5
+
+
+class OnnxSky:
+    """Sky from an ONNX segmentation model; ``sky_class`` is the sky label of a C-class model."""
+
+    def __init__(self, path: str, sky_class: int = 2, norm: str = "imagenet", size: int = 512, threads: int = 2):
+        self.model = load_model(path, "sky segmentation", (4,), (4,), threads=threads)
+        self.sky_class, self.norm, self.size = sky_class, norm, size
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        import cv2
+        from runner.context import StageInputError
+        h, w = rgb.shape[:2]
+        hw = self.model.input_hw()
+        if hw is None:
+            s = self.size / max(h, w)
+            hw = (max(32, int(round(h * s / 32)) * 32), max(32, int(round(w * s / 32)) * 32))
+        mean, std = (IMAGENET_MEAN, IMAGENET_STD) if self.norm == "imagenet" else ((0, 0, 0), (1, 1, 1))
+        y = np.asarray(self.model.run({self.model.inputs[0].name: to_nchw(rgb, hw, mean, std)})[0], np.float32)
+        if y.ndim != 4 or y.shape[0] != 1 or (y.shape[1] > 1 and self.sky_class >= y.shape[1]):
+            raise StageInputError(f"sky segmentation model {self.model.path}: expected output [1, C, h, w] with "
+                                  f"C > sky_class={self.sky_class} (or C = 1), got {list(y.shape)}")
+        if y.shape[1] == 1:
+            p = y[0, 0]
+            score = p - (0.5 if 0.0 <= p.min() and p.max() <= 1.0 else 0.0)
+        else:
+            others = np.delete(y[0], self.sky_class, axis=0).max(0)
+            score = y[0, self.sky_class] - others
+        return cv2.resize(score, (w, h), interpolation=cv2.INTER_LINEAR) > 0.0
+
+
+def choose_background(mode: str, images: list[np.ndarray], tau: int = 10, dark_share: float = 0.15) -> str:
+    """Resolve ``auto`` for a whole scene: dark when the median view is mostly near-black, else sky."""
+    if mode != "auto":
+        return mode
+    frac = float(np.median([dark_fraction(im, tau) for im in images])) if images else 0.0
+    return "dark" if frac > dark_share else "sky"

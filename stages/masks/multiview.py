@@ -1,0 +1,94 @@
+"""Optional multi-view check: flag pixels no other view confirms as transient (a person in one view).
+
+There is no depth yet when masks run (the depth stage consumes masks), so the 3D point behind each
+pixel is found by a small plane sweep: for a reference view at ~``side`` px, fronto-parallel
+planes in inverse depth over the unit sphere's depth range (plus the plane at infinity) warp the
+``sources`` nearest views onto it by homographies; the cost of a plane is the mean of the best
+``best_k`` per-source 5x5 colour differences (images divided by their median grey level so that
+exposure changes cancel). A static pixel agrees with some depth; a transient one agrees with none:
+pixels whose minimum cost exceeds ``thr`` are transient. Pixels fewer than ``best_k`` sources see
+are never flagged. An explicit depth (``depths``) may replace the sweep: then the cost is taken
+at that depth only (used by tests with exact depth).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from stages.common.cameras import Camera, cam_from_unit
+
+
+def _small(rgb: np.ndarray, side: int) -> tuple[np.ndarray, float]:
+    import cv2
+    h, w = rgb.shape[:2]
+    s = min(1.0, side / max(h, w))
+    im = cv2.resize(rgb, (max(8, round(w * s)), max(8, round(h * s))), interpolation=cv2.INTER_AREA)
+    f = im.astype(np.float32) / 255.0
+    return f / max(float(np.median(f.mean(2))), 0.05) * 0.5, s
+
+
+def _K(cam: Camera, s: float) -> np.ndarray:
+    K = cam.K.copy()
+    K[:2] *= s
+    K[0, 2] -= 0.5  # pixel centres at +0.5 -> OpenCV integer centres
+    K[1, 2] -= 0.5
+    return K
+
+
+def transient_masks(images: list[np.ndarray], cams: list[Camera], world_from_unit: np.ndarray,
+                    planes: int = 32, sources: int = 4, best_k: int = 2, thr: float = 0.12, side: int = 192,
+                    depths: list[np.ndarray] | None = None) -> list[np.ndarray]:
+    """Boolean [H, W] transient mask per view (same order as ``images``)."""
+    import cv2
+    smalls = [_small(im, side) for im in images]
+    poses = [cam_from_unit(c.cam_from_world, world_from_unit) for c in cams]
+    centers = np.array([-P[:3, :3].T @ P[:3, 3] for P in poses])
+    axes = np.array([P[2, :3] for P in poses])
+    out = []
+    for i, (f_i, s_i) in enumerate(smalls):
+        h, w = f_i.shape[:2]
+        Kr = _K(cams[i], s_i)
+        d = np.linalg.norm(centers - centers[i], axis=1) + 10.0 * (axes @ axes[i] < 0.3)
+        d[i] = np.inf
+        src = [j for j in np.argsort(d)[:sources] if np.isfinite(d[j])]
+        if len(src) < best_k:
+            out.append(np.zeros(images[i].shape[:2], bool))
+            continue
+        dist = float(np.linalg.norm(centers[i]))
+        near, far = max(0.05, dist - 1.0), dist + 1.0
+        if depths is not None:
+            dz = cv2.resize(depths[i].astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+            inv = [None]
+        else:
+            inv = list(np.linspace(1.0 / near, 1.0 / far, planes)) + [0.0]
+        best = np.full((h, w), np.inf, np.float32)
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        for q in inv:
+            costs = []
+            for j in src:
+                f_j, s_j = smalls[j]
+                Ks = _K(cams[j], s_j)
+                M = poses[j] @ np.linalg.inv(poses[i])  # ref cam -> source cam
+                R, t = M[:3, :3], M[:3, 3]
+                if q is None:  # per-pixel depth: back-project, project, remap
+                    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
+                    pc = (ray * dz[..., None]) @ R.T + t
+                    uv = pc @ Ks.T
+                    z = np.where(pc[..., 2] > 1e-6, uv[..., 2], np.nan)
+                    mx, my = (uv[..., 0] / z).astype(np.float32), (uv[..., 1] / z).astype(np.float32)
+                    mx[~(dz > 0)] = -1e6
+                    warped = cv2.remap(f_j, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+                else:
+                    H = Ks @ (R + np.outer(t, [0.0, 0.0, q])) @ np.linalg.inv(Kr)
+                    warped = cv2.warpPerspective(f_j, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(-1, -1, -1))
+                valid = cv2.erode((warped[..., 0] >= 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                c = cv2.blur(np.abs(warped - f_i).mean(2), (5, 5))
+                costs.append(np.where(valid, c, np.inf))
+            cs = np.sort(np.stack(costs), axis=0)[:best_k]
+            cost = cs.mean(0)  # inf where fewer than best_k sources see the pixel
+            best = np.minimum(best, cost)
+        flag = np.isfinite(best) & (best > thr)
+        flag = cv2.morphologyEx(flag.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        H0, W0 = images[i].shape[:2]
+        out.append(cv2.resize(flag.astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR) > 0.5)
+    return out

@@ -1,0 +1,130 @@
+"""Marching cubes of the SDF (sparse, chunked), pymeshlab cleanup, back to the input's world frame.
+
+Design note. The sdf stage exports a self-contained TorchScript SDF (``sdf_function`` in the sdf_model
+index, fused planes baked in), so this stage never imports stages.sdf. Extraction runs in the unit
+frame inside the bounding cube [-bound, bound]^3 with f limited to the bounding sphere
+(max(f, |x| - bound)), coarse pass + exact values only near the surface, chunk by chunk
+(extract.py). Cleanup (cleanup.py): remove small components by diameter or keep the largest,
+optional hole closing, quadric decimation to a face budget and Taubin smoothing, and optional
+DTU/IDR-style culling of faces outside the (dilated) masks. Vertices go to the world frame with
+world_from_unit (orientation kept outward, flipped if the map reflects).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from runner.context import StageContext, StageInputError
+from stages.common.cameras import cam_from_unit, read_camera_set
+from stages.common.io import read_index, read_mask_set, write_json, write_ply
+
+from .cleanup import cleanup, cull_by_masks, mesh_stats, normal_figures
+from .extract import bounded, sparse_marching_cubes
+
+__all__ = ["Params", "run", "make_mesh", "load_sdf"]
+
+
+@dataclass(frozen=True)
+class Params:
+    resolution: int = 256
+    """Marching-cubes cells per axis over the bounding cube (paper 512; 1024 fits by chunking)."""
+    coarse_resolution: int = 64
+    """Cells per axis of the coarse pass that finds where the surface may be."""
+    chunk: int = 16
+    """Coarse cells per chunk edge (memory ~ (resolution/coarse*chunk+1)^3 floats)."""
+    bound: float = 1.0
+    """Half-size of the cube and radius of the bounding sphere, unit frame."""
+    clip_sphere: bool = True
+    """Limit f to the bounding sphere: max(f, |x| - bound)."""
+    keep_largest: bool = False
+    """Keep only the largest connected component."""
+    min_component_diameter: float = 0.05
+    """Remove components with a bbox diagonal below this share of the mesh's (0 = off)."""
+    close_holes: int = 0
+    """Close holes up to this many boundary edges (0 = off)."""
+    target_faces: int = 0
+    """Quadric decimation to this many faces (0 = off)."""
+    taubin_steps: int = 0
+    """Taubin smoothing iterations (0 = off)."""
+    cull_masks: bool = False
+    """Drop faces that project outside the (dilated) mask of some view (DTU/IDR-style)."""
+    cull_dilate: int = 12
+    """Mask dilation in pixels before culling."""
+    batch: int = 262144
+    """Points per SDF evaluation batch."""
+    threads: int = 0
+    """torch CPU threads (0 = torch's default)."""
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    """Unpack the context and mesh."""
+    make_mesh(ctx.input("model"), ctx.input("cameras"), ctx.input("masks") if ctx.has_input("masks") else None,
+              ctx.output("mesh"), ctx.output("figures"), params, device=ctx.device, log=ctx.log.info)
+
+
+def load_sdf(model_dir: Path, device: str = "cpu", batch: int = 262144) -> Callable[[np.ndarray], np.ndarray]:
+    """The exported SDF of an sdf_model artifact as numpy x [N, 3] (unit frame) -> f [N]."""
+    import torch
+    idx = read_index(model_dir)
+    fn = idx.get("sdf_function")
+    if not fn or not (Path(model_dir) / fn).exists():
+        raise StageInputError(f"{model_dir}/index.json: no 'sdf_function' TorchScript file; rerun the sdf stage")
+    mod = torch.jit.load(str(Path(model_dir) / fn), map_location=device).eval()
+
+    def f(x: np.ndarray) -> np.ndarray:
+        out = np.empty(len(x), np.float32)
+        with torch.no_grad():
+            for i in range(0, len(x), batch):
+                t = torch.from_numpy(np.ascontiguousarray(x[i:i + batch], np.float32)).to(device)
+                out[i:i + batch] = mod(t).float().cpu().numpy()
+        return out
+    return f
+
+
+def to_world(v: np.ndarray, f: np.ndarray, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-frame mesh -> world frame (faces flipped if the similarity reflects)."""
+    A = np.asarray(world_from_unit, np.float64)
+    vw = v @ A[:3, :3].T + A[:3, 3]
+    return vw, (f[:, [0, 2, 1]] if np.linalg.det(A[:3, :3]) < 0 else f)
+
+
+def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, out_figures: Path,
+              params: Params, device: str = "cpu", log=print) -> dict:
+    """Extract, clean, cull, transform and write the mesh artifact (+ figures). Returns the mesh index."""
+    import torch
+    if params.threads > 0:
+        torch.set_num_threads(params.threads)
+    t0 = time.perf_counter()
+    midx = read_index(model)
+    cams, wfu_cams, _ = read_camera_set(cameras)
+    wfu = np.array(midx.get("world_from_unit", wfu_cams), np.float64)
+    sdf = bounded(load_sdf(model, device, params.batch), params.bound if params.clip_sphere else None)
+    v, f, ext = sparse_marching_cubes(sdf, params.resolution, params.coarse_resolution, params.bound,
+                                      params.chunk, log=log)
+    t_mc = time.perf_counter() - t0
+    raw = {"vertices": int(len(v)), "faces": int(len(f))}
+    culled = 0
+    if params.cull_masks and masks is not None and len(f):
+        _, mk = read_mask_set(masks)
+        cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]
+        v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate)
+    v, f = cleanup(v, f, params.keep_largest, params.min_component_diameter, params.close_holes,
+                   params.target_faces, params.taubin_steps)
+    vw, fw = to_world(v, f, wfu)
+    out_mesh = Path(out_mesh); out_figures = Path(out_figures)
+    out_mesh.mkdir(parents=True, exist_ok=True); out_figures.mkdir(parents=True, exist_ok=True)
+    write_ply(out_mesh / "mesh.ply", vw, fw)
+    st = mesh_stats(vw, fw)
+    figs = normal_figures(vw, fw, [(c.id, c.K, c.cam_from_world, c.width, c.height) for c in cams], out_figures)
+    write_json(out_figures / "index.json", {"schema": "figures", "figures": figs})
+    idx = {"schema": "mesh", "file": "mesh.ply", "frame": "world", **st,
+           "extraction": {**ext, "raw": raw, "culled_faces": culled, "seconds": round(t_mc, 2)},
+           "seconds": round(time.perf_counter() - t0, 2)}
+    write_json(out_mesh / "index.json", idx)
+    log(f"mesh: {st['vertices']} vertices, {st['faces']} faces, {st['components']} components, "
+        f"watertight {st['watertight']}; marching cubes {t_mc:.1f}s ({ext['evaluated_points']} SDF points)")
+    return idx

@@ -1,0 +1,111 @@
+"""Camera poses by pycolmap SfM (or imported), undistortion to pinhole, normalisation into the unit sphere.
+
+Choices: SIFT on images downscaled to ``max_image_size``; a fixed PINHOLE camera when every image
+carries a known K (synthetic scenes, scene.yaml ``intrinsics``), else ``SIMPLE_RADIAL`` with one camera
+per size/EXIF group; exhaustive matching up to ``exhaustive_max_images`` images, sequential (with
+quadratic overlap) above; incremental mapping; the largest model is kept and failed images are listed
+(``unregistered`` in the camera_set, and a figure). Principal-point refinement is off by default
+(it needs strong geometry; on Strecha-like sets it cuts rotation error ~5x). ``poses: import`` reads
+scene.yaml ``cameras:`` instead. The feature/match database and the model live in ctx.checkpoint_dir,
+so an interrupted run resumes without re-extracting. Bounds: percentile-trimmed sparse points seen by
+>= 3 views (or scene.yaml ``bounds: {center, radius}``, or a cameras.npz scale_mat) -> world_from_unit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from runner.context import StageContext, StageInputError
+
+from .colmap import SfmOptions
+from .core import BoundsOptions, Outputs, check_images, import_poses, sfm_poses, write_outputs
+from .normalize import check_user_bounds
+
+
+@dataclass(frozen=True)
+class Params:
+    max_image_size: int = 1200
+    """Longest image side for SIFT extraction, pixels (poses are reported at the input size)."""
+    max_num_features: int = 4096
+    """SIFT features kept per image."""
+    camera_model: Literal["auto", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"] = "auto"
+    """auto: fixed PINHOLE when every image has a known K, else SIMPLE_RADIAL."""
+    matching: Literal["auto", "exhaustive", "sequential"] = "auto"
+    """auto: exhaustive up to exhaustive_max_images images, sequential above (video frames)."""
+    exhaustive_max_images: int = 150
+    """Largest image count matched exhaustively when matching is auto."""
+    sequential_overlap: int = 10
+    """Neighbours matched per frame in sequential matching (plus 2^k-apart frames)."""
+    mapper: Literal["incremental", "global"] = "incremental"
+    """pycolmap incremental mapping, or its built-in global (GLOMAP) mapper."""
+    refine_principal_point: bool = False
+    """Refine the principal point in bundle adjustment (helps on wide, well-textured sets such as Strecha)."""
+    min_registered_fraction: float = 0.5
+    """Fail when fewer than this share of the images register."""
+    bounds_from: Literal["points", "cameras"] = "points"
+    """Bounding sphere from trimmed sparse points, or around the cameras' look-at point."""
+    bounds_margin: float = 1.1
+    """Bounding radius multiplier."""
+    bounds_percentile: float = 2.0
+    """Per-axis percentile trimmed from each side of the sparse points."""
+    import_points: Literal["triangulate", "lookat"] = "triangulate"
+    """With poses: import, triangulate sparse points with the known poses, or write only the look-at point."""
+    npz_crop: Literal["auto", "none", "monosdf_dtu"] = "auto"
+    """cameras.npz intrinsics fix (MonoSDF DTU crop: cx -= 200, K[:2] *= 384/1200); auto detects it."""
+    num_threads: int = -1
+    """pycolmap threads (-1: all cores)."""
+    seed: int = 0
+    """pycolmap random seed (mapping)."""
+
+
+def _intrinsics(cfg) -> np.ndarray | None:
+    v = cfg.get("intrinsics")
+    if v is None:
+        return None
+    if isinstance(v, dict) and {"fx", "cx", "cy"} <= set(v):
+        return np.array([[v["fx"], 0, v["cx"]], [0, v.get("fy", v["fx"]), v["cy"]], [0, 0, 1]], dtype=np.float64)
+    K = np.asarray(v, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise StageInputError("scene.yaml: intrinsics must be {fx, fy, cx, cy} or a 3x3 K in pixels of the images")
+    return K
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    cfg = ctx.scene.config
+    images = ctx.input("images")
+    index = check_images(images)
+    mode = cfg.get("poses", "sfm")
+    if mode not in ("sfm", "import"):
+        raise StageInputError(f"scene.yaml: poses: {mode!r} unknown; use sfm or import")
+    try:
+        user = check_user_bounds(cfg["bounds"]) if cfg.get("bounds") is not None else None
+    except ValueError as err:
+        raise StageInputError(f"scene.yaml: {err}") from None
+    known = all("K" in e for e in index["images"]) or cfg.get("intrinsics") is not None
+    model = cfg.get("camera_model") or params.camera_model  # scene.yaml camera_model: wins
+    if model not in ("auto", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"):
+        raise StageInputError(f"scene.yaml: camera_model: {model!r} unknown; use SIMPLE_RADIAL, RADIAL, OPENCV, "
+                              "SIMPLE_PINHOLE or PINHOLE")
+    model = model if model != "auto" else ("PINHOLE" if known else "SIMPLE_RADIAL")
+    crop = {True: "monosdf_dtu", False: "none", None: params.npz_crop}.get(cfg.get("dtu_crop"), cfg.get("dtu_crop"))
+    if crop not in ("auto", "none", "monosdf_dtu"):
+        raise StageInputError(f"scene.yaml: dtu_crop: {crop!r} unknown; use true, false, auto or monosdf_dtu")
+    matching = params.matching if params.matching != "auto" else (
+        "exhaustive" if len(index["images"]) <= params.exhaustive_max_images else "sequential")
+    opts = SfmOptions(params.max_image_size, params.max_num_features, model, matching, params.sequential_overlap,
+                      params.mapper, params.refine_principal_point, params.num_threads, params.seed)
+    work = ctx.checkpoint_dir / "colmap"
+    if mode == "import":
+        if not cfg.get("cameras"):
+            raise StageInputError("scene.yaml: poses: import needs cameras: <transforms.json | cameras.npz | COLMAP dir>")
+        path = ctx.scene.path(cfg["cameras"], "cameras")
+        if not path.exists():
+            raise StageInputError(f"scene.yaml: cameras: {cfg['cameras']} does not exist in {ctx.scene.dir}")
+        posed = import_poses(images, index, path, work, opts, crop, params.import_points, ctx.log)
+    else:
+        posed = sfm_poses(images, index, work, opts, params.min_registered_fraction, _intrinsics(cfg), ctx.log)
+    out = Outputs(ctx.output("images"), ctx.output("cameras"), ctx.output("points"), ctx.output("figures"))
+    write_outputs(images, index, posed, out,
+                  BoundsOptions(params.bounds_from, params.bounds_margin, params.bounds_percentile, user), ctx.log)

@@ -1,0 +1,199 @@
+"""Typed core of the sfm stage: poses by pycolmap SfM or imported, then undistort, normalise, write.
+
+``reconstruct`` (SfM) and ``import_poses`` (known cameras) both end in ``write_outputs``: an image_set
+with the registered images only (pinhole, undistorted), a camera_set (+ transforms.json and a COLMAP
+text model for other tools), a point_cloud PLY in the world frame, and figures.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from runner.context import StageInputError
+from stages.common import camera_formats as cf
+from stages.common.cameras import Camera, write_camera_set
+from stages.common.io import read_index, write_image_set, write_json, write_ply
+
+from . import colmap
+from .figures import write_figures
+from .normalize import compute_bounds
+
+log_ = logging.getLogger("stage.sfm")
+
+
+@dataclass(frozen=True)
+class Outputs:
+    images: Path
+    cameras: Path
+    points: Path
+    figures: Path
+
+
+@dataclass(frozen=True)
+class BoundsOptions:
+    method: str = "points"
+    margin: float = 1.1
+    percentile: float = 2.0
+    user: dict | None = None
+
+
+@dataclass
+class Posed:
+    """Registered cameras before undistortion: id -> (pycolmap camera, cam_from_world 4x4)."""
+    entries: dict[str, tuple[object, np.ndarray]]
+    unregistered: list[str]
+    points: np.ndarray
+    colors: np.ndarray
+    track: np.ndarray
+    stats: dict
+    source: str
+    fixed_unit: np.ndarray | None = None
+
+
+def camera_groups(index: dict, intrinsics: np.ndarray | None = None) -> list[colmap.CameraGroup]:
+    """One group per (size, EXIF camera key, focal prior); known K (index or scene.yaml) makes a fixed group."""
+    imgs = index["images"]
+    known = all("K" in e for e in imgs) or intrinsics is not None
+    groups: dict[tuple, list] = {}
+    for e in imgs:
+        K = np.asarray(e["K"] if "K" in e else intrinsics, dtype=np.float64) if known else None
+        key = (e["width"], e["height"], str(e.get("camera", "")), e.get("focal_px"),
+               None if K is None else tuple(np.round(K.ravel(), 9)))
+        groups.setdefault(key, []).append(e["file"])
+    return [colmap.CameraGroup(tuple(v), None if k[4] is None else np.array(k[4]).reshape(3, 3), k[3])
+            for k, v in groups.items()]
+
+
+def rigid(M: np.ndarray) -> np.ndarray:
+    """The nearest rigid pose (files print rotations with ~6 digits): R by SVD, camera centre kept."""
+    M = np.asarray(M, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(M[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = U @ Vt
+    out[:3, 3] = -out[:3, :3] @ (-np.linalg.solve(M[:3, :3], M[:3, 3]))
+    return out
+
+
+def check_images(images: Path) -> dict:
+    idx_path = Path(images) / "index.json"
+    if not idx_path.exists():
+        raise StageInputError(f"{idx_path}: missing; run the ingest stage first")
+    index = read_index(images)
+    n = len(index.get("images", []))
+    if n < 3:
+        raise StageInputError(f"{idx_path}: only {n} image(s); SfM needs at least 3 overlapping photos "
+                              "(add more views or give known poses with poses: import)")
+    return index
+
+
+def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, min_fraction: float,
+              intrinsics: np.ndarray | None = None, log: logging.Logger = log_) -> Posed:
+    """pycolmap SfM; raises StageInputError (one line) when too few images register."""
+    groups = camera_groups(index, intrinsics)
+    res = colmap.run_sfm(Path(images), groups, work, opts, log)
+    n, k = len(index["images"]), len(res.registered)
+    if k < 3 or k < min_fraction * n:
+        others = f" (pycolmap found {len(res.model_sizes)} separate models of {res.model_sizes} images: the photos " \
+                 "may show unrelated scenes)" if len(res.model_sizes) > 1 else ""
+        raise StageInputError(
+            f"sfm: only {k} of {n} images registered{others}, need at least 3 and {min_fraction:.0%}; "
+            "take more overlapping photos of one textured scene from varied viewpoints (not identical shots), "
+            "or lower sfm.min_registered_fraction, or try matching: exhaustive / a larger max_image_size")
+    rec = res.reconstruction
+    by_name = {e["file"]: e["id"] for e in index["images"]}
+    entries = {}
+    for i in rec.reg_image_ids():
+        im = rec.images[i]
+        M = np.eye(4)
+        M[:3] = im.cam_from_world().matrix()
+        entries[by_name[im.name]] = (im.camera, M)
+    pts = list(rec.points3D.values())
+    stats = {"registered": k, "images": n, "model_sizes": res.model_sizes, "points": len(pts),
+             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+             "mean_track_length": float(rec.compute_mean_track_length()) if pts else 0.0,
+             "options": opts.__dict__, **res.timings}
+    return Posed(entries, sorted(by_name[nm] for nm in res.unregistered),
+                 np.array([p.xyz for p in pts]).reshape(-1, 3), np.array([p.color for p in pts], np.uint8).reshape(-1, 3),
+                 np.array([p.track.length() for p in pts], np.int32), stats, "sfm")
+
+
+def import_poses(images: Path, index: dict, camera_file: Path, work: Path, opts: colmap.SfmOptions,
+                 crop: str = "auto", points: str = "triangulate", log: logging.Logger = log_) -> Posed:
+    """Known cameras from a transforms.json / COLMAP model / cameras.npz / Strecha cameras.json."""
+    ids = [e["id"] for e in index["images"]]
+    sizes = {e["id"]: (e["width"], e["height"]) for e in index["images"]}
+    try:
+        cfile = cf.read_camera_file(camera_file, image_ids=ids, image_sizes=sizes, crop=crop)
+    except (ValueError, KeyError, OSError) as err:
+        raise StageInputError(f"{camera_file}: cannot read cameras ({err}); give a transforms.json, cameras.npz, "
+                              "COLMAP model folder or Strecha cameras.json") from None
+    cams = {c.id: c for c in cfile.cameras}
+    hit = [i for i in ids if i in cams]
+    if len(hit) < 1:
+        raise StageInputError(f"{camera_file}: none of its {len(cams)} cameras (e.g. {sorted(cams)[:3]}) match an "
+                              f"image id (e.g. {ids[:3]}); name frames after the image files")
+    entries = {}
+    for i in hit:
+        c, (w, h) = cams[i], sizes[i]
+        S = np.diag([w / c.width, h / c.height, 1.0])  # ingest may have downscaled the photos
+        entries[i] = (colmap.opencv_camera(S @ c.K, cfile.dist.get(i), w, h), rigid(c.cam_from_world))
+    pts, col, trk = np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32)
+    how = "lookat"
+    if points == "triangulate":
+        try:
+            by_id = {e["id"]: e["file"] for e in index["images"]}
+            rec = colmap.triangulate_known(Path(images), [by_id[i] for i in hit], [entries[i][0] for i in hit],
+                                           [entries[i][1] for i in hit], work, opts)
+            p3 = list(rec.points3D.values())
+            pts = np.array([p.xyz for p in p3]).reshape(-1, 3)
+            col = np.array([p.color for p in p3], np.uint8).reshape(-1, 3)
+            trk = np.array([p.track.length() for p in p3], np.int32)
+            how = "triangulated"
+        except Exception as err:  # pycolmap's triangulator refusing: keep the poses, say so
+            log.warning("triangulation with known poses failed (%s); writing the cameras' look-at point", err)
+    if how == "lookat":
+        from .normalize import look_at_point
+        pts = look_at_point(list(cams[i] for i in hit))[None]
+        col, trk = np.full((1, 3), 255, np.uint8), np.zeros(1, np.int32)
+    stats = {"registered": len(hit), "images": len(ids), "points": len(pts), "points_source": how,
+             "format": cfile.format, "camera_file": str(camera_file)}
+    return Posed(entries, sorted(set(ids) - set(hit)), pts, col, trk, stats, f"import:{cfile.format}", cfile.world_from_unit)
+
+
+def write_outputs(images: Path, index: dict, posed: Posed, out: Outputs, bounds: BoundsOptions,
+                  log: logging.Logger = log_) -> dict:
+    """Undistort the registered images, normalise, write all four artifacts; returns the camera_set index."""
+    files = {e["id"]: e["file"] for e in index["images"]}
+    ids = [e["id"] for e in index["images"] if e["id"] in posed.entries]
+    rgbs, cams = [], []
+    for i in ids:
+        pcam, M = posed.entries[i]
+        rgb, K = colmap.undistort(Path(images) / files[i], pcam)
+        rgbs.append(rgb)
+        cams.append(Camera(i, rgb.shape[1], rgb.shape[0], K, M))
+    img_idx = write_image_set(out.images, ids, rgbs)
+    for e, c in zip(img_idx["images"], cams):
+        e["K"] = c.K.tolist()
+    write_json(Path(out.images) / "index.json", img_idx)
+    b = compute_bounds(cams, posed.points, posed.track, method=bounds.method, margin=bounds.margin,
+                       percentile=bounds.percentile, user=bounds.user, fixed=posed.fixed_unit)
+    log.info("%d cameras (%s); bounding sphere r=%.4g (%s), %.0f%% of sparse points inside", len(cams), posed.source,
+             b.radius, b.method, 100 * (b.inside_share if b.inside_share == b.inside_share else 0))
+    extra = {"source": posed.source, "unregistered": posed.unregistered, "bounds": b.report(), "stats": posed.stats,
+             "exports": {"transforms": "transforms.json", "colmap": "colmap", "cameras_npz": "cameras_sphere.npz"}}
+    cam_idx = write_camera_set(out.cameras, cams, b.world_from_unit, extra)
+    rel = {c.id: f"../images/{c.id}.png" for c in cams}
+    cf.write_transforms_json(Path(out.cameras) / "transforms.json", cams, rel, b.world_from_unit)
+    cf.write_colmap_text(Path(out.cameras) / "colmap", cams, {c.id: f"{c.id}.png" for c in cams}, posed.points, posed.colors)
+    cf.write_cameras_npz(Path(out.cameras) / "cameras_sphere.npz", cams, b.world_from_unit)
+    Path(out.points).mkdir(parents=True, exist_ok=True)
+    write_ply(Path(out.points) / "points.ply", posed.points,
+              vertex_attrs={"red": posed.colors[:, 0], "green": posed.colors[:, 1], "blue": posed.colors[:, 2],
+                            "track_length": posed.track.astype(np.int32)})
+    write_json(Path(out.points) / "index.json", {"schema": "point_cloud", "file": "points.ply", "count": len(posed.points),
+                                                 "frame": "world", "source": posed.stats.get("points_source", "sfm")})
+    write_figures(out.figures, cams, posed.points, posed.colors, b.center, b.radius, ids, posed.unregistered, posed.source)
+    return cam_idx

@@ -1,0 +1,84 @@
+"""Figures for the report: camera frustums with the sparse points, and the registered/failed list."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from stages.common.cameras import Camera
+from stages.common.io import write_json
+
+
+def frustum_figure(path: Path, cams: Sequence[Camera], points: np.ndarray, colors: np.ndarray | None,
+                   center: np.ndarray, radius: float, max_points: int = 20000) -> None:
+    """Matplotlib 3D view: sparse points (subsampled), each camera as a frustum, the unit sphere."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = plt.figure(figsize=(7, 6), dpi=110)
+    ax = fig.add_subplot(111, projection="3d")
+    pts = np.asarray(points).reshape(-1, 3)
+    if len(pts):
+        sel = np.random.default_rng(0).permutation(len(pts))[:max_points]
+        col = None if colors is None else np.asarray(colors)[sel] / 255.0
+        ax.scatter(*pts[sel].T, s=0.5, c=col if col is not None else "0.4", depthshade=False)
+    cs = np.array([c.center for c in cams])
+    size = 0.15 * (np.ptp(cs, 0).max() if len(cs) > 1 else radius)
+    for c in cams:
+        R, C = c.cam_from_world[:3, :3], c.center
+        w, h, f = c.width, c.height, c.K[0, 0]
+        corners = [np.array([u - c.K[0, 2], v - c.K[1, 2], f]) for u, v in ((0, 0), (w, 0), (w, h), (0, h))]
+        world = [C + R.T @ (q / np.linalg.norm(q)) * size for q in corners]
+        for q in world:
+            ax.plot(*np.stack([C, q]).T, color="tab:red", lw=0.6)
+        ring = np.stack(world + world[:1])
+        ax.plot(*ring.T, color="tab:red", lw=0.6)
+    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+    sph = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], -1) * radius + center
+    ax.plot_wireframe(sph[..., 0], sph[..., 1], sph[..., 2], color="tab:blue", lw=0.3, alpha=0.5)
+    allp = np.concatenate([cs, sph.reshape(-1, 3)])
+    mid, half = allp.mean(0), np.ptp(allp, 0).max() / 2
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_title(f"{len(cams)} cameras, {len(pts)} points, bounding sphere r={radius:.3g}")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def registration_figure(path: Path, registered: Sequence[str], unregistered: Sequence[str]) -> None:
+    """A table-like image: registered ids in green, failed ones in red."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    items = [(i, True) for i in registered] + [(i, False) for i in unregistered]
+    cols = 6
+    rows = max(1, int(np.ceil(len(items) / cols)))
+    fig, ax = plt.subplots(figsize=(8, 0.6 + 0.22 * rows), dpi=110)
+    ax.axis("off")
+    for k, (name, ok) in enumerate(items):
+        ax.text((k % cols) / cols, 1 - (k // cols + 1) / (rows + 1), name, fontsize=7,
+                color="tab:green" if ok else "tab:red", transform=ax.transAxes)
+    ax.set_title(f"registered {len(registered)} / {len(items)} (failed in red)", fontsize=9)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_figures(folder: Path, cams: Sequence[Camera], points: np.ndarray, colors: np.ndarray | None,
+                  center: np.ndarray, radius: float, registered: Sequence[str], unregistered: Sequence[str],
+                  source: str) -> dict:
+    """Both figures plus the figures index; returns the index."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    frustum_figure(folder / "cameras.png", cams, points, colors, center, radius)
+    registration_figure(folder / "registration.png", registered, unregistered)
+    idx = {"schema": "figures", "figures": [
+        {"file": "cameras.png", "title": "Cameras and sparse points",
+         "caption": f"{len(cams)} cameras ({source}), {len(points)} points; blue: the bounding sphere (unit sphere)."},
+        {"file": "registration.png", "title": "Registered images",
+         "caption": f"{len(registered)} registered, {len(unregistered)} failed"
+                    + (": " + ", ".join(unregistered[:20]) if unregistered else ".")}]}
+    write_json(folder / "index.json", idx)
+    return idx

@@ -1,0 +1,227 @@
+"""masks stage: each step on tiny data, each ONNX path with tiny models built here, the stage end to end."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runner.context import StageContext, StageInputError
+from stages.common.cameras import Camera, write_camera_set
+from stages.common.io import read_mask, read_rgb, write_image_set, write_mask
+from stages import masks as M
+from stages.masks import background as B
+from stages.masks.detect import Detection, OnnxDetector, nms
+from stages.masks.inpaint import OnnxInpainter, inpaint_cv
+from stages.masks.multiview import transient_masks
+from stages.masks.segment import SamSegmenter, grabcut_box
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+
+def _save(tmp: Path, name: str, nodes, inputs, outputs, inits=()) -> str:
+    g = helper.make_graph(nodes, name, inputs, outputs, [numpy_helper.from_array(np.asarray(v), k) for k, v in inits])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    p = tmp / f"{name}.onnx"
+    onnx.save(m, str(p))
+    return str(p)
+
+
+def _vi(name, shape):
+    return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+
+def _iou(a, b):
+    return (a & b).sum() / max(1, (a | b).sum())
+
+
+def _textured(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.clip(rng.normal(120, 40, (h, w, 3)), 0, 255).astype(np.uint8)
+
+
+# -- background ---------------------------------------------------------------------------------
+def test_dark_recipe_keeps_object_drops_black_table():
+    im = np.full((120, 160, 3), 4, np.uint8)
+    im[30:90, 40:120] = _textured(60, 80)
+    im[50:55, 60:65] = 0                      # a dark spot inside the object (< 10 % of the image)
+    im[5, 5] = 200                            # an isolated bright speck in the background
+    bg = B.dark_background(im)
+    assert not bg[30:90, 40:120].any() and bg[:20].all() and bg[5, 5]
+    assert B.choose_background("auto", [im]) == "dark"
+
+
+def test_sky_is_the_bright_smooth_region_touching_the_top():
+    h, w = 160, 200
+    im = np.zeros((h, w, 3), np.uint8)
+    im[:, :] = np.array([110, 160, 235])[None, None] - np.arange(h)[:, None, None] // 8
+    im[70:] = _textured(h - 70, w, 1)        # building below the skyline
+    im[40:70, 80:120] = _textured(30, 40, 2)  # a tower into the sky
+    sky = B.sky_background(im)
+    gt = np.zeros((h, w), bool)
+    gt[:70] = True
+    gt[40:70, 80:120] = False
+    assert _iou(sky, gt) > 0.93
+    assert not B.sky_background(_textured(h, w, 3)).any()
+
+
+def test_onnx_sky_segmenter(tmp_path):
+    # 3-class "segmenter": class 2 (sky) score = blue - red, the others 0
+    w = np.zeros((3, 3, 1, 1), np.float32)
+    w[2, 0], w[2, 2] = -1.0, 1.0
+    path = _save(tmp_path, "sky", [helper.make_node("Conv", ["x", "w"], ["y"])], [_vi("x", [1, 3, "h", "w"])],
+                 [_vi("y", [1, 3, "h", "w"])], [("w", w)])
+    im = np.zeros((64, 96, 3), np.uint8)
+    im[:24] = (60, 120, 230)
+    im[24:] = (180, 150, 120)
+    sky = B.OnnxSky(path, sky_class=2, norm="unit")(im)
+    assert sky[:20].all() and not sky[28:].any()
+    with pytest.raises(StageInputError, match="sky segmentation model .*sky_class=5"):
+        B.OnnxSky(path, sky_class=5, norm="unit")(im)
+
+
+# -- detection + segmentation -------------------------------------------------------------------
+def test_nms_counts_support():
+    boxes = np.array([[0, 0, 10, 20], [1, 1, 11, 21], [50, 50, 60, 70]], float)
+    assert nms(boxes, np.array([0.9, 0.8, 0.7]), 0.3) == [(0, 2), (2, 1)]
+
+
+def _yolo(tmp_path, layout: str):
+    """Tiny detector [1,3,64,64] -> v8 [1, 84, 2] or v5 [1, 2, 85]: a person box and a class-60 box at
+    fixed letterboxed coordinates; scores (and v5 objectness) = the input's mean, so a dark image has none."""
+    pred = np.zeros((2, 84), np.float32)
+    pred[0, :4], pred[0, 4 + 0] = (32, 32, 20, 10), 1.0   # person: cx, cy, w, h in the 64x64 frame
+    pred[1, :4], pred[1, 4 + 60] = (10, 40, 8, 8), 1.0    # dining table: not a distractor class
+    if layout == "v5":
+        pred = np.concatenate([pred[:, :4], np.ones((2, 1), np.float32), pred[:, 4:]], 1)[None]
+        is_box = np.zeros(pred.shape, bool); is_box[0, :, :4] = True
+    else:
+        pred = np.ascontiguousarray(pred.T[None])
+        is_box = np.zeros(pred.shape, bool); is_box[0, :4] = True
+    nodes = [helper.make_node("ReduceMean", ["x"], ["m"], keepdims=0),
+             helper.make_node("Mul", ["pred", "m"], ["ps"]),
+             helper.make_node("Where", ["is_box", "pred", "ps"], ["y"])]
+    return _save(tmp_path, f"yolo_{layout}", nodes, [_vi("x", [1, 3, 64, 64])], [_vi("y", list(pred.shape))],
+                 [("pred", pred), ("is_box", is_box)])
+
+
+@pytest.mark.parametrize("layout", ["v8", "v5"])
+def test_onnx_detector_letterbox_and_classes(tmp_path, layout):
+    det = OnnxDetector(_yolo(tmp_path, layout), ("person", "animal"), score_thr=0.3)
+    im = np.full((50, 100, 3), 255, np.uint8)  # r = 0.64, letterbox pad 16 px top and bottom
+    out = det(im)
+    assert [d.label for d in out] == ["person"]
+    np.testing.assert_allclose(out[0].box, ((22) / 0.64, (27 - 16) / 0.64, 42 / 0.64, (37 - 16) / 0.64), atol=1e-3)
+    assert det(np.zeros((50, 100, 3), np.uint8)) == []
+
+
+def test_onnx_detector_wrong_model_fails_in_one_line(tmp_path):
+    path = _save(tmp_path, "bad", [helper.make_node("Identity", ["x"], ["y"])], [_vi("x", [1, 3])], [_vi("y", [1, 3])])
+    with pytest.raises(StageInputError, match=r"detector model .*bad.onnx: expected 1 input\(s\) of rank \[4\]") as e:
+        OnnxDetector(path, ("person",))
+    assert "\n" not in str(e.value)
+    with pytest.raises(StageInputError, match="file not found"):
+        OnnxDetector(str(tmp_path / "nope.onnx"), ("person",))
+
+
+def test_grabcut_segments_the_figure_in_its_box():
+    im = _textured(200, 200, 4) // 2 + 60
+    yy, xx = np.mgrid[:200, :200]
+    fig = ((xx - 100) / 22.0) ** 2 + ((yy - 105) / 60.0) ** 2 <= 1   # a person-like upright blob
+    im[fig] = (200, 40, 40)
+    m = grabcut_box(im, (68, 35, 132, 175))
+    assert _iou(m, fig) > 0.85
+
+
+def _sam_pair(tmp_path):
+    enc = _save(tmp_path, "sam_enc", [helper.make_node("AveragePool", ["image"], ["p"], kernel_shape=[16, 16],
+                                                       strides=[16, 16]),
+                                      helper.make_node("Conv", ["p", "w"], ["image_embeddings"])],
+                [_vi("image", [1, 3, 1024, 1024])], [_vi("image_embeddings", [1, 256, 64, 64])],
+                [("w", np.full((256, 3, 1, 1), 1 / 3, np.float32))])
+    g = (np.arange(256, dtype=np.float32) + 0.5) * 4.0                 # low-res pixel centres, 1024 frame
+    sl = lambda o, a, b, c: helper.make_node("Slice", ["point_coords", a, b, c], [o])  # noqa: E731
+    nodes = [sl("x0", "s0", "e1", "ax"), sl("x1", "s1", "e2", "ax")]   # [1,1,2] each: (x, y) of corner
+    nodes += [helper.make_node("Gather", [f"x{k}", "i0"], [f"c{k}x"], axis=2) for k in (0, 1)]
+    nodes += [helper.make_node("Gather", [f"x{k}", "i1"], [f"c{k}y"], axis=2) for k in (0, 1)]
+    nodes += [helper.make_node("Sub", ["gx", "c0x"], ["a"]), helper.make_node("Sub", ["c1x", "gx"], ["b"]),
+              helper.make_node("Sub", ["gy", "c0y"], ["c"]), helper.make_node("Sub", ["c1y", "gy"], ["d"]),
+              helper.make_node("Min", ["a", "b", "c", "d"], ["m0"]),
+              helper.make_node("ReduceMean", ["image_embeddings"], ["e"], keepdims=0),
+              helper.make_node("Mul", ["e", "zero"], ["ez"]),
+              helper.make_node("Add", ["m0", "ez"], ["m1"]),
+              helper.make_node("Reshape", ["m1", "shape"], ["masks"]),
+              helper.make_node("ReduceMax", ["masks"], ["iou_predictions"], axes=[2, 3], keepdims=0)]
+    ins = [_vi("image_embeddings", [1, 256, 64, 64]), _vi("point_coords", [1, "n", 2]), _vi("point_labels", [1, "n"]),
+           _vi("mask_input", [1, 1, 256, 256]), _vi("has_mask_input", [1]), _vi("orig_im_size", [2])]
+    inits = [("s0", np.array([0], np.int64)), ("s1", np.array([1], np.int64)), ("e1", np.array([1], np.int64)),
+             ("e2", np.array([2], np.int64)), ("ax", np.array([1], np.int64)), ("i0", np.array(0, np.int64)),
+             ("i1", np.array(1, np.int64)), ("gx", g[None, :]), ("gy", g[:, None]), ("zero", np.float32(0)),
+             ("shape", np.array([1, 1, 256, 256], np.int64))]
+    dec = _save(tmp_path, "sam_dec", nodes, ins, [_vi("masks", [1, 1, 256, 256]), _vi("iou_predictions", [1, 1])], inits)
+    return enc, dec
+
+
+def test_onnx_sam_box_prompt_end_to_end(tmp_path):
+    enc, dec = _sam_pair(tmp_path)
+    im = _textured(100, 200, 5)
+    box = (50.0, 20.0, 150.0, 80.0)
+    m = SamSegmenter(enc, dec)(im, [Detection(box, 1.0, "person")])[0]
+    gt = np.zeros((100, 200), bool)
+    gt[20:80, 50:150] = True
+    assert m.shape == (100, 200) and _iou(m, gt) > 0.95
+    with pytest.raises(StageInputError, match="SAM decoder model .*expected 6 input"):
+        SamSegmenter(enc, enc)
+
+
+# -- inpainting ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["telea", "ns", "fsr"])
+def test_cv_inpainting_fills_only_the_hole(method):
+    yy, xx = np.mgrid[:96, :128]
+    im = np.stack([xx * 2, yy * 2, np.full_like(xx, 90)], -1).astype(np.uint8)
+    hole = np.zeros((96, 128), bool)
+    hole[40:56, 50:70] = True
+    dirty = im.copy()
+    dirty[hole] = (255, 0, 255)
+    out = inpaint_cv(dirty, hole, method)
+    assert np.array_equal(out[~hole], dirty[~hole])
+    assert np.abs(out[hole].astype(int) - im[hole]).mean() < 12
+
+
+def test_onnx_lama_style_inpainter(tmp_path):
+    nodes = [helper.make_node("Sub", ["one", "mask"], ["keep"]), helper.make_node("Mul", ["image", "keep"], ["a"]),
+             helper.make_node("Mul", ["mask", "half"], ["b"]), helper.make_node("Add", ["a", "b"], ["output"])]
+    path = _save(tmp_path, "lama", nodes, [_vi("image", [1, 3, "h", "w"]), _vi("mask", [1, 1, "h", "w"])],
+                 [_vi("output", [1, 3, "h", "w"])], [("one", np.float32(1)), ("half", np.float32(0.5))])
+    im = _textured(40, 56, 6)
+    hole = np.zeros((40, 56), bool)
+    hole[10:20, 10:30] = True
+    out = OnnxInpainter(path)(im, hole)
+    assert np.array_equal(out[~hole], im[~hole]) and np.all(np.abs(out[hole].astype(int) - 127) <= 1)
+
+
+# -- multi-view check ---------------------------------------------------------------------------
+def _synthetic(views=8, res=96, bg="sky"):
+    from stages.ingest.synthetic import render_synthetic
+    return render_synthetic("vase", views=views, resolution=res, seed=0, distractors=True, background=bg)
+
+
+def _unit(sc) -> np.ndarray:
+    wfu = np.eye(4)
+    wfu[:3, :3] *= sc.radius
+    wfu[:3, 3] = sc.center
+    return wfu
+
+
+def test_multiview_check_flags_pasted_distractors_with_exact_depth():
+    sc = _synthetic()
+    cams = [Camera(i, 96, 96, sc.K, sc.cam_from_world[k]) for k, i in enumerate(sc.ids)]
+    tm = transient_masks(list(sc.images), cams, _unit(sc), depths=[d / sc.radius for d in sc.depth], side=96)
+    obj = sc.masks & ~sc.distractor_masks
+    over = sc.masks & sc.distractor_masks       # sprites in front of the object: other views see the object
+    false_pos = sum((t & o).sum() for t, o in zip(tm, obj)) / obj.sum()
+    recall = sum((t & o).sum() for t, o in zip(tm, over)) / max(1, over.sum())
+    assert false_pos < 0.1 and recall > 0.6, (false_pos, recall)

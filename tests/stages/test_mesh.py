@@ -1,0 +1,85 @@
+"""mesh stage: an analytic sphere SDF through extraction, cleanup and world_from_unit."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from runner.context import StageContext
+from stages.common.cameras import Camera, look_at, write_camera_set
+from stages.common.io import read_index, read_ply, write_json, write_mask
+
+from stages.mesh import Params, run
+from stages.mesh.cleanup import cull_by_masks
+from stages.mesh.extract import sparse_marching_cubes
+
+A = np.array([[0.0, -2.0, 0, 1.0], [2.0, 0, 0, -0.5], [0, 0, 2.0, 0.25], [0, 0, 0, 1]])  # rotate + scale 2
+
+
+class SphereSDF(torch.nn.Module):
+    def __init__(self, r: float, c: tuple[float, float, float]):
+        super().__init__()
+        self.r = r
+        self.register_buffer("c", torch.tensor(c))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.vector_norm(x - self.c, dim=-1) - self.r
+
+
+def _model(tmp, r=0.5, c=(0.1, 0.0, -0.05), extra=None):
+    d = tmp / "model"; d.mkdir(parents=True)
+    torch.jit.script(SphereSDF(r, c)).save(str(d / "sdf.pt"))
+    write_json(d / "index.json", {"schema": "sdf_model", "weights": "sdf.pt", "sdf_function": "sdf.pt",
+                                  "config": {}, "world_from_unit": A.tolist(), **(extra or {})})
+    cams = [Camera(f"v{i}", 32, 32, np.array([[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]),
+                   look_at(np.array([3.0 * np.cos(i), 3.0 * np.sin(i), 0.5]), A[:3, 3])) for i in range(3)]
+    write_camera_set(tmp / "cameras", cams, A)
+    return d
+
+
+def test_sphere_radius_in_world_units(tmp_path):
+    model = _model(tmp_path)
+    ctx = StageContext.for_test(tmp_path, inputs={"model": model, "cameras": tmp_path / "cameras", "masks": None},
+                                outputs=["mesh", "figures"])
+    run(ctx, Params(resolution=64, coarse_resolution=16, chunk=4))
+    idx = read_index(ctx.output("mesh"))
+    v, f, _ = read_ply(ctx.output("mesh") / idx["file"])
+    assert idx["frame"] == "world" and idx["faces"] == len(f) and idx["vertices"] == len(v)
+    assert idx["components"] == 1 and idx["watertight"], idx
+    centre_w = A[:3, :3] @ np.array([0.1, 0.0, -0.05]) + A[:3, 3]
+    rad = np.linalg.norm(v - centre_w, axis=1)
+    assert abs(rad.mean() - 1.0) < 5e-3 and rad.std() < 5e-3, (rad.mean(), rad.std())
+    assert idx["signed_volume"] > 0  # outward normals
+    assert abs(idx["signed_volume"] - 4 / 3 * np.pi) < 0.05
+    assert idx["extraction"]["evaluated_points"] < idx["extraction"]["dense_points"]
+    assert read_index(ctx.output("figures"))["figures"][0]["file"] == "mesh_normals.png"
+
+
+def test_chunked_equals_single_chunk_and_cleanup_options(tmp_path):
+    f = lambda x: np.linalg.norm(x, axis=1) - 0.6
+    v1, f1, _ = sparse_marching_cubes(f, 48, 12, 1.0, chunk=12)
+    v2, f2, s2 = sparse_marching_cubes(f, 48, 12, 1.0, chunk=3)
+    assert s2["chunks"] > 1 and len(f1) == len(f2) and len(v1) == len(v2)
+    assert np.allclose(np.sort(v1, 0), np.sort(v2, 0), atol=1e-6)
+    # two spheres: keep_largest drops the small one; decimation meets the face budget
+    model = _model(tmp_path)
+    from stages.mesh import make_mesh
+    import stages.mesh as M
+    two = lambda x: np.minimum(np.linalg.norm(x, axis=1) - 0.5, np.linalg.norm(x - np.array([0.8, 0, 0]), axis=1) - 0.1)
+    orig = M.load_sdf
+    M.load_sdf = lambda *a, **k: two
+    try:
+        idx = make_mesh(model, tmp_path / "cameras", None, tmp_path / "m", tmp_path / "fg",
+                        Params(resolution=64, coarse_resolution=16, keep_largest=True, target_faces=2000))
+    finally:
+        M.load_sdf = orig
+    assert idx["components"] == 1 and idx["faces"] <= 2000
+
+
+def test_mask_culling_removes_faces_outside_masks():
+    v = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.6, 0.6, 0], [0.7, 0.6, 0], [0.6, 0.7, 0]])
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    K = np.array([[20.0, 0, 16], [0, 20.0, 16], [0, 0, 1]])
+    M = look_at(np.array([0, 0, 3.0]), np.zeros(3), up=np.array([0, 1.0, 0]))
+    m = np.zeros((32, 32), np.uint8); m[12:20, 12:20] = 255
+    v2, f2, n = cull_by_masks(v, f, [("a", K, M, 32, 32)], {"a": m}, dilate=0)
+    assert n == 1 and len(f2) == 1 and np.allclose(v2[f2[0]].mean(0), v[f[0]].mean(0))

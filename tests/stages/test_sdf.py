@@ -1,0 +1,219 @@
+"""sdf stage: exact-answer unit tests (init, splat, NeuS weights, homography) and a tiny end-to-end fit
+with resume-after-kill determinism, on an analytic textured sphere rendered here (no ingest needed)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from runner.context import StageContext
+from stages.common.cameras import Camera, look_at, write_camera_set
+from stages.common.io import read_index, write_exr, write_image_set, write_json, write_mask
+
+from stages.sdf import Params, fit_sdf, run
+from stages.sdf.losses import plane_homography
+from stages.sdf.model import ModelConfig, SDFNetwork, project_wavelet, sample_planes
+from stages.sdf.render import SamplingConfig, near_far_sphere, render_rays
+
+WORLD_FROM_UNIT = np.array([[2.0, 0, 0, 1.0], [0, 2.0, 0, -0.5], [0, 0, 2.0, 0.25], [0, 0, 0, 1]])
+
+
+def make_sphere_scene(root: Path, views: int = 8, res: int = 32, radius_unit: float = 0.45) -> dict:
+    """A textured sphere (unit frame radius ``radius_unit`` at the origin) seen by ``views`` cameras:
+    image_set, camera_set (world = 2 * unit + c), depth_set (exact), mask_set, wavelet_features."""
+    s, c = 2.0, WORLD_FROM_UNIT[:3, 3]
+    K = np.array([[res * 1.2, 0, res / 2], [0, res * 1.2, res / 2], [0, 0, 1.0]])
+    cams, ims, deps, masks, ids = [], [], [], [], []
+    for i in range(views):
+        az = 2 * math.pi * i / views
+        el = 0.3 * math.sin(3 * az)
+        centre_u = 2.4 * np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+        M_u = look_at(centre_u, np.zeros(3))
+        # world pose: X_w = s X_u + c  ->  cam_from_world = [R, t_u*s - R c] / keeps rigid R
+        M_w = np.eye(4); M_w[:3, :3] = M_u[:3, :3]; M_w[:3, 3] = s * M_u[:3, 3] - M_u[:3, :3] @ c
+        u, v = np.meshgrid(np.arange(res) + 0.5, np.arange(res) + 0.5)
+        dc = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+        dcn = dc / np.linalg.norm(dc, axis=-1, keepdims=True)
+        R = M_u[:3, :3]
+        d = dcn @ R
+        o = -R.T @ M_u[:3, 3]
+        b = d @ o
+        disc = b * b - (o @ o - radius_unit ** 2)
+        hit = disc > 0
+        tt = -b - np.sqrt(np.maximum(disc, 0))
+        p = o + d * tt[..., None]
+        tex = 0.5 + 0.4 * np.sin(7 * p[..., 0]) * np.cos(5 * p[..., 1] + 3 * p[..., 2])
+        col = np.stack([tex, 0.6 * tex + 0.2, 0.9 - 0.6 * tex], -1)
+        img = np.where(hit[..., None], col, 0.05)
+        ims.append((np.clip(img, 0, 1) * 255).astype(np.uint8))
+        deps.append(np.where(hit, tt * dcn[..., 2], 0).astype(np.float32))
+        masks.append(hit)
+        ids.append(f"v{i:02d}")
+        cams.append(Camera(ids[-1], res, res, K, M_w))
+    d_img, d_cam, d_dep, d_msk, d_wav = (root / n for n in ("images", "cameras", "depth", "masks", "wavelet"))
+    write_image_set(d_img, ids, ims)
+    write_camera_set(d_cam, cams, WORLD_FROM_UNIT)
+    d_dep.mkdir(parents=True, exist_ok=True); d_msk.mkdir(parents=True, exist_ok=True)
+    d_wav.mkdir(parents=True, exist_ok=True)
+    de, me, we = [], [], []
+    rng = np.random.default_rng(0)
+    for i, z, m in zip(ids, deps, masks):
+        write_exr(d_dep / f"{i}.exr", z); write_exr(d_dep / f"{i}_conf.exr", (z > 0).astype(np.float32))
+        de.append({"id": i, "depth": f"{i}.exr", "confidence": f"{i}_conf.exr", "width": res, "height": res})
+        write_mask(d_msk / f"{i}.png", m)
+        me.append({"id": i, "file": f"{i}.png", "width": res, "height": res})
+        np.save(d_wav / f"{i}.npy", rng.normal(size=(4, res // 4, res // 4)).astype(np.float32))
+        we.append({"id": i, "file": f"{i}.npy", "shape": [4, res // 4, res // 4]})
+    write_json(d_dep / "index.json", {"schema": "depth_set", "frame": "unit", "units": "unit sphere", "depths": de})
+    write_json(d_msk / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": me})
+    write_json(d_wav / "index.json", {"schema": "wavelet_features", "features": we, "selected": ids, "channels": 4})
+    return {"images": d_img, "cameras": d_cam, "depth": d_dep, "masks": d_msk, "wavelet": d_wav,
+            "radius_unit": radius_unit}
+
+
+# -- exact-answer units -----------------------------------------------------------------------------
+def test_geometric_init_is_sphere():
+    torch.manual_seed(0)
+    net = SDFNetwork(ModelConfig(wavelet_channels=4, init_radius=0.5), torch.randn(3, 4, 64, 64))
+    x = torch.randn(2000, 3)
+    x = x / x.norm(dim=-1, keepdim=True) * torch.rand(2000, 1) * 0.95
+    with torch.no_grad():
+        f = net.sdf_only(net.fused_planes(), x)
+    err = (f - (x.norm(dim=-1) - 0.5)).abs()
+    assert float(err.max()) < 1e-2, float(err.max())
+    near = (x.norm(dim=-1) - 0.5).abs() < 0.1
+    assert float(err[near].mean()) < 1e-3
+
+
+def test_no_triplane_and_no_unet_variants_start_identical():
+    x = torch.rand(100, 3) * 2 - 1
+    outs = []
+    for kw in ({}, {"use_unet": False}, {"wavelet_channels": 0}):
+        torch.manual_seed(0)
+        net = SDFNetwork(ModelConfig(**{"wavelet_channels": 4, **kw}), torch.randn(3, 4, 64, 64) if
+                         kw.get("wavelet_channels", 4) else None)
+        with torch.no_grad():
+            outs.append(net.sdf_only(net.fused_planes(), x))
+    assert torch.allclose(outs[0], outs[1], atol=2e-3) and torch.allclose(outs[0], outs[2], atol=2e-3)
+    assert (outs[0] - (x.norm(dim=-1) - 0.5)).abs().max() < 1e-2
+
+
+def test_projection_splat_lands_on_cells_with_cos_weights():
+    R = 8
+    cell = lambda i: -1 + (2 * i + 1) / R                 # centre of cell i
+    pts = torch.tensor([[cell(2), cell(5), cell(1)], [cell(2), cell(5), cell(6)]], dtype=torch.float32)
+    dirs = torch.nn.functional.normalize(torch.tensor([[0.0, 0.6, 0.8], [0.8, 0.0, 0.6]]), dim=-1)
+    feats = torch.tensor([[1.0], [3.0]])
+    z = project_wavelet(pts, feats, dirs, R)
+    # xy plane (normal z): both land on (row y=5, col x=2): weights |d_z| = 0.8, 0.6
+    assert math.isclose(float(z[0, 0, 5, 2]), (0.8 * 1 + 0.6 * 3) / 1.4, rel_tol=1e-6)
+    # xz plane (normal y): point 0 weight 0.6 at (row z=1, col x=2); point 1 weight 0 -> cell empty
+    assert math.isclose(float(z[1, 0, 1, 2]), 1.0, rel_tol=1e-6)
+    assert float(z[1, 0, 6, 2]) == 0.0
+    # yz plane (normal x): point 1 (weight 0.8) at (row z=6, col y=5); point 0 weight 0
+    assert math.isclose(float(z[2, 0, 6, 5]), 3.0, rel_tol=1e-6)
+    assert int((z != 0).sum()) == 3
+    # the lookup reads the same cells back
+    back = sample_planes(z, pts)
+    assert math.isclose(float(back[0, 0]), float(z[0, 0, 5, 2]), rel_tol=1e-6)
+
+
+class _Plane(torch.nn.Module):
+    """SDF of the plane x = 0.2 (inside for x > 0.2 : f = 0.2 - x ... sign: outside where x < 0.2)."""
+
+    def __init__(self, inv_s: float):
+        super().__init__()
+        self.v = torch.nn.Parameter(torch.tensor(math.log(inv_s) / 10))
+        self.bg_color = torch.nn.Parameter(torch.zeros(3))
+
+    def inv_s(self):
+        return torch.exp(self.v * 10)
+
+    def sdf_only(self, fused, x):
+        return 0.2 - x[:, 0]
+
+    def sdf_and_feature(self, fused, x):
+        return torch.stack([0.2 - x[:, 0], torch.zeros_like(x[:, 0])], -1)
+
+    def color(self, x, d, n, f):
+        return torch.full_like(x, 0.5)
+
+
+def test_neus_weights_of_plane_peak_at_true_depth():
+    net = _Plane(400.0)
+    o = torch.tensor([[-2.0, 0.0, 0.0], [-2.0, 0.1, -0.1]])
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.1, 0.05]]), dim=-1)
+    cfg = SamplingConfig(n_coarse=64, n_importance=64, n_extra=0, radius=1.0)
+    r = render_rays(net, None, o, d, cfg, None, 1.0, deterministic=True, need_graph=False)
+    true_t = (0.2 - o[:, 0]) / d[:, 0]
+    peak = r["t"][torch.arange(2), r["weights"].argmax(-1)]
+    assert torch.allclose(peak, true_t, atol=0.01), (peak, true_t)
+    assert torch.allclose(r["depth_t"], true_t, atol=0.01)
+    assert (r["opacity"] > 0.98).all()
+    near, far, hit = near_far_sphere(o, d, 1.0)
+    assert hit.all() and abs(float(near[0]) - 1.0) < 1e-6 and abs(float(far[0]) - 3.0) < 1e-6
+
+
+def test_homography_maps_plane_point_between_cameras():
+    K = torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    c_r = torch.tensor(look_at(np.array([0.2, -2.5, 0.4]), np.zeros(3)), dtype=torch.float32)
+    c_s = torch.tensor(look_at(np.array([1.8, -1.6, 0.9]), np.array([0.1, 0, 0])), dtype=torch.float32)
+    q = torch.tensor([[0.1, -0.2, 0.05]])
+    n = torch.nn.functional.normalize(torch.tensor([[0.3, -1.0, 0.2]]), dim=-1)
+    H = plane_homography(K, K, c_r, c_s, q, n)[0]
+    # another point on the same plane
+    t1 = torch.nn.functional.normalize(torch.linalg.cross(n[0], torch.tensor([0.0, 0, 1])), dim=0)
+    X = q[0] + 0.3 * t1 + 0.2 * torch.linalg.cross(n[0], t1)
+    proj = lambda cam: (K @ (cam[:3, :3] @ X + cam[:3, 3]))
+    pr, ps = proj(c_r), proj(c_s)
+    m = H @ (pr / pr[2])
+    assert torch.allclose(m[:2] / m[2], ps[:2] / ps[2], atol=1e-3), (m[:2] / m[2], ps[:2] / ps[2])
+
+
+# -- end to end ---------------------------------------------------------------------------------------
+QUICK = dict(iterations=12, rays=64, n_coarse=16, n_importance=8, n_extra=4, eik_points=32, plane_res=16,
+             unet_base=8, hidden=32, color_hidden=32, feature_dim=8, holdout_every=4, heldout_scale=0.5,
+             checkpoint_every=4, threads=1)
+
+
+def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
+    sc = make_sphere_scene(tmp_path / "scene", views=8, res=24)
+    p = Params(**QUICK)
+    ins = {k: sc[k] for k in ("images", "cameras", "depth", "wavelet", "masks")}
+    # uninterrupted, through run(ctx, params)
+    ctx = StageContext.for_test(tmp_path / "a", inputs={**ins, "inpainted": None}, outputs=["model", "figures"])
+    run(ctx, p)
+    idx_a = read_index(ctx.output("model"))
+    assert idx_a["schema"] == "sdf_model" and idx_a["heldout"]["ids"] == ["v02", "v06"]
+    assert set(idx_a["heldout"]["psnr"]) == {"v02", "v06"} and idx_a["throughput"]["samples_per_s_fwd_bwd"] > 0
+    assert (ctx.output("model") / "sdf.pt").exists()
+    figs = read_index(ctx.output("figures"))["figures"]
+    assert {f["file"] for f in figs} == {"loss_curves.png", "heldout_views.png"}
+    # "killed" after 6 steps (checkpoint at 4), then resumed in a fresh call
+    ck = tmp_path / "b_ck"; ck.mkdir()
+    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
+                masks=sc["masks"], inpainted=None, params=p, checkpoint_dir=ck, log=lambda s: None)
+    fit_sdf(out_model=tmp_path / "b1", out_figures=tmp_path / "b1f", stop_after=6, **args)
+    st = torch.load(ck / "sdf_train.pt", weights_only=False)
+    assert st["step"] == 4
+    fit_sdf(out_model=tmp_path / "b2", out_figures=tmp_path / "b2f", **args)
+    a = torch.load(ctx.output("model") / "model.pt", weights_only=False)["state_dict"]
+    b = torch.load(tmp_path / "b2" / "model.pt", weights_only=False)["state_dict"]
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6, rtol=1e-5), k
+    exported = torch.jit.load(str(tmp_path / "b2" / "sdf.pt"))
+    x = torch.zeros(1, 3)
+    assert float(exported(x)) < 0  # the origin is inside
+
+
+def test_ablation_switches_all_run(tmp_path):
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    for sw in ("no_triplane", "no_wavelet", "no_unet", "no_ce", "no_depth", "no_eikonal", "single_scale_wavelet"):
+        p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, sw: True})
+        idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
+                      masks=sc["masks"], inpainted=None, out_model=tmp_path / sw, out_figures=tmp_path / f"{sw}_f",
+                      params=p, log=lambda s: None)
+        assert idx["final"]["loss"] == idx["final"]["loss"]  # finite, not NaN

@@ -1,0 +1,152 @@
+"""sfm stage: SfM accuracy on real and synthetic data, pose import, normalisation, bad input."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import stages.sfm as sfm
+from data_schemas.payload import check_artifact
+from runner.context import StageContext, StageInputError
+from stages.common import camera_formats as cf
+from stages.common.align import robust_umeyama, rotation_error_deg
+from stages.common.cameras import Camera, look_at, read_camera_set
+from stages.common.io import read_ply, write_image_set
+from stages.sfm.normalize import compute_bounds
+
+OUTS = ["images", "cameras", "points", "figures"]
+KINDS = {"images": "image_set", "cameras": "camera_set", "points": "point_cloud", "figures": "figures"}
+
+
+def make_image_set(folder: Path, files: list[Path], max_side: int | None = None, ids: list[str] | None = None) -> dict:
+    """An ingest-like image_set of ``files`` (downscaled so the longest side is ``max_side``)."""
+    ims = []
+    for f in files:
+        im = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
+        if max_side and max(im.shape[:2]) > max_side:
+            s = max_side / max(im.shape[:2])
+            im = cv2.resize(im, (round(im.shape[1] * s), round(im.shape[0] * s)), interpolation=cv2.INTER_AREA)
+        ims.append(im)
+    ids = ids or [cf.id_from_name(f.name) + (f"_{k}" if len({p.name for p in files}) < len(files) else "")
+                  for k, f in enumerate(files)]
+    return write_image_set(folder, ids, ims)
+
+
+def run_stage(tmp: Path, images: Path, params: sfm.Params, config: dict | None = None, scene_dir: Path | None = None):
+    ctx = StageContext.for_test(tmp, inputs={"images": images, "scene": scene_dir or tmp}, outputs=OUTS,
+                                scene_dir=scene_dir or tmp, scene_config=config or {})
+    t = time.perf_counter()
+    sfm.run(ctx, params)
+    wall = time.perf_counter() - t
+    for name in OUTS:
+        check_artifact(tmp / "out" / name, KINDS[name], f"sfm.{name}")
+    cams, W, idx = read_camera_set(tmp / "out" / "cameras")
+    return cams, W, idx, wall
+
+
+def pose_errors(cams: list[Camera], gt: dict[str, Camera]) -> tuple[float, float, float]:
+    """(median rotation error deg, median centre error, camera spread) after Sim(3) alignment to gt."""
+    ce = np.array([c.center for c in cams])
+    cg = np.array([gt[c.id].center for c in cams])
+    s, R, t, _ = robust_umeyama(ce, cg)
+    rot = [rotation_error_deg(c.cam_from_world[:3, :3] @ R.T, gt[c.id].cam_from_world[:3, :3]) for c in cams]
+    cen = np.linalg.norm(s * ce @ R.T + t - cg, axis=1)
+    spread = float(np.linalg.norm(cg - cg.mean(0), axis=1).max())
+    return float(np.median(rot)), float(np.median(cen)), spread
+
+
+# -- fast ---------------------------------------------------------------------------------------
+def test_two_images_is_one_clear_line(tmp_path):
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)
+    write_image_set(tmp_path / "in", ["a", "b"], [rgb, rgb])
+    with pytest.raises(StageInputError) as e:
+        run_stage(tmp_path, tmp_path / "in", sfm.Params())
+    assert "\n" not in str(e.value) and "only 2 image" in str(e.value) and "at least 3" in str(e.value)
+
+
+def test_bad_scene_yaml_lines(tmp_path):
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)
+    write_image_set(tmp_path / "in", ["a", "b", "c"], [rgb] * 3)
+    for cfg, msg in [({"poses": "magic"}, "poses"), ({"poses": "import"}, "cameras"),
+                     ({"bounds": {"center": [0, 0], "radius": 1}}, "bounds.center"),
+                     ({"poses": "import", "cameras": "nope.json"}, "does not exist")]:
+        with pytest.raises(StageInputError, match=msg) as e:
+            run_stage(tmp_path, tmp_path / "in", sfm.Params(), cfg)
+        assert "\n" not in str(e.value)
+
+
+def test_bounds_are_robust_to_outliers():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(5000, 3))
+    pts = np.array([1.0, 2.0, 3.0]) + d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0, 1, (5000, 1)) ** (1 / 3)
+    far = rng.normal(size=(250, 3)) * 50  # 5% wild points
+    allp = np.concatenate([pts, far])
+    cams = [Camera(str(i), 100, 100, np.eye(3), look_at(np.array([1.0, 2.0, 3.0]) + 4 * v, np.array([1.0, 2.0, 3.0])))
+            for i, v in enumerate(np.eye(3))]
+    b = compute_bounds(cams, allp, np.full(len(allp), 5), margin=1.1)
+    assert np.linalg.norm(b.center - [1, 2, 3]) < 0.05 and 0.95 < b.radius < 1.25 and b.inside_share > 0.9
+    # the naive bound (all points) would be ~50x too large
+    assert b.radius < 0.05 * np.linalg.norm(allp - allp.mean(0), axis=1).max()
+    c = compute_bounds(cams, None, None, method="cameras")
+    np.testing.assert_allclose(c.center, [1, 2, 3], atol=1e-9)
+    u = compute_bounds(cams, allp, None, user={"center": [0, 0, 0], "radius": 2.0})
+    assert u.method == "user" and u.radius == 2.0
+    np.testing.assert_allclose(u.world_from_unit @ [0, 0, 1, 1], [0, 0, 2, 1])
+
+
+def test_import_transforms_fox_subset(tmp_path, shared_data):
+    root = shared_data("fox_instant_ngp")
+    names = ["0001.jpg", "0002.jpg", "0003.jpg", "0004.jpg", "0006.jpg", "0007.jpg"]
+    make_image_set(tmp_path / "in", [root / "images" / n for n in names], max_side=480)
+    tj = json.loads((root / "transforms.json").read_text())
+    tj["frames"] = [f for f in tj["frames"] if Path(f["file_path"]).name in names]
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "transforms.json").write_text(json.dumps(tj))
+    cams, W, idx, _ = run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=480, num_threads=2),
+                                {"poses": "import", "cameras": "transforms.json"}, scene)
+    gt = {c.id: c for c in cf.load_cameras(root / "transforms.json")}
+    assert [c.id for c in cams] == [n[:-4] for n in names] and idx["source"] == "import:transforms"
+    for c in cams:
+        np.testing.assert_allclose(c.cam_from_world, gt[c.id].cam_from_world, atol=1e-5)  # file: ~6 digits
+        np.testing.assert_allclose(c.center, gt[c.id].center, atol=1e-9)
+        assert abs(c.K[0, 0] - gt[c.id].K[0, 0] * 270 / 1080) < 0.02 * c.K[0, 0]  # scaled + undistorted pinhole
+    # exports reproduce the camera_set
+    for back in (cf.load_cameras(tmp_path / "out/cameras/transforms.json"),
+                 cf.load_cameras(tmp_path / "out/cameras/colmap")):
+        for a, b in zip(cams, back):
+            np.testing.assert_allclose(b.cam_from_world, a.cam_from_world, atol=1e-9)
+            np.testing.assert_allclose(b.K, a.K, atol=1e-9)
+    v, _, attrs = read_ply(tmp_path / "out/points/points.ply")
+    assert idx["stats"]["points_source"] == "triangulated" and len(v) > 100 and attrs["track_length"].min() >= 2
+    assert idx["bounds"]["points_inside_share"] > 0.8
+
+
+def test_import_dtu_npz_honours_scale_mat(tmp_path, shared_data):
+    root = shared_data("dtu_scan24_monosdf")
+    files = sorted(root.glob("*_rgb.png"))
+    make_image_set(tmp_path / "in", files)
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "cameras.npz").symlink_to(root / "cameras.npz")
+    cams, W, idx, _ = run_stage(tmp_path, tmp_path / "in", sfm.Params(import_points="lookat"),
+                                {"poses": "import", "cameras": "cameras.npz"}, scene)
+    raw = np.load(root / "cameras.npz")
+    np.testing.assert_allclose(W, raw["scale_mat_0"], atol=1e-9)
+    assert len(cams) == 49 and idx["bounds"]["method"] == "file" and idx["unregistered"] == []
+    for c in cams:  # the unit sphere's centre projects inside every cropped 384x384 image
+        uv = c.K @ (c.cam_from_world[:3, :3] @ W[:3, 3] + c.cam_from_world[:3, 3])
+        assert 0 < uv[0] / uv[2] < 384 and 0 < uv[1] / uv[2] < 384
+
+
+def test_identical_images_is_one_clear_line(tmp_path, shared_data):
+    f = shared_data("fox_instant_ngp") / "images" / "0001.jpg"
+    make_image_set(tmp_path / "in", [f] * 5, max_side=400)
+    with pytest.raises(StageInputError) as e:
+        run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=400, max_num_features=1024, num_threads=2))
+    msg = str(e.value)
+    assert "\n" not in msg and "of 5 images registered" in msg and "overlapping" in msg

@@ -1,0 +1,118 @@
+"""The built-in renderer: exact depth/masks/normals, GT mesh, determinism, distractor variant."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.common.cameras import backproject, project
+from stages.ingest.objects import OBJECTS
+from stages.ingest.synthetic import render_synthetic
+
+
+@pytest.fixture(scope="module")
+def vase():
+    return render_synthetic("vase", views=6, resolution=64, seed=3)
+
+
+def test_shapes_and_mask_is_depth(vase):
+    n = 6
+    assert vase.images.shape == (n, 64, 64, 3) and vase.images.dtype == np.uint8
+    assert vase.depth.shape == (n, 64, 64) and vase.depth.dtype == np.float32
+    assert vase.cam_from_world.shape == (n, 4, 4) and vase.ids == [f"view_{i:03d}" for i in range(n)]
+    assert np.array_equal(vase.masks, vase.depth > 0)
+    assert 0.1 < vase.masks.mean() < 0.7
+    # black background: pixels with no object sub-sample are exactly black
+    assert vase.images[vase.coverage == 0].max() == 0
+    # K: principal point at the image centre, pixel centres at +0.5
+    assert np.allclose(vase.K[:2, 2], [32, 32])
+
+
+def test_depth_lies_on_the_implicit_surface(vase):
+    for i in range(3):
+        P = backproject(vase.depth[i], vase.K, vase.cam_from_world[i])[vase.masks[i]]
+        f = vase.implicit(P)
+        assert np.abs(f).max() < 2e-5, np.abs(f).max()
+        assert np.abs(vase.sdf(P)).max() < 2e-5
+    # a point just outside along the normal has sdf ~ +eps
+    P = backproject(vase.depth[0], vase.K, vase.cam_from_world[0])[vase.masks[0]]
+    N = vase.normals[0][vase.masks[0]]
+    assert np.allclose(np.linalg.norm(N, axis=1), 1, atol=1e-4)
+    s = vase.sdf(P + 2e-3 * N)
+    assert np.median(s) == pytest.approx(2e-3, rel=0.1)
+
+
+def _bilinear(img: np.ndarray, uv: np.ndarray):
+    """Bilinear sample of [H, W] at continuous pixel coords (centres at +0.5): (values, corners)."""
+    x, y = uv[:, 0] - 0.5, uv[:, 1] - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    a, b = x - x0, y - y0
+    c = np.stack([img[y0, x0], img[y0, x0 + 1], img[y0 + 1, x0], img[y0 + 1, x0 + 1]], 1)
+    return (1 - a) * (1 - b) * c[:, 0] + a * (1 - b) * c[:, 1] + (1 - a) * b * c[:, 2] + a * b * c[:, 3], c
+
+
+def test_cross_view_reprojection(vase):
+    """A pixel of view i back-projected and projected into view j lands on j's surface point."""
+    C = np.array([-M[:3, :3].T @ M[:3, 3] for M in vase.cam_from_world])
+    h = vase.depth.shape[1]
+    for i in range(3):
+        j = int(np.argsort(np.linalg.norm(C - C[i], axis=1))[1])        # nearest other camera
+        P = backproject(vase.depth[i], vase.K, vase.cam_from_world[i])[vase.masks[i]]
+        uv, z = project(P, vase.K, vase.cam_from_world[j])
+        ok = (uv > 1).all(1) & (uv < h - 1).all(1)
+        dj, corners = _bilinear(vase.depth[j], uv[ok])
+        smooth = (corners > 0).all(1) & (np.ptp(corners, axis=1) < 0.01)
+        err = np.abs(dj - z[ok])[smooth]
+        vis = err < 0.01                                                  # occluded points are far off
+        assert vis.sum() > 100
+        assert np.median(err[vis]) < 3e-4 and np.percentile(err[vis], 90) < 2e-3, (np.median(err[vis]))
+
+
+def test_mesh_is_closed_and_matches_surface(vase):
+    V, F = vase.vertices, vase.faces
+    assert np.abs(vase.implicit(V)).max() < 1e-5
+    cent = V[F].mean(1)
+    assert np.abs(vase.sdf(cent)).max() < 1e-4     # flat triangles vs the curved patch
+    # watertight: every undirected edge is used exactly twice, with opposite orientation
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    key = e[:, 0] * len(V) + e[:, 1]
+    rev = e[:, 1] * len(V) + e[:, 0]
+    assert len(np.unique(key)) == len(key)
+    assert np.isin(rev, key).all()
+    # outward orientation: positive volume
+    vol = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6
+    assert vol > 0
+    assert vase.radius == pytest.approx(np.linalg.norm(V - vase.center, axis=1).max())
+    assert 0.8 < vase.radius < 1.2
+
+
+def test_determinism_and_seed():
+    a = render_synthetic("column", views=2, resolution=32, seed=1)
+    b = render_synthetic("column", views=2, resolution=32, seed=1)
+    c = render_synthetic("column", views=2, resolution=32, seed=2)
+    assert np.array_equal(a.images, b.images) and np.array_equal(a.depth, b.depth)
+    assert not np.array_equal(a.cam_from_world, c.cam_from_world)
+
+
+def test_distractor_variant_differs_only_where_masks_say():
+    clean = render_synthetic("vase", views=3, resolution=64, seed=5)
+    dirty = render_synthetic("vase", views=3, resolution=64, seed=5, distractors=True, background="sky")
+    assert np.array_equal(clean.depth, dirty.depth)
+    assert dirty.distractor_masks.any(axis=(1, 2)).all()                  # clutter in every view
+    assert not clean.distractor_masks.any()
+    changed = (clean.images != dirty.images).any(-1)
+    allowed = (dirty.distractor_alpha > 0) | (clean.coverage < 1)
+    assert not (changed & ~allowed).any()
+    assert changed[dirty.distractor_masks].mean() > 0.9
+    # distractors partly occlude the object in at least one view, and differ from view to view
+    assert (dirty.distractor_masks & clean.masks).any()
+    assert not np.array_equal(dirty.distractor_masks[0], dirty.distractor_masks[1])
+    # the sky is not black
+    assert dirty.images[clean.coverage == 0].mean() > 60
+
+
+@pytest.mark.parametrize("obj", OBJECTS)
+def test_every_object_renders(obj):
+    sc = render_synthetic(obj, views=2, resolution=32, seed=0)
+    assert sc.masks.any(axis=(1, 2)).all()
+    assert 0.7 < sc.radius < 1.25
+    assert np.abs(sc.implicit(sc.vertices[::97])).max() < 1e-5
