@@ -1,9 +1,8 @@
 """Read and write camera files of other tools, as OpenCV ``Camera`` objects (stages.common.cameras).
 
 Readers (``load_cameras`` / ``read_camera_file`` pick one from the path):
-- instant-ngp / nerfstudio ``transforms.json``: camera-to-world ``transform_matrix`` with OpenGL camera
-  axes (x right, y up, z back), intrinsics ``fl_x``/``fl_y`` or ``camera_angle_x``, ``cx``/``cy``
-  (default: image centre), OPENCV distortion ``k1 k2 p1 p2 [k3]``, global or per frame.
+- instant-ngp / nerfstudio ``transforms.json``: camera-to-world ``transform_matrix``, OpenGL camera axes,
+  ``fl_x``/``fl_y`` or ``camera_angle_x``, ``cx``/``cy``, OPENCV ``k1 k2 p1 p2 [k3]``, global or per frame.
 - COLMAP models (``cameras/images.bin`` or ``.txt``), read with pycolmap.
 - IDR/NeuS ``cameras.npz`` / ``cameras_sphere.npz``: ``world_mat_i`` = K [R|t] decomposed by RQ,
   ``scale_mat_i`` (unit sphere -> world) returned as ``world_from_unit``. ``crop`` fixes the
@@ -11,8 +10,7 @@ Readers (``load_cameras`` / ``read_camera_file`` pick one from the path):
   the images are 384x384 and the stored principal point lies outside them).
 - Strecha ``cameras.json`` (as in ../shared/data: P = K [R^T | -R^T C], R camera-to-world, made
   exactly orthonormal by SVD since the files print 6 digits; the centre C is kept exactly).
-Writers: ``write_transforms_json`` (nerfstudio-compatible, per-frame pinhole intrinsics),
-``write_colmap_text`` (PINHOLE cameras.txt, images.txt, points3D.txt), ``write_cameras_npz``.
+Writers: ``write_transforms_json`` (nerfstudio), ``write_colmap_text`` (PINHOLE), ``write_cameras_npz``.
 Image ids are file stems with characters outside ``[A-Za-z0-9_.-]`` replaced by ``_`` (``id_from_name``).
 """
 from __future__ import annotations
@@ -34,7 +32,6 @@ CROPS = {"monosdf_dtu": (200.0, 0.0, 384.0 / 1200.0)}  # (dx, dy, scale) applied
 @dataclass(frozen=True)
 class CameraFile:
     """What a camera file holds: cameras, OpenCV distortion per id, and an optional unit frame."""
-
     cameras: list[Camera]
     dist: dict[str, np.ndarray] = field(default_factory=dict)  # id -> [k1, k2, p1, p2, k3]
     world_from_unit: np.ndarray | None = None                  # [4, 4] (cameras.npz scale_mat)
@@ -53,10 +50,9 @@ def detect_format(path: Path) -> str:
     """``transforms`` | ``colmap`` | ``npz`` | ``strecha`` for a camera file or COLMAP model folder."""
     p = Path(path)
     if p.is_dir():
-        for sub in (p, p / "sparse" / "0", p / "sparse", p / "0"):
-            if (sub / "images.bin").exists() or (sub / "images.txt").exists():
-                return "colmap"
-        raise ValueError(f"{p}: no COLMAP model (images.bin / images.txt) in this folder")
+        if _colmap_dir(p) is None:
+            raise ValueError(f"{p}: no COLMAP model (images.bin / images.txt) in this folder")
+        return "colmap"
     if p.suffix == ".npz":
         return "npz"
     if p.suffix == ".json":
@@ -85,13 +81,8 @@ def read_camera_file(path: Path, *, image_ids: Sequence[str] | None = None,
                      image_sizes: Mapping[str, tuple[int, int]] | None = None, crop: str = "auto") -> CameraFile:
     """Like ``load_cameras`` but also returns distortion, source names and the npz unit frame."""
     fmt = detect_format(path)
-    if fmt == "transforms":
-        return read_transforms_json(path, image_sizes)
-    if fmt == "colmap":
-        return read_colmap(path)
-    if fmt == "npz":
-        return read_cameras_npz(path, image_ids, image_sizes, crop)
-    return read_strecha_json(path)
+    return {"npz": lambda: read_cameras_npz(path, image_ids, image_sizes, crop), "colmap": lambda: read_colmap(path),
+            "transforms": lambda: read_transforms_json(path, image_sizes), "strecha": lambda: read_strecha_json(path)}[fmt]()
 
 
 # -- transforms.json ----------------------------------------------------------------------------
@@ -152,28 +143,27 @@ def write_transforms_json(path: Path, cams: Sequence[Camera], files: Mapping[str
 
 # -- COLMAP -------------------------------------------------------------------------------------
 def _colmap_dist(model: str, params: np.ndarray) -> np.ndarray:
+    """OpenCV [k1, k2, p1, p2, k3] of a COLMAP camera model's params."""
     z = np.zeros(5)
-    if model in ("SIMPLE_RADIAL",):
-        z[0] = params[3]
-    elif model == "RADIAL":
-        z[:2] = params[3:5]
+    if model in ("SIMPLE_RADIAL", "RADIAL"):
+        z[:len(params) - 3] = params[3:]
     elif model in ("OPENCV", "FULL_OPENCV"):
         z[:4] = params[4:8]
-        if model == "FULL_OPENCV":
-            z[4] = params[8]
+        z[4] = params[8] if model == "FULL_OPENCV" else 0.0
     elif model not in ("SIMPLE_PINHOLE", "PINHOLE"):
         raise ValueError(f"COLMAP camera model {model} not supported; undistort the model with COLMAP first")
     return z
 
 
+def _colmap_dir(p: Path) -> Path | None:
+    """The folder holding the model: p itself, p/sparse/0, p/sparse or p/0."""
+    return next((q for q in (p, p / "sparse" / "0", p / "sparse", p / "0")
+                 if (q / "images.bin").exists() or (q / "images.txt").exists()), None)
+
+
 def read_colmap(path: Path) -> CameraFile:
     import pycolmap
-    p = Path(path)
-    for sub in (p, p / "sparse" / "0", p / "sparse", p / "0"):
-        if (sub / "images.bin").exists() or (sub / "images.txt").exists():
-            p = sub
-            break
-    rec = pycolmap.Reconstruction(str(p))
+    rec = pycolmap.Reconstruction(str(_colmap_dir(Path(path)) or path))
     cams, dist, names = [], {}, {}
     for img in sorted(rec.images.values(), key=lambda i: i.name):
         if not img.has_pose:
@@ -187,7 +177,7 @@ def read_colmap(path: Path) -> CameraFile:
     return CameraFile(cams, dist, None, "colmap", names)
 
 
-def _fl(*v: float) -> str:
+def _fl(*v: float) -> str:  # full-precision text (numpy 2 scalars repr as np.float64(...))
     return " ".join(repr(float(x)) for x in v)
 
 
@@ -197,18 +187,15 @@ def write_colmap_text(folder: Path, cams: Sequence[Camera], files: Mapping[str, 
     from scipy.spatial.transform import Rotation
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    cl = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
-    il = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-          "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+    cl = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    il = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME / POINTS2D[] as (X, Y, POINT3D_ID)"]
     for i, c in enumerate(cams, start=1):
         K = np.asarray(c.K, dtype=np.float64)
         cl.append(f"{i} PINHOLE {c.width} {c.height} " + _fl(K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         M = np.asarray(c.cam_from_world, dtype=np.float64)
         x, y, z, w = Rotation.from_matrix(M[:3, :3]).as_quat()
-        t = M[:3, 3]
-        il += [f"{i} " + _fl(w, x, y, z, *t) + f" {i} {(files or {}).get(c.id, c.id)}", ""]
-    pl = ["# 3D point list with one line of data per point:",
-          "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+        il += [f"{i} " + _fl(w, x, y, z, *M[:3, 3]) + f" {i} {(files or {}).get(c.id, c.id)}", ""]
+    pl = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
     if points is not None:
         col = np.full((len(points), 3), 200, np.uint8) if colors is None else np.asarray(colors, np.uint8)
         pl += [f"{j} " + _fl(*p) + f" {c[0]} {c[1]} {c[2]} 0"
@@ -238,11 +225,9 @@ def _crop_k(K: np.ndarray, crop: tuple[float, float, float], inverse: bool = Fal
     K = K.copy()
     if inverse:
         K[:2] /= s
-        K[0, 2] += dx
-        K[1, 2] += dy
+        K[:2, 2] += (dx, dy)
     else:
-        K[0, 2] -= dx
-        K[1, 2] -= dy
+        K[:2, 2] -= (dx, dy)
         K[:2] *= s
     return K
 

@@ -67,6 +67,8 @@ class Params:
     """onnx: output convention: relative inverse depth (depth_anything_v2, midas) or metric depth."""
     input_size: int = 0
     """onnx: shorter input side in pixels for dynamic-size models (0 = family default: 518 / 384 / 512)."""
+    size_multiple: int = 0
+    """onnx: input sides are rounded to this multiple (0 = family default: 14 / 32 / 32)."""
     mean: tuple[float, float, float] | None = None
     """onnx: per-channel normalisation mean on RGB in [0, 1] (None = family default)."""
     std: tuple[float, float, float] | None = None
@@ -88,7 +90,7 @@ def run(ctx: StageContext, params: Params) -> None:
     sweep_opts = dict(margin=p.depth_margin, check_px=p.check_px, check_rel=p.check_rel, full_views=p.full_views,
                       min_ncc=p.min_ncc, fuse=p.fuse, fill=p.fill_holes, fill_conf=p.fill_confidence)
     onnx_opts = dict(model=p.model, family=p.family, input_size=p.input_size, mean=p.mean, std=p.std,
-                     outlier=p.align_outlier, fill=p.fill_holes, scene_dir=ctx.scene.dir)
+                     outlier=p.align_outlier, size_multiple=p.size_multiple, scene_dir=ctx.scene.dir)
     run_depth(ctx.input("images"), ctx.input("cameras"), ctx.input("points"),
               ctx.input("masks") if ctx.has_input("masks") else None, ctx.input("gt"),
               ctx.output("depth"), ctx.output("figures"), backend=p.backend, sweep=sweep,

@@ -32,7 +32,7 @@ GEOMETRY_KEYS = ("chamfer", "accuracy", "completeness", "chamfer_rel", "precisio
 
 @dataclass(frozen=True)
 class Params:
-    spacing_rel: float = 0.004
+    spacing_rel: float = 0.005
     """Sample spacing on both surfaces (DTU thinning radius), relative to the GT bounding radius."""
     oversample: float = 2.0
     """Random samples per spacing^2 of area before thinning."""
@@ -73,7 +73,8 @@ def _gt_cameras(gt_dir: Path, name: str | None) -> list[Camera] | None:
                    np.array(c["cam_from_world"], float)) for c in idx["cameras"]]
 
 
-def _read_mesh(folder: Path, what: str) -> tuple[np.ndarray, np.ndarray]:
+def _read_mesh(folder: Path, what: str, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mesh vertices (in the reconstruction's world frame) and faces of a mesh artifact."""
     idx = read_index(folder) if (Path(folder) / "index.json").exists() else {"file": "mesh.ply"}
     path = Path(folder) / idx.get("file", "mesh.ply")
     if not path.exists():
@@ -81,7 +82,7 @@ def _read_mesh(folder: Path, what: str) -> tuple[np.ndarray, np.ndarray]:
     v, f, _ = read_ply(path)
     if f is None or len(f) == 0 or len(v) < 3:
         raise StageInputError(f"{path}: {what} mesh has no triangles; evaluation needs a triangle mesh")
-    return v, f
+    return (transform(v, world_from_unit) if idx.get("frame") == "unit" else v), f
 
 
 def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Params(), log=None,
@@ -120,7 +121,7 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
         m["pose"] = pose_errors(pairs, gt_from_rec, radius)
     arrays = None
     if gt_mesh is not None and mesh is not None:
-        rv, rf = _read_mesh(mesh, "reconstructed")
+        rv, rf = _read_mesh(mesh, "reconstructed", wfu)
         if mode == "cameras+icp":
             t0 = time.monotonic()
             pts, _ = sample_surface(rv, rf, params.icp_points, np.random.default_rng(params.seed + 1))
@@ -160,6 +161,7 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
             m["psnr"] = held.get("mean_psnr")
     timings["total_s"] = time.monotonic() - t_start
     m["timings"] = timings
+    Path(metrics_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(metrics_dir) / "metrics.json", m)
     up = None
     if gt_cams:

@@ -93,8 +93,8 @@ def _meshset(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
 
 def mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cap: float) -> np.ndarray:
     """Exact unsigned distance [N] from points to the nearest point of the mesh's triangles, by
-    vcglib's uniform-grid search (pymeshlab); ``inf`` where it exceeds ``cap`` (the search radius,
-    which keeps far points cheap)."""
+    vcglib's uniform-grid search (pymeshlab; float32 result, relative precision ~1e-7); ``inf``
+    where it exceeds ``cap`` (the search radius, which keeps far points cheap)."""
     if len(points) == 0:
         return np.zeros(0)
     ms, pml = _meshset(points, vertices, faces)

@@ -28,6 +28,7 @@ elevations -5..55 degrees. Everything is deterministic given (object, views, res
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -144,21 +145,23 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
         raise ValueError(f"background {background!r}: choose black, white or sky")
     if views < 1 or resolution < 8:
         raise ValueError("views must be >= 1 and resolution >= 8")
+    workers = max(1, threads or min(2, os.cpu_count() or 1))
     old = torch.get_num_threads()
-    torch.set_num_threads(threads or min(2, os.cpu_count() or 1))
+    torch.set_num_threads(1)  # one intra-op thread per worker: OpenMP spinning on shared cores is ~15x slower
     try:
         maps: ObjectMaps = build_object(object, seed)
         fld = Field(maps)
         tex = torch.from_numpy(albedo_map(object, int(np.clip(2.5 * resolution, 256, 2048)) // 2 * 2))
         K = _intrinsics(resolution)
         Ms = orbit_cameras(views, seed)
-        imgs, deps, nors, covs = [], [], [], []
-        batch = max(1, int(1_200_000 // (5 * resolution * resolution)))
-        for b0 in range(0, views, batch):
-            for c, dpt, nrm, cov in _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed):
-                imgs.append(c); deps.append(dpt); nors.append(nrm); covs.append(cov)
+        batch = int(np.clip(1_200_000 // (5 * resolution * resolution), 1, max(1, -(-views // workers))))
+        starts = list(range(0, views, batch))
+        job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed)  # noqa: E731
+        with ThreadPoolExecutor(workers) as ex:   # torch ops release the GIL
+            results = [r for rs in ex.map(job, starts) for r in rs]
     finally:
         torch.set_num_threads(old)
+    imgs, deps, nors, covs = (list(x) for x in zip(*results))
     lin = np.stack(imgs)
     dalpha = np.zeros(lin.shape[:3], np.float32)
     if distractors:

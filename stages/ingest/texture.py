@@ -17,7 +17,7 @@ from scipy.ndimage import gaussian_filter
 # object -> (left photo, right photo); all bundled with scikit-image
 _PHOTOS = {"vase": ("astronaut", "coffee"), "column": ("rocket", "immunohistochemistry"),
            "bust": ("chelsea", "astronaut"), "totem": ("coffee", "rocket"), "urn": ("immunohistochemistry", "chelsea")}
-_SPRITE_PHOTOS = ("cat", "hubble_deep_field", "colorwheel", "retina")
+_SPRITE_PHOTOS = ("cat", "coffee", "rocket", "immunohistochemistry", "astronaut")
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:

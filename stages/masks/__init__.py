@@ -53,6 +53,8 @@ class Params:
     """Distractor groups an ONNX detector reports (COCO ids); HOG finds people only."""
     detector_class_ids: tuple[int, ...] = ()
     """Explicit class ids for a non-COCO ONNX detector (overrides detect_classes)."""
+    detector_layout: Literal["auto", "v8", "v5"] = "auto"
+    """ONNX detector output: v8 [1, 4+nc, N], v5 [1, N, 5+nc], or auto (the longer axis is N)."""
     detector_score: float = 0.35
     """ONNX detector: minimum class score."""
     hog_threshold: float = 0.5
@@ -70,7 +72,7 @@ class Params:
     sam_decoder: str | None = None
     """Optional SAM prompt decoder ONNX (path), box prompts."""
     multiview: bool = False
-    """Flag pixels no other view confirms (plane-sweep photo-consistency) as transient distractors."""
+    """Plane-sweep photo-consistency: pixels no view confirms are transient, a backdrop at infinity background."""
     mv_threshold: float = 0.12
     """Multi-view: minimum colour disagreement (exposure-normalised, 0..1) that marks a transient."""
     mv_planes: int = 32
@@ -116,21 +118,22 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
     if mode == "auto":
         bgm_mode = core.bgm.choose_background("auto", images, params.dark_threshold)
     log.info("background: %s%s", bgm_mode, " (auto)" if mode == "auto" else "")
-    transients = [None] * len(images)
+    transients, fars = [None] * len(images), [None] * len(images)
     if params.multiview:
         have = [i for i, e in enumerate(entries) if e["id"] in cam["cameras"]]
         if len(have) < 2:
             raise StageInputError(f"{cameras_dir}/index.json: masks.multiview needs >= 2 posed views, got {len(have)}")
-        tm = core.transient_masks([images[i] for i in have], [cam["cameras"][entries[i]["id"]] for i in have],
+        tm, far = core.transient_masks([images[i] for i in have], [cam["cameras"][entries[i]["id"]] for i in have],
                                   cam["world_from_unit"], params.mv_planes, params.mv_sources, 2,
                                   params.mv_threshold, params.mv_side)
-        for i, m in zip(have, tm):
-            transients[i] = m
+        for i, m, f in zip(have, tm, far):
+            transients[i], fars[i] = m, f
     bg_fn = core.background_fn(bgm_mode, params, sky_model)
     results = []
     for i in progress(range(len(images)), "views"):
         r = process_view(images[i], detector, segmenter, bg_fn, inpainter, transients[i], params.dilate_px,
-                         params.feather_px, entries[i]["id"], params.max_background_around_box)
+                         params.feather_px, entries[i]["id"], params.max_background_around_box,
+                         fars[i])
         results.append(r)
     counts = [len(r.detections) for r in results]
     log.info("distractors per view: %s", counts)

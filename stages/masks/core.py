@@ -111,12 +111,15 @@ def ring_share(mask: np.ndarray, box: tuple[float, float, float, float], grow: f
 
 
 def process_view(rgb: np.ndarray, detector, segmenter, background_fn, inpainter, transient: np.ndarray | None,
-                 dilate_px: int, feather_px: int, view_id: str = "", max_bg_around: float = 1.0) -> ViewResult:
+                 dilate_px: int, feather_px: int, view_id: str = "", max_bg_around: float = 1.0,
+                 far: np.ndarray | None = None) -> ViewResult:
     """background -> detect (drop boxes ringed by background: turrets against the sky) -> segment
     -> combine -> dilate + feather -> inpaint, for one view."""
     import cv2
     h, w = rgb.shape[:2]
     bg = background_fn(rgb) if background_fn is not None else np.zeros((h, w), bool)
+    if far is not None:  # multi-view: a backdrop beyond the unit sphere
+        bg = bg | far
     dets = detector(rgb) if detector is not None else []
     dets = [d for d in dets if ring_share(bg, d.box) <= max_bg_around]
     dist = np.zeros((h, w), bool)
@@ -170,7 +173,8 @@ def build_steps(p, models: dict[str, Path | None]) -> tuple:
         detector = None
     elif models.get("detector_model"):
         detector = OnnxDetector(str(models["detector_model"]), tuple(p.detect_classes), tuple(p.detector_class_ids),
-                                p.detector_score, threads=p.threads)
+                                p.detector_score, threads=p.threads,
+                                layout=p.detector_layout)
     else:
         detector = lambda im: detect_hog(im, p.person_min_height, p.hog_threshold, p.hog_min_support)  # noqa: E731
     if bool(models.get("sam_encoder")) != bool(models.get("sam_decoder")):

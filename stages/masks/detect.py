@@ -5,7 +5,8 @@ people down to ``min_height`` pixels fill its 64x128 window, then greedy NMS tha
 many raw windows support each kept box (single isolated hits are mostly facade texture).
 Optional: a YOLO-style ONNX detector by path: input [1, 3, S, S] RGB in [0, 1], letterboxed with
 grey 114; output either [1, 4 + nc, N] (YOLOv8 / v11: cx, cy, w, h, class scores) or
-[1, N, 5 + nc] (YOLOv5: cx, cy, w, h, objectness, class scores), in letterboxed input pixels.
+[1, N, 5 + nc] (YOLOv5: cx, cy, w, h, objectness, class scores), in letterboxed input pixels;
+``layout`` auto tells them apart by which axis is longer (N boxes >> channels in real models).
 """
 from __future__ import annotations
 
@@ -85,8 +86,10 @@ class OnnxDetector:
     explicit class ids when ``class_ids`` is given."""
 
     def __init__(self, path: str, classes: tuple[str, ...], class_ids: tuple[int, ...] = (),
-                 score_thr: float = 0.35, nms_iou: float = 0.5, size: int = 640, threads: int = 2):
-        self.model: OnnxModel = load_model(path, "detector", (4,), (3,))
+                 score_thr: float = 0.35, nms_iou: float = 0.5, size: int = 640, threads: int = 2,
+                 layout: str = "auto"):
+        self.model: OnnxModel = load_model(path, "detector", (4,), (3,), threads=threads)
+        self.layout = layout
         hw = self.model.input_hw()
         self.size = hw if hw is not None else (size, size)
         self.score_thr, self.nms_iou = score_thr, nms_iou
@@ -110,11 +113,12 @@ class OnnxDetector:
         canvas[top:top + nh, left:left + nw] = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR)
         x = np.ascontiguousarray(canvas.astype(np.float32).transpose(2, 0, 1)[None] / 255.0)
         y = np.asarray(self.model.run({self.model.inputs[0].name: x})[0], np.float32)[0]
-        if y.shape[0] < y.shape[1]:  # [4 + nc, N] (v8)
+        v8 = self.layout == "v8" or (self.layout == "auto" and y.shape[0] < y.shape[1])  # boxes outnumber channels
+        if v8:                       # [4 + nc, N]
             pred = y.T
             nc = pred.shape[1] - 4
             cls = pred[:, 4:]
-        else:                        # [N, 5 + nc] (v5)
+        else:                        # [N, 5 + nc]
             pred = y
             nc = pred.shape[1] - 5
             cls = pred[:, 5:] * pred[:, 4:5]

@@ -7,7 +7,9 @@ planes in inverse depth over the unit sphere's depth range (plus the plane at in
 ``best_k`` per-source 5x5 colour differences (images divided by their median grey level so that
 exposure changes cancel). A static pixel agrees with some depth; a transient one agrees with none:
 pixels whose minimum cost exceeds ``thr`` are transient. Pixels fewer than ``best_k`` sources see
-are never flagged. An explicit depth (``depths``) may replace the sweep: then the cost is taken
+are never flagged. Pixels that match the plane at infinity clearly better than any depth inside
+the sphere are a distant backdrop: returned as ``far`` and treated as background. An explicit depth (``depths``)
+may replace the sweep: then the cost is taken
 at that depth only (used by tests with exact depth).
 """
 from __future__ import annotations
@@ -17,13 +19,13 @@ import numpy as np
 from stages.common.cameras import Camera, cam_from_unit
 
 
-def _small(rgb: np.ndarray, side: int) -> tuple[np.ndarray, float]:
+def _small(rgb: np.ndarray, side: int, normalise: bool) -> tuple[np.ndarray, float]:
     import cv2
     h, w = rgb.shape[:2]
     s = min(1.0, side / max(h, w))
     im = cv2.resize(rgb, (max(8, round(w * s)), max(8, round(h * s))), interpolation=cv2.INTER_AREA)
     f = im.astype(np.float32) / 255.0
-    return f / max(float(np.median(f.mean(2))), 0.05) * 0.5, s
+    return (f / max(float(np.median(f.mean(2))), 0.05) * 0.5 if normalise else f), s
 
 
 def _K(cam: Camera, s: float) -> np.ndarray:
@@ -36,14 +38,19 @@ def _K(cam: Camera, s: float) -> np.ndarray:
 
 def transient_masks(images: list[np.ndarray], cams: list[Camera], world_from_unit: np.ndarray,
                     planes: int = 32, sources: int = 4, best_k: int = 2, thr: float = 0.12, side: int = 192,
-                    depths: list[np.ndarray] | None = None) -> list[np.ndarray]:
-    """Boolean [H, W] transient mask per view (same order as ``images``)."""
+                    depths: list[np.ndarray] | None = None, far_margin: float = 0.03, win: int = 5,
+                    normalise: bool = False
+                    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(transient, far) boolean [H, W] masks per view (same order as ``images``): far = pixels that
+    match the plane at infinity better by ``far_margin`` than any depth inside the unit sphere
+    (a distant backdrop, not the object)."""
     import cv2
-    smalls = [_small(im, side) for im in images]
+    smalls = [_small(im, side, normalise) for im in images]
     poses = [cam_from_unit(c.cam_from_world, world_from_unit) for c in cams]
     centers = np.array([-P[:3, :3].T @ P[:3, 3] for P in poses])
     axes = np.array([P[2, :3] for P in poses])
-    out = []
+    out, far_out = [], []
+    k3 = np.ones((3, 3), np.uint8)
     for i, (f_i, s_i) in enumerate(smalls):
         h, w = f_i.shape[:2]
         Kr = _K(cams[i], s_i)
@@ -52,15 +59,17 @@ def transient_masks(images: list[np.ndarray], cams: list[Camera], world_from_uni
         src = [j for j in np.argsort(d)[:sources] if np.isfinite(d[j])]
         if len(src) < best_k:
             out.append(np.zeros(images[i].shape[:2], bool))
+            far_out.append(np.zeros(images[i].shape[:2], bool))
             continue
         dist = float(np.linalg.norm(centers[i]))
-        near, far = max(0.05, dist - 1.0), dist + 1.0
+        near, far_d = max(0.05, dist - 1.0), dist + 1.0
         if depths is not None:
             dz = cv2.resize(depths[i].astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
             inv = [None]
         else:
-            inv = list(np.linspace(1.0 / near, 1.0 / far, planes)) + [0.0]
+            inv = list(np.linspace(1.0 / near, 1.0 / far_d, planes)) + [0.0]
         best = np.full((h, w), np.inf, np.float32)
+        inf_cost = np.full((h, w), np.inf, np.float32)
         u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         for q in inv:
             costs = []
@@ -82,13 +91,24 @@ def transient_masks(images: list[np.ndarray], cams: list[Camera], world_from_uni
                     warped = cv2.warpPerspective(f_j, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(-1, -1, -1))
                 valid = cv2.erode((warped[..., 0] >= 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-                c = cv2.blur(np.abs(warped - f_i).mean(2), (5, 5))
+                # sampling-insensitive difference (Birchfield-Tomasi style): distance of the reference
+                # colour to the source's 3x3 min..max envelope, so +-1 px of depth quantisation is free
+                lo, hi = cv2.erode(warped, k3), cv2.dilate(warped, k3)
+                c = cv2.blur(np.maximum(np.maximum(f_i - hi, lo - f_i), 0).mean(2), (win, win))
                 costs.append(np.where(valid, c, np.inf))
             cs = np.sort(np.stack(costs), axis=0)[:best_k]
             cost = cs.mean(0)  # inf where fewer than best_k sources see the pixel
-            best = np.minimum(best, cost)
+            if q == 0.0:
+                inf_cost = cost
+            else:
+                best = np.minimum(best, cost)
+        far = np.isfinite(inf_cost) & (inf_cost + far_margin < best)
+        best = np.minimum(best, inf_cost)
         flag = np.isfinite(best) & (best > thr)
         flag = cv2.morphologyEx(flag.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         H0, W0 = images[i].shape[:2]
-        out.append(cv2.resize(flag.astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR) > 0.5)
-    return out
+        up = lambda m: cv2.resize(m.astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR) > 0.5  # noqa: E731
+        far = cv2.morphologyEx(far.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        out.append(up(flag))
+        far_out.append(up(far) & ~out[-1])
+    return out, far_out

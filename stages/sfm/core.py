@@ -125,8 +125,9 @@ def import_poses(images: Path, index: dict, camera_file: Path, work: Path, opts:
     """Known cameras from a transforms.json / COLMAP model / cameras.npz / Strecha cameras.json."""
     ids = [e["id"] for e in index["images"]]
     sizes = {e["id"]: (e["width"], e["height"]) for e in index["images"]}
-    try:
-        cfile = cf.read_camera_file(camera_file, image_ids=ids, image_sizes=sizes, crop=crop)
+    native = {e["id"]: (e.get("orig_width", e["width"]), e.get("orig_height", e["height"])) for e in index["images"]}
+    try:  # sizes before ingest's downscaling, for files that store none (cameras.npz)
+        cfile = cf.read_camera_file(camera_file, image_ids=ids, image_sizes=native, crop=crop)
     except (ValueError, KeyError, OSError) as err:
         raise StageInputError(f"{camera_file}: cannot read cameras ({err}); give a transforms.json, cameras.npz, "
                               "COLMAP model folder or Strecha cameras.json") from None

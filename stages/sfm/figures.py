@@ -16,6 +16,7 @@ def frustum_figure(path: Path, cams: Sequence[Camera], points: np.ndarray, color
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
     fig = plt.figure(figsize=(7, 6), dpi=110)
     ax = fig.add_subplot(111, projection="3d")
     pts = np.asarray(points).reshape(-1, 3)
@@ -25,15 +26,14 @@ def frustum_figure(path: Path, cams: Sequence[Camera], points: np.ndarray, color
         ax.scatter(*pts[sel].T, s=0.5, c=col if col is not None else "0.4", depthshade=False)
     cs = np.array([c.center for c in cams])
     size = 0.15 * (np.ptp(cs, 0).max() if len(cs) > 1 else radius)
+    segs = []  # one line collection for every frustum (single ax.plot calls are slow in 3D)
     for c in cams:
         R, C = c.cam_from_world[:3, :3], c.center
         w, h, f = c.width, c.height, c.K[0, 0]
         corners = [np.array([u - c.K[0, 2], v - c.K[1, 2], f]) for u, v in ((0, 0), (w, 0), (w, h), (0, h))]
         world = [C + R.T @ (q / np.linalg.norm(q)) * size for q in corners]
-        for q in world:
-            ax.plot(*np.stack([C, q]).T, color="tab:red", lw=0.6)
-        ring = np.stack(world + world[:1])
-        ax.plot(*ring.T, color="tab:red", lw=0.6)
+        segs += [(C, q) for q in world] + [(world[k], world[(k + 1) % 4]) for k in range(4)]
+    ax.add_collection3d(Line3DCollection(segs, colors="tab:red", linewidths=0.6))
     u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
     sph = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], -1) * radius + center
     ax.plot_wireframe(sph[..., 0], sph[..., 1], sph[..., 2], color="tab:blue", lw=0.3, alpha=0.5)

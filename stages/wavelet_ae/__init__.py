@@ -5,7 +5,7 @@ Design note. Each depth map is normalised per view (valid = depth > 0 and confid
 to the finest scale (long side ``resolution``, sides multiples of 8). W1, W2, W3 are single-level
 Haar DWTs (haar.py, pywt's convention) of that map and of its 1/2 and 1/4 area-downsamplings.
 Encoders Phi_1..3 (ResNet blocks; Phi_1, Phi_2 resample to the smallest grid by stride-2 convs)
-are summed (Eq. 4) into (mu, logvar); Z_wave = mu, 4 channels at 1/8 of the finest scale. The
+are summed (Eq. 4) into (mu, logvar); Z_wave = mu, 4 channels at 1/4 of the finest scale. The
 decoder (SMC residual blocks) predicts the finest-scale Haar bands; IDWT gives the depth. Global
 residual paths make the untrained AE equal to bicubic up-sampling of the 1/4-scale map, so what
 training adds is detail (model.py). Losses, crops/flips, checkpoint/resume: train.py. Held-out
@@ -28,7 +28,7 @@ from .train import TrainConfig
 @dataclass(frozen=True)
 class Params:
     resolution: int = 256
-    """Finest scale, long side in px (scales: resolution, /2, /4; Z_wave at /8)."""
+    """Finest scale, long side in px (scales: resolution, /2, /4; Z_wave at /4, as the paper's 64x64x4)."""
     fill: float = 1.0
     """Normalised value given to invalid pixels (valid depths span [-1, 1], near = -1)."""
     conf_min: float = 0.0
@@ -40,7 +40,7 @@ class Params:
     dec_blocks: int = 1
     """SMC residual blocks per resolution in the decoder."""
     skip: bool = True
-    """Global residual paths (init = bicubic of the 1/4-scale map; see model.py)."""
+    """Global residual paths (untrained AE = bicubic of the 1/2-scale map; see model.py)."""
     steps: int = 600
     """Training steps."""
     batch: int = 8

@@ -67,7 +67,8 @@ def build(depth_dir: Path, images_dir: Path | None, model_dir: Path, features_di
     m = metrics["mean"]
     log(f"held-out ({len(eval_views)} views): AE PSNR {m['ae_valid_psnr']:.2f} dB, high-band rel err "
         f"{m['ae_valid_high_rel_err']:.3f} | bicubic 1/4: {m['bicubic_valid_psnr']:.2f} dB, "
-        f"{m['bicubic_valid_high_rel_err']:.3f}")
+        f"{m['bicubic_valid_high_rel_err']:.3f} | bicubic 1/2: {m['bicubic2_valid_psnr']:.2f} dB, "
+        f"{m['bicubic2_valid_high_rel_err']:.3f}")
     scores = view_scores(views, images_dir)
     selected = select_views(ids, scores, select, select_k, select_ids)
 
@@ -75,7 +76,7 @@ def build(depth_dir: Path, images_dir: Path | None, model_dir: Path, features_di
     model_dir.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), model_dir / "model.pt")
     write_json(model_dir / "curve.json", curve)
-    config = {"model": model.config(), **{k: norm[k] for k in NORM_KEYS}, "latent_channels": 4, "stride": 8,
+    config = {"model": model.config(), **{k: norm[k] for k in NORM_KEYS}, "latent_channels": 4, "stride": 4,
               "train": asdict(train_cfg) if pretrained is None else None,
               "pretrained": str(pretrained) if pretrained is not None else None}
     write_json(model_dir / "index.json", {"schema": "wavelet_model", "weights": "model.pt", "config": config,

@@ -1,4 +1,4 @@
-"""Held-out reconstruction quality: the AE from Z_wave vs bicubic up-sampling of the 1/4-scale map.
+"""Held-out reconstruction quality: the AE from Z_wave vs bicubic up-sampling.
 
 Both reconstruct the normalised finest-scale map ([-1, 1], fill outside the object). Metrics are
 taken on the valid pixels ("valid") and on the valid pixels at least 4 px from an invalid one
@@ -6,8 +6,10 @@ taken on the valid pixels ("valid") and on the valid pixels at least 4 px from a
 - PSNR = 10 log10(2^2 / MSE) (peak-to-peak range 2 of the normalised depth);
 - high-band relative error = ||H(pred) - H(gt)|| / ||H(gt)|| over the LH, HL, HH Haar bands of the
   finest scale, on the 2x2 blocks that lie entirely inside the region.
-The bicubic baseline gets the 1/4-scale map (the paper's 64 px input for 256 px), which has as
-many numbers as Z_wave (4 channels at 1/8 scale), so beating it means the latent carries detail.
+Baselines: ``bicubic`` up-samples the 1/4-scale map (the paper's 64 px input for 256 px; the
+issue's bar), ``bicubic2`` the 1/2-scale map, which has as many numbers as Z_wave (4 channels at
+1/4 scale): beating bicubic2 means the learned latent/decoder add detail beyond the equal-size map
+(the untrained AE equals bicubic2, see model.py).
 """
 from __future__ import annotations
 
@@ -57,12 +59,12 @@ def evaluate(model: WaveletAE, views: list, device: str = "cpu") -> dict:
     per = []
     for v in views:
         ae = reconstruct(model, v.depth, device)
-        bc = bicubic(v.depth)
+        bc, bc2 = bicubic(v.depth), bicubic(v.depth, 2)
         row = {"id": v.id}
         for name, reg in (("valid", v.valid), ("interior", interior(v.valid))):
             if reg.sum() == 0:
                 continue
-            for meth, pred in (("ae", ae), ("bicubic", bc)):
+            for meth, pred in (("ae", ae), ("bicubic", bc), ("bicubic2", bc2)):
                 for k, val in scores(pred, v.depth, reg).items():
                     row[f"{meth}_{name}_{k}"] = float(val)
         per.append(row)

@@ -1,6 +1,6 @@
 """Frozen-encoder features Z_wave per view, view selection, and the wavelet_features artifact.
 
-Z_wave of a view is mu of the encoder on the whole normalised finest-scale map: [4, h1/8, w1/8]
+Z_wave of a view is mu of the encoder on the whole normalised finest-scale map: [4, h1/4, w1/4]
 float32, covering the whole image (feature pixel centres at ((u + .5) W / w - .5, (v + .5) H / h - .5)
 in image pixels). Features are written for every view; ``selected`` names the views the sdf stage
 should project: all of them, a given list, or the ``k`` best by the close-up score of data.py.
@@ -20,14 +20,14 @@ from .model import LATENT, WaveletAE
 
 @torch.no_grad()
 def encode_view(model: WaveletAE, depth: np.ndarray, device: str = "cpu") -> np.ndarray:
-    """depth [h1, w1] normalised -> Z_wave [4, h1/8, w1/8] float32."""
+    """depth [h1, w1] normalised -> Z_wave [4, h1/4, w1/4] float32."""
     x = torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None, None].to(device)
     return model.encode(x)[0][0].float().cpu().numpy()
 
 
 @torch.no_grad()
 def encoder_parts(model: WaveletAE, depth: np.ndarray, device: str = "cpu") -> list[np.ndarray]:
-    """The three mu_k = Phi_k(W_k)[:4] maps of one view, each [4, h1/8, w1/8] (for Figure 9)."""
+    """The three mu_k = Phi_k(W_k)[:4] maps of one view, each [4, h1/4, w1/4] (for Figure 9)."""
     x = torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None, None].to(device)
     return [p[0, :LATENT].cpu().numpy() for p in model.encode_parts(x)]
 
@@ -66,6 +66,6 @@ def write_features(folder: Path, model: WaveletAE, views: list, scores: dict[str
                         "map_width": int(v.depth.shape[1]), "map_height": int(v.depth.shape[0]),
                         "depth_lo": v.lo, "depth_hi": v.hi, "score": scores.get(v.id, 0.0)})
     idx = {"schema": "wavelet_features", "channels": LATENT, "features": entries, "selected": selected,
-           "stride": 8, **extra}
+           "stride": 4, **extra}
     write_json(folder / "index.json", idx)
     return idx

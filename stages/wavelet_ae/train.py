@@ -67,7 +67,7 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 
 def losses(pred: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
            cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """pred/target Haar bands [B, 4, h, w]; mu/logvar [B, 4, h/4, w/4] -> named loss terms."""
+    """pred/target Haar bands [B, 4, h, w]; mu/logvar [B, 4, h/2, w/2] -> named loss terms."""
     ll = (gaussian_blur(pred[:, :1], cfg.blur_sigma) - gaussian_blur(target[:, :1], cfg.blur_sigma)).abs().mean()
     d = pred[:, 1:] - target[:, 1:]
     eps = cfg.charbonnier_eps
@@ -166,11 +166,11 @@ def train(maps: list[np.ndarray], cfg: TrainConfig, ckpt_dir: Path | None = None
     t0, n0 = time.monotonic(), step
     for _ in progress(range(step, cfg.steps), "train"):
         x = sample_batch(tmaps, crop, cfg.batch, gen).to(device)  # [B, 1, c, c]
-        noise = torch.randn(cfg.batch, 4, crop // 8, crop // 8, generator=gen).to(device)
+        noise = torch.randn(cfg.batch, 4, crop // 4, crop // 4, generator=gen).to(device)
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         target = dwt(x)  # [B, 4, c/2, c/2]
-        mu, logvar = model.encode(x)  # [B, 4, c/8, c/8]
+        mu, logvar = model.encode(x)  # [B, 4, c/4, c/4]
         pred = model.decode_bands(mu + torch.exp(0.5 * logvar) * noise)  # [B, 4, c/2, c/2]
         terms = losses(pred, target, mu, logvar, cfg)
         loss = cfg.ll_weight * terms["ll"] + cfg.high_weight * terms["high"] + cfg.kl_weight * terms["kl"]

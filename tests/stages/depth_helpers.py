@@ -37,18 +37,19 @@ def ring_poses(n: int, dist: float = 2.6, elev_deg: float = 25.0) -> list[np.nda
     return poses
 
 
-def render(K: np.ndarray, pose: np.ndarray, w: int, h: int, backdrop: bool, ss: int = 3):
+def render(K: np.ndarray, pose: np.ndarray, w: int, h: int, backdrop: bool, ss: int = 2, sphere: bool = True):
     """(rgb [H, W, 3] uint8, z-depth [H, W] (0 = miss), sphere mask [H, W] bool) in the unit frame."""
     o_ = np.arange(ss) / ss + 0.5 / ss
     u, v = np.meshgrid((np.arange(w)[:, None] + o_[None]).ravel(), (np.arange(h)[:, None] + o_[None]).ravel())
-    depth, hit_s, X, col = _cast(K, pose, u.ravel(), v.ravel(), backdrop)
+    depth, hit_s, X, col = _cast(K, pose, u.ravel(), v.ravel(), backdrop, sphere)
     rgb = col.reshape(h, ss, w, ss, 3).mean((1, 3))
     uc, vc = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    d_c, hit_c, _, _ = _cast(K, pose, uc.ravel(), vc.ravel(), backdrop)
-    return (np.round(rgb * 255).astype(np.uint8), d_c.reshape(h, w).astype(np.float32), hit_c.reshape(h, w))
+    d_c, hit_c, _, _ = _cast(K, pose, uc.ravel(), vc.ravel(), backdrop, sphere)
+    fg = hit_c.reshape(h, w) if sphere else d_c.reshape(h, w) > 0
+    return np.round(rgb * 255).astype(np.uint8), d_c.reshape(h, w).astype(np.float32), fg
 
 
-def _cast(K, pose, u, v, backdrop):
+def _cast(K, pose, u, v, backdrop, sphere=True):
     R, t = pose[:3, :3], pose[:3, 3]
     d_cam = np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(K).T  # z = 1
     d = d_cam @ R
@@ -56,7 +57,7 @@ def _cast(K, pose, u, v, backdrop):
     b = d @ o
     a = (d * d).sum(1)
     disc = b * b - a * (o @ o - RADIUS ** 2)
-    ts = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    ts = np.where((disc > 0) & sphere, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
     hit_s = np.isfinite(ts) & (ts > 0)
     tp = np.where(np.abs(d[:, 2]) > 1e-9, (PLANE_Z - o[2]) / d[:, 2], np.inf)
     hit_p = backdrop & (tp > 0) & (~hit_s | (tp < ts))
@@ -68,27 +69,29 @@ def _cast(K, pose, u, v, backdrop):
 
 
 def make_scene(folder: Path, n_views: int = 8, size: int = 64, backdrop: bool = False, masks: bool = True,
-               world_scale: float = 2.5, world_shift=(0.3, -1.0, 2.0), gt_frame: bool = True) -> dict:
+               world_scale: float = 2.5, world_shift=(0.3, -1.0, 2.0), height: int | None = None,
+               sphere: bool = True, points_unit: np.ndarray | None = None, K: np.ndarray | None = None) -> dict:
     """Write images/, cameras/, points/, masks/ (optional), gt/ under folder; return the exact data
     (unit frame): {"ids", "K", "poses", "depths", "fg", "world_from_unit"}."""
     folder = Path(folder)
+    h = height or size
     f = 1.1 * size
-    K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    K = np.array([[f, 0, size / 2], [0, f, h / 2], [0, 0, 1.0]]) if K is None else K
     poses = ring_poses(n_views)
     ids = [f"v{i:03d}" for i in range(n_views)]
     imgs, depths, fgs = [], [], []
     for p in poses:
-        im, dep, fg = render(K, p, size, size, backdrop)
+        im, dep, fg = render(K, p, size, h, backdrop, sphere=sphere)
         imgs.append(im), depths.append(dep), fgs.append(fg)
     wfu = np.eye(4)
     wfu[:3, :3] *= world_scale
     wfu[:3, 3] = world_shift
-    cams = [Camera(i, size, size, K, cam_from_gt(p, wfu)) for i, p in zip(ids, poses)]  # rigid cam_from_world
+    cams = [Camera(i, size, h, K, cam_from_gt(p, wfu)) for i, p in zip(ids, poses)]  # rigid cam_from_world
     write_image_set(folder / "images", ids, imgs)
     write_camera_set(folder / "cameras", cams, wfu)
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(400, 3))
-    pts = pts / np.linalg.norm(pts, axis=1, keepdims=True) * RADIUS
+    pts = pts / np.linalg.norm(pts, axis=1, keepdims=True) * RADIUS if points_unit is None else points_unit
     pw = pts @ wfu[:3, :3].T + wfu[:3, 3]
     (folder / "points").mkdir(parents=True, exist_ok=True)
     write_ply(folder / "points" / "points.ply", pw, vertex_attrs={"track_length": np.full(len(pw), 3, np.int32)})
@@ -99,7 +102,7 @@ def make_scene(folder: Path, n_views: int = 8, size: int = 64, backdrop: bool = 
         for i, fg in zip(ids, fgs):
             write_mask(folder / "masks" / f"{i}.png", fg)
         write_json(folder / "masks" / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": [
-            {"id": i, "file": f"{i}.png", "width": size, "height": size} for i in ids]})
+            {"id": i, "file": f"{i}.png", "width": size, "height": h} for i in ids]})
     # GT in a third frame: gt_world = g * unit rotated + shift (depth scales by g).
     g = 0.7
     Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
@@ -108,7 +111,7 @@ def make_scene(folder: Path, n_views: int = 8, size: int = 64, backdrop: bool = 
     gfu[:3, 3] = [5.0, 0, -1]
     gt = folder / "gt"
     gt.mkdir(parents=True, exist_ok=True)
-    gt_cams = [Camera(i, size, size, K, cam_from_gt(p, gfu)) for i, p in zip(ids, poses)]
+    gt_cams = [Camera(i, size, h, K, cam_from_gt(p, gfu)) for i, p in zip(ids, poses)]
     write_camera_set(gt, gt_cams, np.eye(4))
     import os
     os.replace(gt / "index.json", gt / "cameras.json")
@@ -128,3 +131,49 @@ def cam_from_gt(cam_from_unit: np.ndarray, gt_from_unit: np.ndarray) -> np.ndarr
     M[:3, :3] = cam_from_unit[:3, :3] @ R_g.T
     M[:3, 3] = s * cam_from_unit[:3, 3] - M[:3, :3] @ c
     return M
+
+
+def synthetic_scene(folder: Path, obj: str = "vase", views: int = 40, resolution: int = 256, seed: int = 0,
+                    n_points: int = 4000) -> dict:
+    """Render a built-in synthetic object (stages.ingest.synthetic) and write its artifacts with EXACT
+    cameras: camera_set in the GT world frame with world_from_unit = (radius, centre), points = a random
+    subset of GT mesh vertices (world), masks = the object masks. Returns GT depth in the unit frame."""
+    from stages.ingest.synthetic import render_synthetic
+    sc = render_synthetic(obj, views=views, resolution=resolution, seed=seed)
+    folder = Path(folder)
+    wfu = np.eye(4)
+    wfu[:3, :3] *= sc.radius
+    wfu[:3, 3] = sc.center
+    h, w = sc.images.shape[1:3]
+    cams = [Camera(i, w, h, sc.K, M) for i, M in zip(sc.ids, sc.cam_from_world)]
+    write_image_set(folder / "images", list(sc.ids), list(sc.images))
+    write_camera_set(folder / "cameras", cams, wfu)
+    rng = np.random.default_rng(seed)
+    V = sc.vertices[rng.choice(len(sc.vertices), min(n_points, len(sc.vertices)), replace=False)]
+    (folder / "points").mkdir(parents=True, exist_ok=True)
+    write_ply(folder / "points" / "points.ply", V, vertex_attrs={"track_length": np.full(len(V), 3, np.int32)})
+    write_json(folder / "points" / "index.json", {"schema": "point_cloud", "file": "points.ply",
+                                                   "count": len(V), "frame": "world"})
+    (folder / "masks").mkdir(parents=True, exist_ok=True)
+    for i, m in zip(sc.ids, sc.masks):
+        write_mask(folder / "masks" / f"{i}.png", m)
+    write_json(folder / "masks" / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": [
+        {"id": i, "file": f"{i}.png", "width": w, "height": h} for i in sc.ids]})
+    (folder / "gt").mkdir(parents=True, exist_ok=True)
+    write_json(folder / "gt" / "index.json", {"schema": "gt", "available": False, "mesh": None, "cameras": None})
+    return {"ids": list(sc.ids), "depths": [d / sc.radius for d in sc.depth], "fg": list(sc.masks)}
+
+
+def depth_errors(maps: dict, gt: dict) -> dict:
+    """Median AbsRel over confident (>= 0.5) and over all foreground pixels, coverage, per the issue."""
+    conf, allr, cov = [], [], []
+    for i, fg, g in zip(gt["ids"], gt["fg"], gt["depths"]):
+        d, c = maps[i]
+        rel = np.where(d > 0, np.abs(d - g) / np.maximum(g, 1e-9), 1.0)
+        conf.append(rel[fg & (c >= 0.5)])
+        allr.append(rel[fg])
+        cov.append((c[fg] >= 0.5).sum())
+    n_fg = sum(int(f.sum()) for f in gt["fg"])
+    return {"median_absrel_confident": float(np.median(np.concatenate(conf))), "coverage": sum(cov) / n_fg,
+            "median_absrel_all_fg": float(np.median(np.concatenate(allr))),
+            "mean_absrel_all_fg": float(np.mean(np.concatenate(allr)))}

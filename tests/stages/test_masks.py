@@ -50,7 +50,7 @@ def test_dark_recipe_keeps_object_drops_black_table():
     im[50:55, 60:65] = 0                      # a dark spot inside the object (< 10 % of the image)
     im[5, 5] = 200                            # an isolated bright speck in the background
     bg = B.dark_background(im)
-    assert not bg[30:90, 40:120].any() and bg[:20].all() and bg[5, 5]
+    assert not bg[32:88, 42:118].any() and bg[:20].all() and bg[5, 5]  # closing rounds corners by ~2 px
     assert B.choose_background("auto", [im]) == "dark"
 
 
@@ -110,7 +110,7 @@ def _yolo(tmp_path, layout: str):
 
 @pytest.mark.parametrize("layout", ["v8", "v5"])
 def test_onnx_detector_letterbox_and_classes(tmp_path, layout):
-    det = OnnxDetector(_yolo(tmp_path, layout), ("person", "animal"), score_thr=0.3)
+    det = OnnxDetector(_yolo(tmp_path, layout), ("person", "animal"), score_thr=0.3, layout=layout)
     im = np.full((50, 100, 3), 255, np.uint8)  # r = 0.64, letterbox pad 16 px top and bottom
     out = det(im)
     assert [d.label for d in out] == ["person"]
@@ -219,9 +219,133 @@ def _unit(sc) -> np.ndarray:
 def test_multiview_check_flags_pasted_distractors_with_exact_depth():
     sc = _synthetic()
     cams = [Camera(i, 96, 96, sc.K, sc.cam_from_world[k]) for k, i in enumerate(sc.ids)]
-    tm = transient_masks(list(sc.images), cams, _unit(sc), depths=[d / sc.radius for d in sc.depth], side=96)
+    tm, _ = transient_masks(list(sc.images), cams, _unit(sc), depths=[d / sc.radius for d in sc.depth], side=96)
     obj = sc.masks & ~sc.distractor_masks
     over = sc.masks & sc.distractor_masks       # sprites in front of the object: other views see the object
     false_pos = sum((t & o).sum() for t, o in zip(tm, obj)) / obj.sum()
     recall = sum((t & o).sum() for t, o in zip(tm, over)) / max(1, over.sum())
     assert false_pos < 0.1 and recall > 0.6, (false_pos, recall)
+
+
+# -- the stage ----------------------------------------------------------------------------------
+def _scene_folders(tmp: Path, sc, with_K=True):
+    ids = list(sc.ids)
+    res = sc.images.shape[2]
+    idx = write_image_set(tmp / "images", ids, list(sc.images))
+    if with_K:  # sfm image_sets may carry K per image: the stage must keep it
+        for e in idx["images"]:
+            e["K"] = sc.K.tolist()
+        (tmp / "images" / "index.json").write_text(json.dumps(idx))
+    cams = [Camera(i, res, sc.images.shape[1], sc.K, sc.cam_from_world[k]) for k, i in enumerate(ids)]
+    write_camera_set(tmp / "cameras", cams, _unit(sc))
+    return ids
+
+
+def _ctx(tmp: Path, scene_dir: Path | None = None, scene_config=None):
+    return StageContext.for_test(tmp, inputs={"images": tmp / "images", "cameras": tmp / "cameras",
+                                              "scene": scene_dir or tmp / "scene"},
+                                 outputs=["masks", "images", "figures"], stage="masks", scene_dir=scene_dir,
+                                 scene_config=scene_config)
+
+
+def _validate(folder: Path, schema: str):
+    jsonschema = pytest.importorskip("jsonschema")
+    sch = json.loads((Path(__file__).resolve().parents[2] / "data_schemas" / f"{schema}.schema.json").read_text())
+    jsonschema.validate(json.loads((folder / "index.json").read_text()), sch)
+
+
+def test_stage_end_to_end_on_the_synthetic_distractor_scene(tmp_path):
+    sc = _synthetic()
+    ids = _scene_folders(tmp_path, sc)
+    ctx = _ctx(tmp_path)
+    M.run(ctx, M.Params(multiview=True, mv_side=96))
+    out = tmp_path / "out"
+    for name, schema in (("masks", "mask_set"), ("images", "image_set"), ("figures", "figures")):
+        _validate(out / name, schema)
+    midx = json.loads((out / "masks" / "index.json").read_text())
+    iidx = json.loads((out / "images" / "index.json").read_text())
+    assert [e["id"] for e in midx["masks"]] == ids == [e["id"] for e in iidx["images"]]
+    assert "K" in iidx["images"][0] and midx["background"] == "sky" and len(midx["distractors"]) == len(ids)
+    inter = union = fg_inter = fg_union = 0
+    for k, i in enumerate(ids):
+        d = read_mask(out / "masks" / f"{i}.distractors.png") > 127
+        fg = read_mask(out / "masks" / f"{i}.png")
+        assert fg.shape == (96, 96) and fg.dtype == np.uint8
+        gt_obj = sc.masks[k] & ~sc.distractor_masks[k]
+        inter += (d & sc.distractor_masks[k]).sum(); union += (d | sc.distractor_masks[k]).sum()
+        fg_inter += ((fg >= 128) & gt_obj).sum(); fg_union += ((fg >= 128) | gt_obj).sum()
+        im_in, im_out = sc.images[k], read_rgb(out / "images" / f"{i}.png")
+        assert np.array_equal(im_in[~d], im_out[~d])           # only distractor pixels are inpainted
+    assert inter / union > 0.3 and fg_inter / fg_union > 0.6, (inter / union, fg_inter / fg_union)
+    figs = json.loads((out / "figures" / "index.json").read_text())["figures"]
+    assert {f["file"] for f in figs} >= {"detections.png", "masks.png"}
+    assert all((out / "figures" / f["file"]).is_file() for f in figs)
+
+
+def test_user_masks_override_everything(tmp_path):
+    ims = [_textured(40, 60, k) for k in range(3)]
+    ids = ["000000_rgb", "000001_rgb", "000002_rgb"]
+    write_image_set(tmp_path / "images", ids, ims)
+    K = np.array([[50.0, 0, 30], [0, 50, 20], [0, 0, 1]])
+    write_camera_set(tmp_path / "cameras", [Camera(i, 60, 40, K, np.eye(4)) for i in ids], np.eye(4))
+    scene = tmp_path / "scene"
+    (scene / "my_masks").mkdir(parents=True)
+    for k in range(3):  # DTU-style names, at twice the resolution
+        m = np.zeros((80, 120), np.uint8)
+        m[20:60, 30 + k:90] = 255
+        write_mask(scene / "my_masks" / f"{k:03d}.png", m)
+    ctx = _ctx(tmp_path, scene, {"masks": "my_masks"})
+    M.run(ctx, M.Params())
+    m0 = read_mask(tmp_path / "out" / "masks" / "000000_rgb.png")
+    assert m0.shape == (40, 60) and m0[20, 30] == 255 and m0[5, 5] == 0
+    assert json.loads((tmp_path / "out" / "masks" / "index.json").read_text())["source"] == "user"
+    (scene / "my_masks" / "002.png").unlink()
+    with pytest.raises(StageInputError, match=r"no user mask for 1 view\(s\) \(000002_rgb\)"):
+        M.run(_ctx(tmp_path, scene, {"masks": "my_masks"}), M.Params())
+
+
+def test_bad_inputs_fail_first_in_one_line(tmp_path):
+    write_image_set(tmp_path / "images", ["a"], [_textured(20, 30)])
+    with pytest.raises(StageInputError, match="cameras.*has no index"):
+        M.run(_ctx(tmp_path), M.Params())
+    write_camera_set(tmp_path / "cameras", [Camera("a", 31, 20, np.eye(3), np.eye(4))], np.eye(4))
+    with pytest.raises(StageInputError, match="camera a is 31x20 but its image is 30x20"):
+        M.run(_ctx(tmp_path), M.Params())
+    write_camera_set(tmp_path / "cameras", [Camera("a", 30, 20, np.eye(3), np.eye(4))], np.eye(4))
+    with pytest.raises(StageInputError, match="give both ONNX files of the SAM pair"):
+        M.run(_ctx(tmp_path), M.Params(sam_encoder="/nonexistent.onnx"))
+    with pytest.raises(StageInputError, match="points outside the scene folder"):
+        M.run(_ctx(tmp_path), M.Params(detector_model="../x.onnx"))
+
+
+def test_onnx_detector_and_sam_run_through_the_stage(tmp_path):
+    enc, dec = _sam_pair(tmp_path)
+    det = _yolo(tmp_path, "v8")
+    im = np.full((50, 100, 3), 255, np.uint8)
+    im[:, :, 0] = np.arange(100, dtype=np.uint8)[None] + 100
+    write_image_set(tmp_path / "images", ["v0"], [im])
+    write_camera_set(tmp_path / "cameras", [Camera("v0", 100, 50, np.eye(3), np.eye(4))], np.eye(4))
+    summary = M.mask_scene(tmp_path / "images", tmp_path / "cameras", tmp_path / "m", tmp_path / "i", tmp_path / "f",
+                           M.Params(background="none", detector_layout="v8", dilate_px=0, feather_px=0),
+                           models={"detector_model": Path(det), "sam_encoder": Path(enc), "sam_decoder": Path(dec)})
+    assert summary["counts"] == [1]
+    d = read_mask(tmp_path / "m" / "v0.distractors.png") > 0
+    gt = np.zeros((50, 100), bool)
+    gt[round(11 / 0.64):round(21 / 0.64), round(22 / 0.64):round(42 / 0.64)] = True
+    assert _iou(d, gt) > 0.8
+    fg = read_mask(tmp_path / "m" / "v0.png")
+    assert not (fg[d] > 0).any() and (fg[~d] == 255).all()
+
+
+def test_real_photos_hog_people_and_sky(shared_data):
+    p = shared_data("sacre_coeur_hloc") / "images" / "02928139_3448003521.jpg"
+    import cv2
+    from stages.masks.core import process_view, ring_share  # noqa: F401
+    from stages.masks.detect import detect_hog
+    im = read_rgb(p)
+    im = cv2.resize(im, (im.shape[1] * 3 // 4, im.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA)
+    sky = B.sky_background(im)
+    assert 0.1 < sky[: im.shape[0] // 4].mean() and sky[-im.shape[0] // 4:].mean() < 0.01
+    dets = [d for d in detect_hog(im, 64) if ring_share(sky, d.box) <= 0.3]
+    people = [d for d in dets if d.box[1] > im.shape[0] * 0.55]  # the crowd on the steps
+    assert len(people) >= 3, dets

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def run_stage(tmp: Path, images: Path, params: sfm.Params, config: dict | None =
 def pose_errors(cams: list[Camera], gt: dict[str, Camera]) -> tuple[float, float, float]:
     """(median rotation error deg, median centre error, camera spread) after Sim(3) alignment to gt."""
     ce = np.array([c.center for c in cams])
-    cg = np.array([gt[c.id].center for c in cams])
+    cg = np.array([np.linalg.inv(gt[c.id].cam_from_world)[:3, 3] for c in cams])
     s, R, t, _ = robust_umeyama(ce, cg)
     rot = [rotation_error_deg(c.cam_from_world[:3, :3] @ R.T, gt[c.id].cam_from_world[:3, :3]) for c in cams]
     cen = np.linalg.norm(s * ce @ R.T + t - cg, axis=1)
@@ -98,23 +99,24 @@ def test_bounds_are_robust_to_outliers():
     np.testing.assert_allclose(u.world_from_unit @ [0, 0, 1, 1], [0, 0, 2, 1])
 
 
+@pytest.mark.slow  # ~10-20 s: SIFT + matching + pycolmap triangulation with the known poses
 def test_import_transforms_fox_subset(tmp_path, shared_data):
     root = shared_data("fox_instant_ngp")
-    names = ["0001.jpg", "0002.jpg", "0003.jpg", "0004.jpg", "0006.jpg", "0007.jpg"]
-    make_image_set(tmp_path / "in", [root / "images" / n for n in names], max_side=480)
+    names = ["0001.jpg", "0002.jpg", "0003.jpg", "0004.jpg"]
+    make_image_set(tmp_path / "in", [root / "images" / n for n in names], max_side=400)
     tj = json.loads((root / "transforms.json").read_text())
     tj["frames"] = [f for f in tj["frames"] if Path(f["file_path"]).name in names]
     scene = tmp_path / "scene"
     scene.mkdir()
     (scene / "transforms.json").write_text(json.dumps(tj))
-    cams, W, idx, _ = run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=480, num_threads=2),
+    cams, W, idx, _ = run_stage(tmp_path, tmp_path / "in", sfm.Params(max_num_features=1024, num_threads=2),
                                 {"poses": "import", "cameras": "transforms.json"}, scene)
     gt = {c.id: c for c in cf.load_cameras(root / "transforms.json")}
     assert [c.id for c in cams] == [n[:-4] for n in names] and idx["source"] == "import:transforms"
     for c in cams:
         np.testing.assert_allclose(c.cam_from_world, gt[c.id].cam_from_world, atol=1e-5)  # file: ~6 digits
-        np.testing.assert_allclose(c.center, gt[c.id].center, atol=1e-9)
-        assert abs(c.K[0, 0] - gt[c.id].K[0, 0] * 270 / 1080) < 0.02 * c.K[0, 0]  # scaled + undistorted pinhole
+        np.testing.assert_allclose(c.center, np.linalg.inv(gt[c.id].cam_from_world)[:3, 3], atol=1e-9)
+        assert abs(c.K[0, 0] - gt[c.id].K[0, 0] * 225 / 1080) < 0.02 * c.K[0, 0]  # scaled + undistorted pinhole
     # exports reproduce the camera_set
     for back in (cf.load_cameras(tmp_path / "out/cameras/transforms.json"),
                  cf.load_cameras(tmp_path / "out/cameras/colmap")):
@@ -132,7 +134,7 @@ def test_import_dtu_npz_honours_scale_mat(tmp_path, shared_data):
     make_image_set(tmp_path / "in", files)
     scene = tmp_path / "scene"
     scene.mkdir()
-    (scene / "cameras.npz").symlink_to(root / "cameras.npz")
+    shutil.copy(root / "cameras.npz", scene / "cameras.npz")  # 6 kB, into the test's tmp folder
     cams, W, idx, _ = run_stage(tmp_path, tmp_path / "in", sfm.Params(import_points="lookat"),
                                 {"poses": "import", "cameras": "cameras.npz"}, scene)
     raw = np.load(root / "cameras.npz")
@@ -150,3 +152,84 @@ def test_identical_images_is_one_clear_line(tmp_path, shared_data):
         run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=400, max_num_features=1024, num_threads=2))
     msg = str(e.value)
     assert "\n" not in msg and "of 5 images registered" in msg and "overlapping" in msg
+
+
+def test_mixed_unrelated_sets_is_one_clear_line(tmp_path, shared_data):
+    sets = [("fox_instant_ngp", ["0001.jpg", "0002.jpg", "0003.jpg"]), ("strecha_fountain_p11", ["0004.jpg", "0005.jpg", "0006.jpg"]),
+            ("sceaux_castle_openmvg", ["100_7100.JPG", "100_7101.JPG", "100_7102.JPG"])]
+    files = [shared_data(s) / "images" / n for s, ns in sets for n in ns]
+    make_image_set(tmp_path / "in", files, max_side=400)
+    with pytest.raises(StageInputError) as e:
+        run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=400, max_num_features=1024, num_threads=2))
+    msg = str(e.value)
+    assert "\n" not in msg and "of 9 images registered" in msg
+
+
+# -- slow: full SfM runs ------------------------------------------------------------------------
+def _report(name: str, idx: dict, errs: tuple, wall: float) -> None:
+    st = idx["stats"]
+    print(f"\n[{name}] registered {st['registered']}/{st['images']}, mean reprojection error "
+          f"{st['mean_reprojection_error_px']:.3f} px, median rot {errs[0]:.3f} deg, median centre "
+          f"{errs[1]:.4g} ({errs[1] / errs[2]:.3%} of spread), radius {idx['bounds']['radius']:.4g}, "
+          f"{idx['bounds']['points_inside_share']:.0%} points inside, wall {wall:.0f} s")
+
+
+@pytest.mark.slow
+def test_synthetic_demo_poses_and_resume(tmp_path):
+    from stages.ingest.synthetic import render_synthetic
+    sc = render_synthetic("vase", views=40, resolution=256, seed=0)
+    idx = write_image_set(tmp_path / "in", sc.ids, list(sc.images))
+    idx["images"] = [dict(e, K=sc.K.tolist()) for e in idx["images"]]
+    (tmp_path / "in" / "index.json").write_text(json.dumps(idx))
+    cams, W, cidx, wall = run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=2))
+    gt = {i: Camera(i, 256, 256, sc.K, M) for i, M in zip(sc.ids, sc.cam_from_world)}
+    errs = pose_errors(cams, gt)
+    _report("demo", cidx, errs, wall)
+    assert len(cams) >= 38 and errs[0] <= 0.2
+    for c in cams:  # known K is kept exactly (fixed PINHOLE, no undistortion)
+        np.testing.assert_allclose(c.K, sc.K, atol=1e-9)
+    # the object (GT centre, radius) lies inside the unit sphere
+    s = float(np.cbrt(np.linalg.det(W[:3, :3])))
+    ce = np.array([c.center for c in cams])
+    sa, Ra, ta, _ = robust_umeyama(ce, np.array([gt[c.id].center for c in cams]))
+    assert np.linalg.norm(sa * Ra @ W[:3, 3] + ta - sc.center) < 0.3 * sc.radius and sa * s > 0.8 * sc.radius
+    # resume: the database and model in the checkpoint folder are reused, nothing is re-extracted
+    ck = tmp_path / "checkpoints" / "colmap"
+    assert (ck / "database.db").exists() and (ck / "extract.done").exists()
+    shutil.rmtree(tmp_path / "out")
+    cams2, _, cidx2, wall2 = run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=2))
+    assert "extract_s" not in cidx2["stats"] and "match_s" not in cidx2["stats"] and wall2 < wall
+    np.testing.assert_allclose(cams2[0].cam_from_world, cams[0].cam_from_world, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_fox_sfm_against_instant_ngp_poses(tmp_path, shared_data):
+    root = shared_data("fox_instant_ngp")
+    make_image_set(tmp_path / "in", sorted((root / "images").glob("*.jpg")))
+    cams, W, idx, wall = run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=2))
+    errs = pose_errors(cams, {c.id: c for c in cf.load_cameras(root / "transforms.json")})
+    _report("fox", idx, errs, wall)
+    assert len(cams) >= 64 and errs[0] <= 1.0 and errs[1] <= 0.01 * errs[2]
+    assert len(idx["unregistered"]) == 67 - len(cams)
+
+
+@pytest.mark.slow
+def test_fountain_sfm_against_strecha_gt(tmp_path, shared_data):
+    root = shared_data("strecha_fountain_p11")
+    make_image_set(tmp_path / "in", sorted((root / "images").glob("*.jpg")))
+    cams, W, idx, wall = run_stage(tmp_path, tmp_path / "in", sfm.Params(refine_principal_point=True, num_threads=2))
+    errs = pose_errors(cams, {c.id: c for c in cf.load_cameras(root / "cameras.json")})
+    _report("fountain", idx, errs, wall)
+    assert len(cams) == 11 and errs[0] <= 0.3
+
+
+@pytest.mark.slow
+def test_sequential_matching_and_global_mapper_fox_frames(tmp_path, shared_data):
+    root = shared_data("fox_instant_ngp")
+    make_image_set(tmp_path / "in", sorted((root / "images").glob("*.jpg"))[:12], max_side=480)
+    cams, W, idx, wall = run_stage(tmp_path, tmp_path / "in", sfm.Params(matching="sequential", mapper="global",
+                                                                         max_num_features=2048, num_threads=2))
+    errs = pose_errors(cams, {c.id: c for c in cf.load_cameras(root / "transforms.json")})
+    _report("fox-12 sequential+global", idx, errs, wall)
+    assert idx["stats"]["options"]["matching"] == "sequential" and idx["stats"]["options"]["mapper"] == "global"
+    assert len(cams) >= 10 and errs[0] <= 2.0

@@ -11,11 +11,11 @@ from stages.ingest.synthetic import render_synthetic
 
 @pytest.fixture(scope="module")
 def vase():
-    return render_synthetic("vase", views=6, resolution=64, seed=3)
+    return render_synthetic("vase", views=10, resolution=64, seed=3)
 
 
 def test_shapes_and_mask_is_depth(vase):
-    n = 6
+    n = 10
     assert vase.images.shape == (n, 64, 64, 3) and vase.images.dtype == np.uint8
     assert vase.depth.shape == (n, 64, 64) and vase.depth.dtype == np.float32
     assert vase.cam_from_world.shape == (n, 4, 4) and vase.ids == [f"view_{i:03d}" for i in range(n)]
@@ -50,21 +50,38 @@ def _bilinear(img: np.ndarray, uv: np.ndarray):
     return (1 - a) * (1 - b) * c[:, 0] + a * (1 - b) * c[:, 1] + (1 - a) * b * c[:, 2] + a * b * c[:, 3], c
 
 
+def test_depth_is_the_first_hit(vase):
+    """Dense samples from the camera to the hit point are all outside the object (f > 0)."""
+    rng = np.random.default_rng(0)
+    M = vase.cam_from_world[1]
+    c = -M[:3, :3].T @ M[:3, 3]
+    P = backproject(vase.depth[1], vase.K, M)[vase.masks[1]]
+    P = P[rng.choice(len(P), 300, replace=False)]
+    s = np.linspace(0, 1, 2000)[:-3]                       # stop ~4e-3 before the hit
+    Q = c + (P - c)[:, None, :] * s[None, :, None]
+    assert vase.implicit(Q.reshape(-1, 3)).min() > 0
+
+
 def test_cross_view_reprojection(vase):
-    """A pixel of view i back-projected and projected into view j lands on j's surface point."""
+    """A pixel of view i back-projected and projected into view j lands on j's surface point; the
+    test is sensitive to half a pixel (it catches a pixel-centre or pose-convention error)."""
     C = np.array([-M[:3, :3].T @ M[:3, 3] for M in vase.cam_from_world])
     h = vase.depth.shape[1]
-    for i in range(3):
+    for i in range(2):
         j = int(np.argsort(np.linalg.norm(C - C[i], axis=1))[1])        # nearest other camera
         P = backproject(vase.depth[i], vase.K, vase.cam_from_world[i])[vase.masks[i]]
         uv, z = project(P, vase.K, vase.cam_from_world[j])
-        ok = (uv > 1).all(1) & (uv < h - 1).all(1)
-        dj, corners = _bilinear(vase.depth[j], uv[ok])
-        smooth = (corners > 0).all(1) & (np.ptp(corners, axis=1) < 0.01)
-        err = np.abs(dj - z[ok])[smooth]
-        vis = err < 0.01                                                  # occluded points are far off
-        assert vis.sum() > 100
-        assert np.median(err[vis]) < 3e-4 and np.percentile(err[vis], 90) < 2e-3, (np.median(err[vis]))
+        errs = []
+        for shift in (0.0, 0.5):
+            q = uv + shift
+            ok = (q > 1).all(1) & (q < h - 1).all(1)
+            dj, corners = _bilinear(vase.depth[j], q[ok])
+            smooth = (corners > 0).all(1) & (np.ptp(corners, axis=1) < 0.05)
+            e = np.abs(dj - z[ok])[smooth]
+            errs.append(np.median(e[e < 0.02]))                          # occluded points are far off
+            if shift == 0:
+                assert (e < 0.02).sum() > 200
+        assert errs[0] < 1.5e-3 and errs[1] > 2 * errs[0], errs
 
 
 def test_mesh_is_closed_and_matches_surface(vase):

@@ -1,0 +1,124 @@
+"""The ``gt`` artifact: synthetic GT (mesh, cameras, depth, masks) or a photo scene's GT mesh/cameras.
+
+Layout (schema ``gt``): ``index.json`` + ``mesh.ply`` + ``cameras.json`` (camera_set layout,
+world_from_unit = identity) + ``depth/<id>.exr`` (z-depth, world units, 0 = background) +
+``masks/<id>.png`` (object foreground 255) + ``distractor_masks/<id>.png`` (synthetic clutter, 255).
+Everything lives in the GT world frame; ``radius``/``center`` are the GT mesh's bounding sphere
+about its bounding-box centre.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from runner.context import StageInputError
+from stages.common.cameras import Camera
+from stages.common.io import read_ply, write_exr, write_json, write_mask, write_ply
+
+
+def _cameras_json(path: Path, cams: list[Camera]) -> None:
+    write_json(path, {"schema": "camera_set", "convention": "opencv", "world_from_unit": np.eye(4).tolist(),
+                      "cameras": [{"id": c.id, "width": int(c.width), "height": int(c.height),
+                                   "K": np.asarray(c.K, float).tolist(),
+                                   "cam_from_world": np.asarray(c.cam_from_world, float).tolist()} for c in cams]})
+
+
+def bounding(vertices: np.ndarray) -> tuple[list, float]:
+    c = (vertices.min(0) + vertices.max(0)) / 2
+    return c.tolist(), float(np.linalg.norm(vertices - c, axis=1).max())
+
+
+def write_no_gt(out: Path) -> dict:
+    idx = {"schema": "gt", "available": False, "mesh": None, "cameras": None, "depths": None,
+           "masks": None, "radius": None, "center": None}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_json(Path(out) / "index.json", idx)
+    return idx
+
+
+def write_synthetic_gt(out: Path, sc) -> dict:
+    """GT of a rendered ``SyntheticScene`` (see synthetic.py)."""
+    out = Path(out)
+    for sub in ("depth", "masks", "distractor_masks"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    write_ply(out / "mesh.ply", sc.vertices, sc.faces)
+    h, w = sc.depth.shape[1:]
+    _cameras_json(out / "cameras.json", [Camera(i, w, h, sc.K, M) for i, M in zip(sc.ids, sc.cam_from_world)])
+    depths, masks, dmasks = [], [], []
+    for k, i in enumerate(sc.ids):
+        write_exr(out / "depth" / f"{i}.exr", sc.depth[k])
+        write_mask(out / "masks" / f"{i}.png", sc.masks[k])
+        write_mask(out / "distractor_masks" / f"{i}.png", sc.distractor_masks[k])
+        depths.append({"id": i, "file": f"depth/{i}.exr"})
+        masks.append({"id": i, "file": f"masks/{i}.png"})
+        dmasks.append({"id": i, "file": f"distractor_masks/{i}.png"})
+    idx = {"schema": "gt", "available": True, "source": "synthetic", "object": sc.object, "units": "world",
+           "mesh": "mesh.ply", "cameras": "cameras.json", "depths": depths, "masks": masks,
+           "distractor_masks": dmasks, "background": sc.background,
+           "radius": float(sc.radius), "center": np.asarray(sc.center, float).tolist()}
+    write_json(out / "index.json", idx)
+    return idx
+
+
+def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices [N, 3] and fan-triangulated faces [F, 3] of a Wavefront OBJ (v / f lines only)."""
+    verts, faces = [], []
+    with open(path, errors="replace") as fh:
+        for line in fh:
+            t = line.split()
+            if not t:
+                continue
+            if t[0] == "v":
+                verts.append([float(x) for x in t[1:4]])
+            elif t[0] == "f":
+                idx = [int(x.split("/")[0]) for x in t[1:]]
+                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+                faces += [[idx[0], idx[j], idx[j + 1]] for j in range(1, len(idx) - 1)]
+    return np.array(verts, float).reshape(-1, 3), np.array(faces, np.int64).reshape(-1, 3)
+
+
+def load_gt_mesh(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read and validate a GT mesh (PLY or OBJ); a PLY point cloud (no faces) is accepted."""
+    what = f"scene.yaml gt_mesh {path.name}"
+    if not path.is_file():
+        raise StageInputError(f"{what}: file not found; put the GT mesh inside the scene folder")
+    try:
+        if path.suffix.lower() == ".obj":
+            V, F = read_obj(path)
+        elif path.suffix.lower() == ".ply":
+            V, F, _ = read_ply(path)
+        else:
+            raise StageInputError(f"{what}: unsupported format {path.suffix!r}; use .ply or .obj")
+    except (ValueError, IndexError, OSError) as e:
+        raise StageInputError(f"{what}: cannot be read ({e}); export it as binary or ASCII PLY") from None
+    if len(V) < 4 or not np.isfinite(V).all():
+        raise StageInputError(f"{what}: needs at least 4 finite vertices (has {len(V)}); check the export")
+    if F is not None and len(F) and (F.min() < 0 or F.max() >= len(V)):
+        raise StageInputError(f"{what}: face indices out of range; re-export the mesh")
+    return V, (F if F is not None and len(F) else None)
+
+
+def write_photo_gt(out: Path, mesh: Path | None, cameras: list[Camera] | None, log: logging.Logger) -> dict:
+    """GT from scene.yaml ``gt_mesh`` / ``gt_cameras`` (already resolved and loaded by the caller)."""
+    if mesh is None and not cameras:
+        return write_no_gt(out)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    idx = {"schema": "gt", "available": True, "source": "scene.yaml", "mesh": None, "cameras": None,
+           "depths": None, "masks": None, "radius": None, "center": None}
+    if mesh is not None:
+        V, F = load_gt_mesh(mesh)
+        write_ply(out / "mesh.ply", V, F)
+        idx.update(mesh="mesh.ply", mesh_faces=int(0 if F is None else len(F)), mesh_vertices=len(V))
+        idx["center"], idx["radius"] = bounding(V)
+        log.info("GT mesh %s: %d vertices, %d faces", mesh.name, len(V), idx["mesh_faces"])
+    if cameras:
+        _cameras_json(out / "cameras.json", cameras)
+        idx["cameras"] = "cameras.json"
+        # the camera centres' spread (not the object's radius, which needs a mesh)
+        idx["cameras_center"], idx["cameras_radius"] = bounding(np.array([c.center for c in cameras]))
+        log.info("GT cameras: %d", len(cameras))
+    write_json(out / "index.json", idx)
+    return idx

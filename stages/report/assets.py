@@ -1,0 +1,101 @@
+"""Report assets: input thumbnails, copied stage figures and normal-shaded mesh renders.
+
+Each helper writes under ``assets`` and returns paths relative to the page (``assets/...``)."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from stages.common.io import read_index, read_json, read_ply, read_rgb, write_rgb
+from stages.common.render import orbit_views, render_normals, up_from_cameras
+
+
+def thumbnails(images_dir: Path, assets: Path, max_count: int, size: int) -> list[dict]:
+    """Downscaled copies of up to ``max_count`` input images (evenly picked) -> [{file, id}]."""
+    import cv2
+    idx = read_index(images_dir)
+    ims = idx.get("images", [])
+    pick = np.unique(np.linspace(0, len(ims) - 1, min(max_count, len(ims))).round().astype(int)) if ims else []
+    out = []
+    (assets / "inputs").mkdir(parents=True, exist_ok=True)
+    for i in pick:
+        e = ims[i]
+        rgb = read_rgb(Path(images_dir) / e["file"])
+        s = size / max(rgb.shape[:2])
+        if s < 1:
+            rgb = cv2.resize(rgb, (max(1, round(rgb.shape[1] * s)), max(1, round(rgb.shape[0] * s))),
+                             interpolation=cv2.INTER_AREA)
+        name = f"inputs/{e['id']}.png"
+        write_rgb(assets / name, rgb)
+        out.append({"file": f"assets/{name}", "id": e["id"]})
+    return out
+
+
+def copy_figures(stage: str, fig_dir: Path, assets: Path) -> list[dict]:
+    """Copy a figures artifact's PNGs into assets/<stage>/ -> [{file, title, caption}]; files the
+    index lists but that are missing are skipped (a broken image never reaches the page)."""
+    idx = read_index(fig_dir)
+    out = []
+    for i, e in enumerate(idx.get("figures", [])):
+        src = Path(fig_dir) / e["file"]
+        if not src.is_file() or src.suffix.lower() not in (".png", ".jpg", ".jpeg", ".svg"):
+            continue
+        name = f"{stage}/{i:02d}_{Path(e['file']).name}"
+        (assets / stage).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, assets / name)
+        out.append({"file": f"assets/{name}", "title": e.get("title", ""), "caption": e.get("caption", "")})
+    return out
+
+
+def _mesh(folder: Path, name: str | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    if name is None:
+        idx = read_index(folder)
+        name = idx.get("file", "mesh.ply")
+    p = Path(folder) / name
+    if not p.is_file():
+        return None
+    v, f, _ = read_ply(p)
+    return (v, f) if f is not None and len(f) else None
+
+
+def mesh_renders(assets: Path, mesh_dir: Path | None, gt_dir: Path | None, gt_from_rec: np.ndarray | None,
+                 n_views: int, size: int, mode: str) -> list[dict]:
+    """Render the reconstruction (mapped into the GT frame when ``gt_from_rec`` is known) and the
+    GT mesh from the same ``n_views`` orbit views -> [{"file", "gt_file"|None, "view"}]."""
+    rec = _mesh(mesh_dir) if mesh_dir is not None else None
+    gt = None
+    up = None
+    if gt_dir is not None:
+        gi = read_index(gt_dir)
+        if gi.get("available") and gi.get("mesh"):
+            gt = _mesh(gt_dir, gi["mesh"])
+        if gi.get("available") and gi.get("cameras"):
+            cams = read_json(Path(gt_dir) / gi["cameras"])["cameras"]
+            up = up_from_cameras([np.array(c["cam_from_world"]) for c in cams])
+    if rec is None and gt is None:
+        return []
+    if rec is not None and gt is not None and gt_from_rec is not None:
+        M = np.asarray(gt_from_rec, dtype=np.float64)
+        rec = (rec[0] @ M[:3, :3].T + M[:3, 3], rec[1])
+    elif rec is not None and gt is not None:
+        gt = None                                  # frames unknown to agree: no side-by-side
+    ref = gt[0] if gt is not None else rec[0]
+    lo, hi = ref.min(0), ref.max(0)
+    center = (lo + hi) / 2
+    radius = float(np.linalg.norm(ref - center, axis=1).max())
+    views = orbit_views(center, radius, n_views, width=size, height=size, up=up)
+    (assets / "renders").mkdir(parents=True, exist_ok=True)
+    out = []
+    for k, v in enumerate(views):
+        item = {"view": k, "file": None, "gt_file": None}
+        for key, mesh, tag in (("file", rec, "mesh"), ("gt_file", gt, "gt")):
+            if mesh is not None:
+                name = f"renders/{tag}_{k}.png"
+                write_rgb(assets / name, render_normals(mesh[0], mesh[1], v.K, v.cam_from_world,
+                                                        v.width, v.height, mode=mode))
+                item[key] = f"assets/{name}"
+        out.append(item)
+    return out
+

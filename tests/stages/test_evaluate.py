@@ -1,0 +1,284 @@
+"""evaluate: exact-answer tests of distances, DTU/T&T metrics, Sim(3)+ICP alignment, pose and depth
+errors, and the stage run on a tiny posed scene built from an icosphere."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from runner.context import StageContext, StageInputError
+from stages.common.align import similarity_matrix
+from stages.common.cameras import Camera, write_camera_set
+from stages.common.io import write_exr, write_json, write_mask, write_ply
+from stages.common.render import orbit_views, rasterize
+from stages.evaluate import Params, evaluate, run
+from stages.evaluate.align import icp_refine, transform
+from stages.evaluate.distances import (brute_force_distance, closest_point_on_triangles, closest_points,
+                                       mesh_distance, radius_thin, sample_surface)
+from stages.evaluate.geometry import compare_meshes
+from stages.evaluate.poses import camera_alignment, match_cameras, pose_errors
+
+FAST = dict(spacing_rel=0.02, max_dist_rel=0.1)
+
+
+def icosphere(level: int = 3, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Subdivided icosahedron on a sphere: (vertices [N, 3], outward faces [F, 3])."""
+    t = (1 + 5 ** 0.5) / 2
+    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
+                  [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
+    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    for _ in range(level):
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
+        ue, inv = np.unique(e, axis=0, return_inverse=True)
+        mid = v[ue].mean(1)
+        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+        m = inv.reshape(3, -1).T + len(v)
+        v = np.concatenate([v, mid])
+        a, b, c = f.T
+        ab, bc, ca = m.T
+        f = np.concatenate([np.stack(x, 1) for x in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))])
+    return v * radius, f
+
+
+def test_point_triangle_distance_matches_independent_reference():
+    rng = np.random.default_rng(0)
+    A, B, C = rng.normal(size=(3, 20000, 3))
+    P = rng.normal(size=(20000, 3)) * 2
+    d = np.linalg.norm(P - closest_point_on_triangles(P, A, B, C), axis=1)
+    n = np.cross(B - A, C - A)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = ((P - A) * n).sum(1)
+    X = P - h[:, None] * n
+    inside = np.all([((np.cross(E - S, X - S)) * n).sum(1) >= 0 for S, E in ((A, B), (B, C), (C, A))], 0)
+
+    def seg(S, E):
+        t = np.clip(((P - S) * (E - S)).sum(1) / ((E - S) ** 2).sum(1), 0, 1)
+        return np.linalg.norm(P - (S + (E - S) * t[:, None]), axis=1)
+    ref = np.where(inside, np.abs(h), np.minimum(np.minimum(seg(A, B), seg(B, C)), seg(C, A)))
+    assert np.abs(d - ref).max() < 1e-9
+
+
+def test_mesh_distance_equals_brute_force_and_caps():
+    v, f = icosphere(2)
+    rng = np.random.default_rng(1)
+    P = rng.normal(size=(1500, 3)) * rng.random((1500, 1)) * 1.6
+    ref = brute_force_distance(P, v, f)
+    d = mesh_distance(P, v, f, cap=10.0)
+    assert np.abs(d - ref).max() < 1e-6 * ref.max()      # vcglib returns float32 distances
+    d2 = mesh_distance(P, v, f, cap=0.2)
+    near = ref < 0.2 - 1e-6
+    assert np.abs(d2[near] - ref[near]).max() < 1e-7 and np.all(np.isinf(d2[ref > 0.2 + 1e-6]))
+    q, dq = closest_points(P[near], v, f, cap=0.2)
+    assert np.allclose(np.linalg.norm(P[near] - q, axis=1), ref[near], atol=1e-9)
+
+
+def test_radius_thinning_is_dtu_sequential_order():
+    rng = np.random.default_rng(2)
+    y = rng.random((2000, 3))
+    kept = radius_thin(y, 0.06, np.random.default_rng(5))
+    prio = np.random.default_rng(5).permutation(len(y))
+    from scipy.spatial import cKDTree
+    tree, alive, seq = cKDTree(y), np.ones(len(y), bool), []
+    for i in np.argsort(prio):
+        if alive[i]:
+            seq.append(i)
+            alive[tree.query_ball_point(y[i], 0.06)] = False
+    assert np.array_equal(np.sort(seq), kept)
+    assert cKDTree(y[kept]).query(y[kept], k=2)[0][:, 1].min() > 0.06
+
+
+def test_identical_meshes_give_zero_and_f1_one():
+    v, f = icosphere(4)
+    m, _ = compare_meshes(v, f, v, f, 1.0, **FAST)
+    assert m["chamfer_rel"] < 1e-4 * 1e-2      # GT-vs-GT floor far below 0.01% of the radius
+    assert m["f1"] == 1.0 and m["fscore"]["0.01"]["f1"] == 1.0
+
+
+@pytest.mark.parametrize("e", [0.004, 0.02])
+def test_scaled_sphere_chamfer_is_e_r(e):
+    v, f = icosphere(4, radius=2.0)
+    m, _ = compare_meshes(v * (1 + e), f, v, f, 2.0, **FAST)
+    # faces of a level-4 icosphere sit at ~0.99 r: the offset between the two is e * 0.99 r
+    assert m["chamfer"] == pytest.approx(e * 2.0, rel=0.02)
+    assert m["accuracy"] == pytest.approx(m["completeness"], rel=0.02)
+    expect_f1 = 1.0 if e * 2.0 * 0.995 < 0.005 * 2.0 else 0.0
+    assert m["f1"] == expect_f1
+
+
+def test_half_missing_mesh_hurts_completeness_not_accuracy():
+    v, f = icosphere(4)
+    top = f[v[f].mean(1)[:, 2] > 0]
+    m, _ = compare_meshes(v, top, v, f, 1.0, **FAST)
+    assert m["accuracy"] < 1e-9 and m["precision"] == 1.0
+    # DTU drops distances beyond max_dist (0.1 r): only the band near the cut counts ...
+    assert m["completeness"] > 0.003 and 0.45 < m["recall"] < 0.56
+    assert 0.4 < m["completeness_outlier_share"] < 0.5
+    # ... while the clamped variant charges every missing point max_dist
+    assert m["chamfer_clamped_rel"] == pytest.approx(0.5 * (0.1 * m["completeness_outlier_share"]
+                                                            + m["completeness"] * (1 - m["completeness_outlier_share"])), rel=1e-6)
+
+
+def _posed_cameras(n=10, radius=1.0, size=96):
+    views = orbit_views(np.zeros(3), radius, n, width=size, height=size, elevation_deg=25)
+    views += orbit_views(np.zeros(3), radius, n // 2, width=size, height=size, elevation_deg=-30)
+    return [Camera(f"v{i:02d}", v.width, v.height, v.K, v.cam_from_world) for i, v in enumerate(views)]
+
+
+def _move(cams, S):
+    """Cameras expressed in the frame x' = S^-1 x (S: gt_from_rec similarity)."""
+    s = np.cbrt(np.linalg.det(S[:3, :3]))
+    out = []
+    for c in cams:
+        M = c.cam_from_world @ S
+        M[:3, :] /= 1.0
+        R = M[:3, :3] / s
+        t = M[:3, 3] / s
+        E = np.eye(4)
+        E[:3, :3], E[:3, 3] = R, t
+        out.append(Camera(c.id, c.width, c.height, c.K, E))
+    return out
+
+
+def _known_sim3():
+    from stages.evaluate.align import _rodrigues
+    return similarity_matrix(1.7, _rodrigues(np.array([0.3, -0.5, 0.2])), np.array([0.4, -1.0, 2.0]))
+
+
+def test_sim3_from_cameras_recovers_known_transform_and_pose_errors():
+    gt = _posed_cameras()
+    S = _known_sim3()
+    est = _move(gt, S)
+    rng = np.random.default_rng(3)
+    # one wild camera: the trimmed fit must ignore it
+    bad = est[0].cam_from_world.copy()
+    bad[:3, 3] += 0.7
+    est[0] = Camera(est[0].id, est[0].width, est[0].height, est[0].K, bad)
+    pairs = match_cameras(est, gt)
+    M, inl = camera_alignment(pairs)
+    assert np.abs(M - S).max() < 1e-8 and not inl[0]
+    pe = pose_errors(pairs, M, 1.0)
+    assert pe["rot_deg_median"] < 1e-6 and pe["center_err_rel_median"] < 1e-8
+    assert pe["views"][0]["center_err_rel"] > 0.1
+    del rng
+
+
+def test_icp_recovers_small_rigid_offset():
+    v, f = icosphere(3)
+    v = v * np.array([1.0, 0.8, 0.6])            # an ellipsoid so rotations are observable
+    from stages.evaluate.align import _rodrigues
+    D = similarity_matrix(1.0, _rodrigues(np.array([0.02, -0.015, 0.01])), np.array([0.01, -0.02, 0.015]))
+    pts, _ = sample_surface(v, f, 3000, np.random.default_rng(4))
+    rec_pts = transform(pts, np.linalg.inv(D))      # reconstruction frame = GT moved by D^-1
+    M, info = icp_refine(rec_pts, v, f, np.eye(4), max_dist=0.2, iters=40)
+    assert np.abs(M - D).max() < 2e-4, (M, D)
+    assert info["rms_after"] < 1e-3 < info["rms_before"]
+
+
+def _scene(tmp, S, prior_noise=0.0, with_mesh=True):
+    """GT folder (mesh, cameras, depth, masks) + estimated cameras/depth/mesh in a rec frame."""
+    v, f = icosphere(4, radius=0.5)
+    v = v * np.array([1.0, 0.9, 0.7])
+    gt_cams = _posed_cameras(radius=0.5)
+    gt = tmp / "gt"
+    gt.mkdir()
+    write_ply(gt / "mesh.ply", v, f)
+    write_camera_set(gt, gt_cams, np.eye(4))
+    (gt / "index.json").rename(gt / "cameras.json")
+    dep, msk = [], []
+    est_cams = _move(gt_cams, S)
+    wfu = similarity_matrix(2.0, np.eye(3), np.array([0.1, 0.2, 0.3]))   # unit -> rec world
+    ddir = tmp / "depth"
+    ddir.mkdir()
+    entries = []
+    rng = np.random.default_rng(6)
+    s = np.cbrt(np.linalg.det(S[:3, :3]))
+    for c in gt_cams:
+        _, _, z = rasterize(v, f, c.K, c.cam_from_world, c.width, c.height)
+        z = np.where(np.isfinite(z), z, 0).astype(np.float32)
+        write_exr(gt / f"{c.id}_depth.exr", z)
+        write_mask(gt / f"{c.id}_mask.png", z > 0)
+        dep.append({"id": c.id, "file": f"{c.id}_depth.exr"})
+        msk.append({"id": c.id, "file": f"{c.id}_mask.png"})
+        prior = z / s / 2.0 * (1 + prior_noise * rng.standard_normal(z.shape))
+        conf = np.where(np.arange(z.size).reshape(z.shape) % 4 == 0, 0.2, 0.9).astype(np.float32)
+        write_exr(ddir / f"{c.id}.exr", prior.astype(np.float32))
+        write_exr(ddir / f"{c.id}_conf.exr", conf)
+        entries.append({"id": c.id, "depth": f"{c.id}.exr", "confidence": f"{c.id}_conf.exr",
+                        "width": c.width, "height": c.height})
+    write_json(ddir / "index.json", {"schema": "depth_set", "frame": "unit", "units": "unit sphere",
+                                     "depths": entries})
+    write_json(gt / "index.json", {"schema": "gt", "available": True, "mesh": "mesh.ply",
+                                   "cameras": "cameras.json", "depths": dep, "masks": msk,
+                                   "radius": 0.5, "center": [0, 0, 0]})
+    write_camera_set(tmp / "cams", est_cams, wfu)
+    mdir = tmp / "mesh"
+    mdir.mkdir()
+    write_ply(mdir / "mesh.ply", transform(v, np.linalg.inv(S)), f)
+    write_json(mdir / "index.json", {"schema": "mesh", "file": "mesh.ply", "frame": "world",
+                                     "vertices": len(v), "faces": len(f)})
+    inputs = {"gt": gt, "cameras": tmp / "cams", "depth": ddir, "mesh": mdir if with_mesh else None,
+              "sdf": None, "masks": None}
+    return inputs
+
+
+def test_stage_on_posed_scene_aligns_and_scores_perfectly(tmp_path):
+    inputs = _scene(tmp_path, _known_sim3())
+    ctx = StageContext.for_test(tmp_path, inputs=inputs, outputs=["metrics", "figures"])
+    run(ctx, Params(spacing_rel=0.02, icp_points=3000))
+    m = json.loads((tmp_path / "out/metrics/metrics.json").read_text())
+    assert m["has_gt"] and m["alignment"]["mode"] == "cameras+icp"
+    assert np.abs(np.array(m["gt_from_rec"]) - _known_sim3()).max() < 1e-6
+    assert m["chamfer_rel"] < 1e-6 and m["f1"] == 1.0
+    assert m["pose"]["rot_deg_max"] < 1e-5
+    d = m["depth"]
+    assert d["absrel_median"] < 1e-5 and d["coverage"] == pytest.approx(0.75, abs=0.01)
+    assert d["absrel_all_median"] < 1e-5
+    figs = json.loads((tmp_path / "out/figures/index.json").read_text())["figures"]
+    assert {g["file"] for g in figs} >= {"distance_hist.png", "error_points.png", "pose_errors.png"}
+    assert all((tmp_path / "out/figures" / g["file"]).stat().st_size > 1000 for g in figs)
+
+
+def test_depth_block_measures_prior_noise(tmp_path):
+    inputs = _scene(tmp_path, _known_sim3(), prior_noise=0.01, with_mesh=False)
+    m = evaluate(inputs["gt"], tmp_path / "m", tmp_path / "f", Params(), cameras=inputs["cameras"],
+                 depth=inputs["depth"])
+    # |N(0, 0.01)| has median 0.01 * 0.6745 and mean 0.01 * 0.7979
+    assert m["depth"]["absrel_median"] == pytest.approx(0.006745, rel=0.05)
+    assert m["depth"]["absrel_mean"] == pytest.approx(0.007979, rel=0.05)
+    assert m["chamfer"] is None and m["has_gt"] is True
+
+
+def test_no_gt_writes_nulls(tmp_path):
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    write_json(gt / "index.json", {"schema": "gt", "available": False, "mesh": None, "cameras": None})
+    m = evaluate(gt, tmp_path / "m", tmp_path / "f")
+    assert m["has_gt"] is False and all(m[k] is None for k in ("chamfer", "f1", "chamfer_rel", "pose"))
+    assert json.loads((tmp_path / "f/index.json").read_text())["figures"] == []
+
+
+def test_explicit_camera_alignment_without_gt_cameras_fails_clearly(tmp_path):
+    inputs = _scene(tmp_path, _known_sim3())
+    idx = json.loads((inputs["gt"] / "index.json").read_text())
+    idx["cameras"] = None
+    write_json(inputs["gt"] / "index.json", idx)
+    with pytest.raises(StageInputError, match="evaluate.align"):
+        evaluate(inputs["gt"], tmp_path / "m", tmp_path / "f", Params(align="cameras"),
+                 cameras=inputs["cameras"], mesh=inputs["mesh"])
+
+
+@pytest.mark.slow
+def test_one_million_points_timing():
+    v, f = icosphere(6)
+    P, _ = sample_surface(v, f, 1_000_000, np.random.default_rng(0))
+    P += np.random.default_rng(1).normal(size=P.shape) * 0.002
+    t0 = time.monotonic()
+    d = mesh_distance(P, v, f, cap=0.1)
+    dt = time.monotonic() - t0
+    print(f"1M point-to-surface distances on {len(f)} faces: {dt:.1f} s")
+    assert np.isfinite(d).all() and dt < 60

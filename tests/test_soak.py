@@ -1,0 +1,139 @@
+"""Kill soak (``make soak``; slow): SIGKILL the runner at >= 20 moments spread over all stages of a
+small demo (including mid-checkpoint-write and mid-publish), resume each time, and check that no
+published output is ever partial and the final outputs match an uninterrupted run."""
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from data_schemas.payload import check_artifact
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE = """source: synthetic
+object: vase
+views: 16
+resolution: 128
+seed: 0
+params:
+  wavelet_ae: {steps: 120, checkpoint_every: 20}
+  sdf: {iterations: 240, rays: 256, checkpoint_every: 20}
+  mesh: {resolution: 96}
+"""
+TRAINING = {"wavelet_ae", "sdf"}
+N_KILLS = int(os.environ.get("SOAK_KILLS", "20"))
+
+
+def _env(tmp: Path, runs: str, pause: float = 0.0) -> dict:
+    env = dict(os.environ)
+    env.update(RUNNER_RUNS_DIR=str(tmp / runs), RUNNER_SCENES_DIR=str(tmp / "scenes"), RUNNER_NO_TQDM="1")
+    if pause:
+        env["RUNNER_TEST_PUBLISH_PAUSE"] = str(pause)
+    return env
+
+
+def _run(tmp: Path, runs: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "runner", "run", "soak"], cwd=REPO, env=_env(tmp, runs),
+                          capture_output=True, text=True, timeout=1800)
+
+
+def _check_published(runs: Path) -> list[str]:
+    """Every stage folder with a receipt holds complete, valid outputs matching the receipt."""
+    problems = []
+    for d in sorted(p for p in runs.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        rec_path = d / "_stage.json"
+        if not rec_path.exists():
+            continue
+        rec = json.loads(rec_path.read_text())
+        for name, o in rec["outputs"].items():
+            try:
+                check_artifact(d / name, o["schema"], f"{d.name}.{name}")
+            except Exception as e:  # noqa: BLE001
+                problems.append(f"{d.name}.{name}: {e}")
+    return problems
+
+
+@pytest.mark.slow
+def test_kill_soak(tmp_path):
+    (tmp_path / "scenes/soak").mkdir(parents=True)
+    (tmp_path / "scenes/soak/scene.yaml").write_text(SCENE)
+    ref = _run(tmp_path, "ref")
+    assert ref.returncode == 0, ref.stdout + ref.stderr
+    ref_runs = tmp_path / "ref/soak"
+    stages = [s for s in json.loads(subprocess.run(
+        [sys.executable, "-m", "runner", "status", "soak", "--json"], cwd=REPO, env=_env(tmp_path, "ref"),
+        capture_output=True, text=True).stdout)["stages"] if s["state"] == "done"]
+    names = [s["stage"] for s in stages]
+    dur = {s["stage"]: max(s["duration_s"] or 0.5, 0.5) for s in stages}
+    rng = random.Random(0)
+    kill_runs = tmp_path / "kill/soak"
+    plan = []  # (stage, mode) spread over all stages, then the special moments
+    while len(plan) < N_KILLS - 4:
+        plan += [(s, "mid") for s in names]
+    plan = plan[: N_KILLS - 4] + [("sdf", "checkpoint"), ("wavelet_ae", "checkpoint"), ("depth", "publish"),
+                                  ("sdf", "publish")]
+    log = []
+    for stage, mode in plan:
+        status = json.loads(subprocess.run([sys.executable, "-m", "runner", "status", "soak", "--json"], cwd=REPO,
+                                           env=_env(tmp_path, "kill"), capture_output=True, text=True).stdout)
+        if all(s["state"] == "done" for s in status["stages"] if s["stage"] in names):
+            # everything finished: force the stage so there is something to interrupt
+            subprocess.run([sys.executable, "-m", "runner", "clean", "soak", "--stage", stage], cwd=REPO,
+                           env=_env(tmp_path, "kill"), capture_output=True)
+        p = subprocess.Popen([sys.executable, "-m", "runner", "run", "soak"], cwd=REPO,
+                             env=_env(tmp_path, "kill", pause=1.0 if mode == "publish" else 0.0),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        scratch = kill_runs / ".scratch" / stage
+        deadline = time.time() + 600
+        hit = False
+        while time.time() < deadline and p.poll() is None:
+            if mode == "mid" and (scratch / "_job.json").exists():
+                time.sleep(rng.uniform(0.1, 0.9) * dur[stage])
+                hit = True
+                break
+            if mode == "checkpoint" and any((kill_runs / ".checkpoints" / stage).rglob("*.tmp")):
+                hit = True
+                break
+            if mode == "publish" and any((kill_runs / ".trash").glob(f"{stage}-*")) and not (kill_runs / stage).exists():
+                hit = True
+                break
+            time.sleep(0.005)
+        if p.poll() is None:
+            p.send_signal(signal.SIGKILL)
+        p.wait()
+        time.sleep(0.2)
+        problems = _check_published(kill_runs) if kill_runs.exists() else []
+        assert not problems, problems
+        log.append((stage, mode, hit))
+    final = _run(tmp_path, "kill")
+    assert final.returncode == 0, final.stdout + final.stderr
+    assert not _check_published(kill_runs)
+    hits = sum(h for _, _, h in log)
+    print(f"\nkills: {len(log)}, at the intended moment: {hits}; per stage:",
+          {s: sum(1 for x, _, h in log if x == s and h) for s in names})
+    assert len(log) >= 20 and hits >= 15
+    same, differ = [], []
+    for s in names:
+        a = json.loads((ref_runs / s / "_stage.json").read_text())["outputs"]
+        b = json.loads((kill_runs / s / "_stage.json").read_text())["outputs"]
+        (same if {k: v["digest"] for k, v in a.items()} == {k: v["digest"] for k, v in b.items()} else differ).append(s)
+    print("bit-equal:", same, "differ:", differ)
+    upstream_det = [s for s in names if s in ("ingest", "sfm", "masks", "depth")]
+    assert set(upstream_det) <= set(same), f"deterministic stages differ after resume: {differ}"
+    ma = json.loads((ref_runs / "evaluate/metrics/metrics.json").read_text())
+    mb = json.loads((kill_runs / "evaluate/metrics/metrics.json").read_text())
+    print("chamfer_rel ref / resumed:", ma.get("chamfer_rel"), mb.get("chamfer_rel"))
+    if ma.get("chamfer_rel") and mb.get("chamfer_rel"):
+        assert abs(ma["chamfer_rel"] - mb["chamfer_rel"]) <= 0.1 * ma["chamfer_rel"] + 1e-4
+    redone = []
+    for s in TRAINING:
+        txt = (kill_runs / s / "log.txt").read_text() if (kill_runs / s / "log.txt").exists() else ""
+        redone += [l for l in txt.splitlines() if "resum" in l.lower()]
+    print("resume lines in the final training logs:", redone[-4:])
