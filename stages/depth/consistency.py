@@ -1,7 +1,7 @@
 """Multi-view geometric consistency, fusion, confidence and image-guided hole filling.
 
 A reference pixel is consistent with a neighbour view when its 3D point, projected into the
-neighbour, read back at the neighbour's depth (nearest pixel) and reprojected, lands within
+neighbour, read back at the neighbour's depth (bilinear) and reprojected, lands within
 ``px`` pixels and ``rel`` relative depth of where it started (COLMAP / MVSNet style). The depth
 of consistent pixels is averaged with the reprojected neighbour depths (cheap multi-view fusion);
 confidence = min(1, consistent views / ``full_views``) for pixels whose NCC passes ``min_ncc``, so
@@ -32,7 +32,8 @@ def _t(m: np.ndarray, device: str) -> torch.Tensor:
 
 def check_pair(ref: View, src: View, d_ref: torch.Tensor, d_src: torch.Tensor, px: float, rel: float,
                device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(consistent [H, W] bool, depth of the neighbour's point along the reference axis [H, W])."""
+    """(consistent [H, W] bool, depth of the neighbour's point along the reference axis [H, W]).
+    The neighbour depth is read bilinearly at the exact projection (all four taps known), as MVSNet."""
     h, w = ref.hw
     hs, ws = src.hw
     rays = _rays(ref, device)
@@ -43,10 +44,11 @@ def check_pair(ref: View, src: View, d_ref: torch.Tensor, d_src: torch.Tensor, p
     zs = p[2]
     us, vs = p[0] / zs.clamp_min(1e-8), p[1] / zs.clamp_min(1e-8)
     inside = (zs > 1e-6) & (us >= 0) & (us < ws) & (vs >= 0) & (vs < hs) & (d_ref.reshape(-1) > 0)
-    ui = us.clamp(0, ws - 1).long()
-    vi = vs.clamp(0, hs - 1).long()
-    dn = d_src[vi, ui]                                                # neighbour depth, nearest pixel
-    ray_s = torch.linalg.inv(_t(src.K, device)) @ torch.stack([ui + 0.5, vi + 0.5, torch.ones_like(us)])
+    grid = torch.stack([2 * us / ws - 1, 2 * vs / hs - 1], -1).reshape(1, 1, -1, 2)
+    dn = F.grid_sample(d_src[None, None], grid, mode="bilinear", align_corners=False)[0, 0, 0]
+    known = F.grid_sample((d_src > 0).float()[None, None], grid, mode="bilinear", align_corners=False)[0, 0, 0]
+    dn = torch.where(known > 0.999, dn, torch.zeros_like(dn))      # bilinear neighbour depth, all 4 taps known
+    ray_s = torch.linalg.inv(_t(src.K, device)) @ torch.stack([us, vs, torch.ones_like(us)])
     Xn = ray_s * dn[None]                                             # neighbour camera frame
     inv_rel = torch.linalg.inv(rel_m)
     Xr = inv_rel[:3, :3] @ Xn + inv_rel[:3, 3:4]
@@ -97,7 +99,3 @@ def fill_holes(view: View, depth: torch.Tensor, conf: torch.Tensor, fill_conf: f
     c = torch.where(known, conf, torch.where(filled, torch.full_like(conf, fill_conf), torch.zeros_like(conf)))
     return d * roi, c * roi
 
-
-def dilate(mask: torch.Tensor, r: int) -> torch.Tensor:
-    """Binary dilation of mask [H, W] by a (2r+1)^2 square."""
-    return F.max_pool2d(mask[None, None].float(), 2 * r + 1, stride=1, padding=r)[0, 0] > 0

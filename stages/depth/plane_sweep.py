@@ -155,9 +155,39 @@ class SweepProblem:
         return idx.float() + off, ncc_best, best < 1.999
 
 
+def crop_to_mask(view: View, margin: int) -> tuple[View, tuple[int, int, int, int]]:
+    """The view cropped to its mask's bounding box grown by ``margin`` px (K shifted), and the box
+    (y0, y1, x0, x1); the whole view when it has no mask."""
+    h, w = view.hw
+    if view.mask is None or not view.mask.any():
+        return view, (0, h, 0, w)
+    ys, xs = np.nonzero(view.mask)
+    y0, y1 = max(0, ys.min() - margin), min(h, ys.max() + 1 + margin)
+    x0, x1 = max(0, xs.min() - margin), min(w, xs.max() + 1 + margin)
+    K = view.K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return View(view.id, np.ascontiguousarray(view.image[y0:y1, x0:x1]), K, view.pose,
+                view.mask[y0:y1, x0:x1]), (y0, y1, x0, x1)
+
+
 def sweep_view(ref: View, sources: list[View], near: float, far: float, cfg: SweepConfig,
                device: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Depth [H, W] (unit frame z, 0 where invalid), best-k NCC [H, W], valid [H, W] for one view."""
+    """Depth [H, W] (unit frame z, 0 where invalid), best-k NCC [H, W], valid [H, W] for one view;
+    only the mask's bounding box (plus the filter support) is swept when the view has a mask."""
+    full_hw = ref.hw
+    ref, (y0, y1, x0, x1) = crop_to_mask(ref, 2 * (cfg.ncc_radius + cfg.agg_radius) + 2)
+    d, n, v = _sweep(ref, sources, near, far, cfg, device)
+    if ref.hw == full_hw:
+        return d, n, v
+    out = [torch.zeros(full_hw, device=device, dtype=x.dtype) for x in (d, n, v)]
+    for o, x in zip(out, (d, n, v)):
+        o[y0:y1, x0:x1] = x
+    return out[0], out[1], out[2]
+
+
+def _sweep(ref: View, sources: list[View], near: float, far: float, cfg: SweepConfig,
+           device: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     prob = SweepProblem(ref, sources, cfg, device)
     h, w = ref.hw
     n = max(2, cfg.num_planes)

@@ -161,6 +161,7 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
             m["psnr"] = held.get("mean_psnr")
     timings["total_s"] = time.monotonic() - t_start
     m["timings"] = timings
+    m = _finite(m)
     Path(metrics_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(metrics_dir) / "metrics.json", m)
     up = None
@@ -171,6 +172,17 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
     if log:
         log.info("metrics: %s", {k: m[k] for k in GEOMETRY_KEYS})
     return m
+
+
+def _finite(x):
+    """NaN / inf -> None, recursively (metrics.json must be strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
 
 
 def _read_mesh_file(gt: Path, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ class Field:
         self.nv, self.nu = maps.R.shape
         self.v0, self.v1 = maps.v_range
         self.L = maps.lipschitz
+        self._row_bounds()
         self.bound = float(np.sqrt(maps.R.max() ** 2 + (max(abs(self.v0), abs(self.v1)) if maps.family == "cyl"
                                                         else 0.0) ** 2)) * 1.02 + 0.01
 
@@ -58,10 +59,48 @@ class Field:
         return torch.where(lower, r00 + a * (r10 - r00) + b * (r01 - r00),
                            r11 + (1 - a) * (r01 - r11) + (1 - b) * (r10 - r11))
 
-    def f(self, P: torch.Tensor) -> torch.Tensor:
+    def _eval(self, P: torch.Tensor):
         u, v, rho, cap = self._param(P)
         val = rho - self._radius(u, v)
-        return val if cap is None else torch.maximum(val, cap)
+        return (val if cap is None else torch.maximum(val, cap)), v, rho
+
+    def f(self, P: torch.Tensor) -> torch.Tensor:
+        return self._eval(P)[0]
+
+    def _row_bounds(self, W: int = 16):
+        """Per map row, slopes dilated over +-W rows, so a ball of radius <= ``self.cap`` around a
+        point of row j only meets cells whose slopes are bounded by row j's entry."""
+        R = self.maps.R.astype(np.float64)
+        nv, nu = R.shape
+        du = 2 * np.pi / nu
+        dv = (self.v1 - self.v0) / (nv - 1)
+        gu = np.abs(np.roll(R, -1, 1) - R) / du               # |dR/dtheta| per cell edge, rows 0..nv-1
+        gv = np.abs(np.diff(R, axis=0)) / dv                  # |dR/dv| per cell column, rows 0..nv-2
+        cu = np.maximum(gu[:-1], gu[1:]).max(1)               # per cell row j (between rows j, j+1)
+        cv = gv.max(1)
+        if self.maps.family == "sph":
+            ph = np.linspace(self.v0, self.v1, nv)
+            smin = np.maximum(np.minimum(np.sin(ph[:-1]), np.sin(ph[1:])), 1e-6)
+            cu = cu / smin                                    # R_theta / sin(phi) bound per cell row
+        cu, cv = np.append(cu, cu[-1]), np.append(cv, cv[-1])
+        pad = lambda a: np.pad(a, W, mode="edge")             # noqa: E731
+        dil = lambda a: np.lib.stride_tricks.sliding_window_view(pad(a), 2 * W + 1).max(1)  # noqa: E731
+        self.Gu = torch.from_numpy(dil(cu).astype(np.float32))
+        self.Gv = torch.from_numpy(dil(cv).astype(np.float32))
+        self.cap_angle = (W - 1) * dv                         # cyl: world length; sph: polar angle
+
+    def safe_step(self, fv: torch.Tensor, v: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+        """A distance along which f cannot reach 0 (local Lipschitz bound of the dilated rows)."""
+        j = torch.clamp(v.long(), 0, self.nv - 1)
+        gu, gv = self.Gu[j], self.Gv[j]
+        if self.maps.family == "cyl":
+            cap = torch.full_like(fv, self.cap_angle)
+        else:
+            cap = rho * float(np.sin(min(self.cap_angle, np.pi / 2)))
+        r = torch.minimum(cap, fv)                            # the step is at most f (|grad f| >= 1)
+        lo = torch.clamp(rho - r, min=1e-3)
+        L = torch.sqrt(1 + (gu / lo) ** 2 + (gv if self.maps.family == "cyl" else gv / lo) ** 2) * 1.1
+        return torch.minimum(torch.minimum(fv / L, cap), fv / 1.0)
 
     def f_np(self, pts: np.ndarray) -> np.ndarray:
         return self.f(torch.as_tensor(np.asarray(pts, np.float64)).double()).numpy()
@@ -131,11 +170,11 @@ class Field:
         for _ in range(MAX_ITERS):
             if len(idx) == 0:
                 break
-            fv = self.f(o + cur[:, None] * d)
+            fv, vv, rr = self._eval(o + cur[:, None] * d)
             crossed = fv <= 0
             if crossed.any():
                 lo_list.append(prev[crossed]); hi_list.append(cur[crossed]); id_list.append(idx[crossed])
-            nxt = cur + torch.clamp(fv / self.L, min=MIN_STEP)
+            nxt = cur + torch.clamp(self.safe_step(fv, vv, rr), min=MIN_STEP)
             keep = (~crossed) & (cur <= tf)
             idx, o, d, prev, cur, tf = idx[keep], o[keep], d[keep], cur[keep], nxt[keep], tf[keep]
         if not id_list:

@@ -73,8 +73,8 @@ class Params:
     """Optional SAM prompt decoder ONNX (path), box prompts."""
     multiview: bool = False
     """Plane-sweep photo-consistency: pixels no view confirms are transient, a backdrop at infinity background."""
-    mv_threshold: float = 0.12
-    """Multi-view: minimum colour disagreement (exposure-normalised, 0..1) that marks a transient."""
+    mv_threshold: float = 0.04
+    """Multi-view: minimum 5x5 colour disagreement (0..1, sampling-insensitive) that marks a transient."""
     mv_planes: int = 32
     """Multi-view: depth planes swept in inverse depth over the unit sphere."""
     mv_sources: int = 4

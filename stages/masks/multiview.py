@@ -8,7 +8,10 @@ planes in inverse depth over the unit sphere's depth range (plus the plane at in
 exposure changes cancel). A static pixel agrees with some depth; a transient one agrees with none:
 pixels whose minimum cost exceeds ``thr`` are transient. Pixels fewer than ``best_k`` sources see
 are never flagged. Pixels that match the plane at infinity clearly better than any depth inside
-the sphere are a distant backdrop: returned as ``far`` and treated as background. An explicit depth (``depths``)
+the sphere, and unconfirmed regions that touch the image border and exceed ``backdrop_area`` of it
+and are smooth
+(an orbit sees a different part of a distant backdrop in every view), are returned as ``far`` and
+treated as background, not as distractors. An explicit depth (``depths``)
 may replace the sweep: then the cost is taken
 at that depth only (used by tests with exact depth).
 """
@@ -37,13 +40,11 @@ def _K(cam: Camera, s: float) -> np.ndarray:
 
 
 def transient_masks(images: list[np.ndarray], cams: list[Camera], world_from_unit: np.ndarray,
-                    planes: int = 32, sources: int = 4, best_k: int = 2, thr: float = 0.12, side: int = 192,
+                    planes: int = 32, sources: int = 4, best_k: int = 2, thr: float = 0.04, side: int = 192,
                     depths: list[np.ndarray] | None = None, far_margin: float = 0.03, win: int = 5,
-                    normalise: bool = False
+                    normalise: bool = False, backdrop_area: float = 0.08
                     ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """(transient, far) boolean [H, W] masks per view (same order as ``images``): far = pixels that
-    match the plane at infinity better by ``far_margin`` than any depth inside the unit sphere
-    (a distant backdrop, not the object)."""
+    """(transient, far) boolean [H, W] masks per view (same order as ``images``); far = backdrop."""
     import cv2
     smalls = [_small(im, side, normalise) for im in images]
     poses = [cam_from_unit(c.cam_from_world, world_from_unit) for c in cams]
@@ -106,6 +107,17 @@ def transient_masks(images: list[np.ndarray], cams: list[Camera], world_from_uni
         best = np.minimum(best, inf_cost)
         flag = np.isfinite(best) & (best > thr)
         flag = cv2.morphologyEx(flag.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, lab, st, _ = cv2.connectedComponentsWithStats(flag, connectivity=8)
+        x0, y0, bw, bh, area = (st[:, k] for k in range(5))
+        backdrop = (area > backdrop_area * flag.size) & ((x0 == 0) | (y0 == 0) | (x0 + bw == w) | (y0 + bh == h))
+        backdrop[0] = False
+        if backdrop.any():  # ... and smooth: a textured sprite at the border stays a distractor
+            g = f_i.mean(2)
+            std = np.sqrt(np.clip(cv2.blur(g * g, (7, 7)) - cv2.blur(g, (7, 7)) ** 2, 0, None))
+            for c in np.nonzero(backdrop)[0]:
+                backdrop[c] = np.median(std[lab == c]) < 0.03
+        far = far | backdrop[lab]
+        flag = (flag > 0) & ~backdrop[lab]
         H0, W0 = images[i].shape[:2]
         up = lambda m: cv2.resize(m.astype(np.float32), (W0, H0), interpolation=cv2.INTER_LINEAR) > 0.5  # noqa: E731
         far = cv2.morphologyEx(far.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))

@@ -41,12 +41,13 @@ def run(ctx: StageContext, params: Params) -> None:
     build_report(ctx.output("report"), ctx.input("images"), ctx.input("gt") if ctx.has_input("gt") else None,
                  ctx.input("metrics") if ctx.has_input("metrics") else None,
                  ctx.input("mesh") if ctx.has_input("mesh") else None, figs, dict(ctx.receipts()),
-                 ctx.scene.name, ctx.scene.profile, params)
+                 ctx.scene.name, ctx.scene.profile, params,
+                 cameras=ctx.input("cameras") if ctx.has_input("cameras") else None)
 
 
 def build_report(out: Path, images: Path, gt: Path | None, metrics: Path | None, mesh: Path | None,
                  figures: dict[str, Path], receipts: dict, scene: str, profile: str,
-                 params: Params = Params()) -> Path:
+                 params: Params = Params(), cameras: Path | None = None) -> Path:
     """Write index.html, assets/ and report.json into ``out``; returns the HTML path."""
     out = Path(out)
     assets = out / "assets"
@@ -62,7 +63,7 @@ def build_report(out: Path, images: Path, gt: Path | None, metrics: Path | None,
         write_json(assets / "metrics.json", m)
     thumbs = thumbnails(Path(images), assets, params.thumbnails, params.thumb_size)
     renders = mesh_renders(assets, mesh, gt, (m or {}).get("gt_from_rec"), params.render_views,
-                           params.render_size, params.render_mode)
+                           params.render_size, params.render_mode, cameras)
     figs = []
     for stage in FIGURE_INPUTS:
         if stage in figures:

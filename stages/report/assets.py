@@ -61,12 +61,15 @@ def _mesh(folder: Path, name: str | None = None) -> tuple[np.ndarray, np.ndarray
 
 
 def mesh_renders(assets: Path, mesh_dir: Path | None, gt_dir: Path | None, gt_from_rec: np.ndarray | None,
-                 n_views: int, size: int, mode: str) -> list[dict]:
+                 n_views: int, size: int, mode: str, cameras_dir: Path | None = None) -> list[dict]:
     """Render the reconstruction (mapped into the GT frame when ``gt_from_rec`` is known) and the
-    GT mesh from the same ``n_views`` orbit views -> [{"file", "gt_file"|None, "view"}]."""
+    GT mesh from the same ``n_views`` orbit views -> [{"file", "gt_file"|None, "view"}]. 'Up' comes
+    from the GT cameras, else from a camera_set (``cameras_dir``), else +z."""
     rec = _mesh(mesh_dir) if mesh_dir is not None else None
     gt = None
     up = None
+    if cameras_dir is not None:
+        up = up_from_cameras([np.array(c["cam_from_world"]) for c in read_index(cameras_dir)["cameras"]])
     if gt_dir is not None:
         gi = read_index(gt_dir)
         if gi.get("available") and gi.get("mesh"):

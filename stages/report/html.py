@@ -10,7 +10,7 @@ h1{font-size:1.6em;margin-bottom:0}h2{border-bottom:1px solid #ddd;padding-botto
 .sub{color:#666;margin-top:4px}.grid{display:flex;flex-wrap:wrap;gap:10px}
 figure{margin:0;background:#fafafa;border:1px solid #e5e5e5;padding:6px;border-radius:4px}
 figure img{display:block;max-width:100%;height:auto}figcaption{font-size:.85em;color:#444;max-width:640px}
-.thumb img{height:110px;width:auto}.pair{display:flex;gap:4px}
+.thumb img{height:110px;width:auto}.pair{display:flex;gap:4px}.pair img{width:300px}
 table{border-collapse:collapse;font-size:.9em}td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
 th{background:#f3f3f3}td.num{text-align:right;font-variant-numeric:tabular-nums}
 .state-done{color:#187a2f}.state-failed{color:#b00020}.state-stale{color:#a66a00}.muted{color:#888}
@@ -79,7 +79,8 @@ def stage_table(receipts: dict) -> str:
         return "<p class=muted>No stage receipts available.</p>"
     head = "<tr><th>stage</th><th>state</th><th>time (s)</th><th>peak memory (MB)</th><th>cache hit</th><th>key</th></tr>"
     rows = []
-    for name, r in receipts.items():
+    # a published receipt is a done stage; the runner may add state / cache_hit keys
+    for name, r in sorted(receipts.items(), key=lambda kv: str(kv[1].get("start", ""))):
         st = str(r.get("state", "done"))
         key = str(r.get("key", ""))[:12]
         rows.append(f"<tr><td>{escape(str(r.get('stage', name)))}</td><td class=state-{escape(st)}>{escape(st)}</td>"

@@ -76,8 +76,8 @@ class Params:
     """Triplane resolution R (3 x R x R x C)."""
     plane_channels: int = 16
     """Triplane channels C."""
-    unet_base: int = 24
-    """Channels of the U-Net's first level."""
+    unet_base: int = 12
+    """Channels of the U-Net's first level (x2 per level, capped at x4)."""
     hidden: int = 64
     """Width of the SDF MLP."""
     sdf_layers: int = 2
@@ -314,7 +314,6 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
     st = train(net, data, tcfg, samp, ckpt, digest, device, log, progress, stop_after)
     net.cpu().eval()
     per_step = params.rays * (params.n_importance + params.n_extra) + params.eik_points
-    steps_run = max(1, len(st.curve) and st.step)
     throughput = {
         "grad_samples_per_step": per_step,
         "coarse_samples_per_step": params.rays * params.n_coarse,
@@ -322,10 +321,11 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
         "iterations": st.step,
         "iterations_per_s": round(st.step / max(st.train_seconds, 1e-9), 3),
         "samples_per_s_fwd_bwd": round(per_step * st.step / max(st.train_seconds, 1e-9), 1),
+        "train_cpu_seconds": round(st.train_cpu_seconds, 2),
+        "samples_per_cpu_s": round(per_step * st.step / max(st.train_cpu_seconds, 1e-9), 1),
         "threads": torch.get_num_threads(), "device": device,
         "note": "wall time of whole steps (sampling, U-Net, render, backward, Adam) on a possibly shared machine",
     }
-    del steps_run
     out_model = Path(out_model); out_figures = Path(out_figures)
     out_model.mkdir(parents=True, exist_ok=True); out_figures.mkdir(parents=True, exist_ok=True)
     torch.save({"config": asdict(mcfg), "state_dict": net.state_dict()}, out_model / "model.pt")

@@ -30,7 +30,7 @@ class ModelConfig:
     wavelet_channels: int = 4           # 0 disables the wavelet branch (no_wavelet)
     use_triplane: bool = True           # False: MLP only (no_triplane)
     use_unet: bool = True               # False: plain concat (no_unet)
-    unet_base: int = 24
+    unet_base: int = 12
     pe_freqs: int = 6
     dir_freqs: int = 4
     hidden: int = 64
@@ -99,21 +99,22 @@ def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tenso
 
 
 class _Block(nn.Module):
+    """3x3 conv + SiLU (one conv per block: the U-Net runs every step, 2 convs cost 40% of a CPU step)."""
+
     def __init__(self, cin: int, cout: int):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, padding=1)
-        self.conv2 = nn.Conv2d(cout, cout, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.silu(self.conv2(F.silu(self.conv1(x))))
+        return F.silu(self.conv1(x))
 
 
 class FusionUNet(nn.Module):
     """psi (Eq. 7): 4 down / 4 up blocks with skips, then a zero-initialised 1x1 conv (residual)."""
 
-    def __init__(self, channels: int, base: int = 24, depth: int = 4):
+    def __init__(self, channels: int, base: int = 12, depth: int = 4):
         super().__init__()
-        chs = [base * min(2 ** i, 4) for i in range(depth + 1)]            # e.g. 24 48 96 96 96
+        chs = [base * min(2 ** i, 4) for i in range(depth + 1)]            # e.g. 12 24 48 48 48
         self.inc = _Block(channels, chs[0])
         self.down = nn.ModuleList([_Block(chs[i], chs[i + 1]) for i in range(depth)])
         self.up = nn.ModuleList([_Block(chs[i + 1] + chs[i], chs[i]) for i in reversed(range(depth))])

@@ -114,7 +114,7 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
     with torch.no_grad():
         tc = stratified(near, far, cfg.n_coarse, gen, deterministic)
         pc = o[:, None] + d[:, None] * tc[..., None]
-        sdf_c = net.sdf_only(fused.detach() if fused is not None else None, pc.reshape(-1, 3)).reshape(n, -1)
+        sdf_c = net.sdf_only(fused.detach() if fused is not None else None, pc.reshape(-1, 3)).float().reshape(n, -1)
         wc = coarse_weights(tc, sdf_c, max(float(inv_s), cfg.coarse_inv_s_min))
         mids = 0.5 * (tc[:, 1:] + tc[:, :-1])
         bins = torch.cat([near[:, None], mids, far[:, None]], -1)                   # [N, S+1]
@@ -132,16 +132,16 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
         pts_all = pts
     with torch.enable_grad():
         pts_all = pts_all.detach().requires_grad_(True)
-        out = net.sdf_and_feature(fused, pts_all)
+        out = net.sdf_and_feature(fused, pts_all).float()  # fp32 for the sigmoid differences
         sdf_all = out[:, 0]
-        grad_all = torch.autograd.grad(sdf_all, pts_all, torch.ones_like(sdf_all), create_graph=need_graph)[0]
+        grad_all = torch.autograd.grad(sdf_all, pts_all, torch.ones_like(sdf_all), create_graph=need_graph)[0].float()
     m = pts.shape[0]
     sdf = sdf_all[:m].reshape(n, -1)
     grad = grad_all[:m]
     feat = out[:m, 1:]
     dirs = d[:, None].expand(n, tm.shape[1], 3).reshape(-1, 3)
     normal = F.normalize(grad, dim=-1)
-    rgb = net.color(pts_all[:m], dirs, normal, feat).reshape(n, -1, 3)
+    rgb = net.color(pts_all[:m], dirs, normal, feat).float().reshape(n, -1, 3)
     true_cos = (dirs * grad).sum(-1).reshape(n, -1)
     iter_cos = -(F.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal) + F.relu(-true_cos) * cos_anneal)
     prev = sdf - iter_cos * dists * 0.5

@@ -131,6 +131,7 @@ class TrainState:
     curve: list
     config_digest: str
     train_seconds: float = 0.0
+    train_cpu_seconds: float = 0.0
 
 
 def config_digest(obj: dict) -> str:
@@ -189,7 +190,7 @@ def train(net: SDFNetwork, data: RayData, cfg: TrainConfig, samp: SamplingConfig
         srcs = select_sources(data, cfg.patch_sources)
     steps = range(st.step, cfg.iterations if stop_after is None else min(stop_after, cfg.iterations))
     it = progress(steps, "fit") if progress else steps
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     t0, last_log = time.perf_counter(), time.perf_counter()
     n_fg = int(round(cfg.rays * (1 - cfg.bg_fraction))) if data.bg_pool.numel() else cfg.rays
     n_bg = cfg.rays - n_fg
@@ -247,10 +248,12 @@ def train(net: SDFNetwork, data: RayData, cfg: TrainConfig, samp: SamplingConfig
                 + " ".join(f"{k} {c[k]:.4g}" for k in terms) + f" | {rate:.2f} it/s ETA {eta:.0f}s")
         if ckpt_path and (st.step % cfg.checkpoint_every == 0 or st.step == cfg.iterations):
             st.train_seconds += time.perf_counter() - t_start
-            t_start = time.perf_counter()
+            st.train_cpu_seconds += time.process_time() - c_start
+            t_start, c_start = time.perf_counter(), time.process_time()
             _snap(st, net, opt, gen)
             save_checkpoint(ckpt_path, st)
     st.train_seconds += time.perf_counter() - t_start
+    st.train_cpu_seconds += time.process_time() - c_start
     _snap(st, net, opt, gen)
     return st
 

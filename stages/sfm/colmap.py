@@ -38,6 +38,9 @@ class SfmOptions:
     refine_principal_point: bool = False
     num_threads: int = -1
     seed: int = 0
+    peak_threshold: float = 0.02 / 3   # SIFT DoG threshold (COLMAP's default); lower: more features
+    guided_matching: bool = False
+    domain_size_pooling: bool = False
 
 
 @dataclass
@@ -62,6 +65,8 @@ def extract(db: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmO
     eo = pycolmap.FeatureExtractionOptions()
     eo.max_image_size = opts.max_image_size
     eo.sift.max_num_features = opts.max_num_features
+    eo.sift.peak_threshold = opts.peak_threshold
+    eo.sift.domain_size_pooling = opts.domain_size_pooling
     eo.num_threads = opts.num_threads
     for g in groups:
         ro = pycolmap.ImageReaderOptions()
@@ -87,6 +92,7 @@ def _params_with_focal(model: str, f: float, sample: Path) -> str:
 def match(db: Path, opts: SfmOptions) -> None:
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opts.num_threads
+    mo.guided_matching = opts.guided_matching
     if opts.matching == "sequential":
         po = pycolmap.SequentialPairingOptions()
         po.overlap = opts.sequential_overlap

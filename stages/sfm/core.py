@@ -6,6 +6,7 @@ text model for other tools), a point_cloud PLY in the world frame, and figures.
 """
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,7 +110,7 @@ def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, mi
         im = rec.images[i]
         M = np.eye(4)
         M[:3] = im.cam_from_world().matrix()
-        entries[by_name[im.name]] = (im.camera, M)
+        entries[by_name[im.name]] = (copy.copy(im.camera), M)  # a copy: im.camera dies with rec
     pts = list(rec.points3D.values())
     stats = {"registered": k, "images": n, "model_sizes": res.model_sizes, "points": len(pts),
              "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),

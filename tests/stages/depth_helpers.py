@@ -177,3 +177,62 @@ def depth_errors(maps: dict, gt: dict) -> dict:
     return {"median_absrel_confident": float(np.median(np.concatenate(conf))), "coverage": sum(cov) / n_fg,
             "median_absrel_all_fg": float(np.median(np.concatenate(allr))),
             "mean_absrel_all_fg": float(np.mean(np.concatenate(allr)))}
+
+
+def dtu_scene(src: Path, folder: Path, ids: list[int]) -> None:
+    """Artifacts for MonoSDF's DTU scan (cameras.npz + *_rgb.png) without SfM: P = world_mat decomposed,
+    K cropped as SOURCE.txt says (cx -= 200; K[:2] *= 384 / 1200), world_from_unit = scale_mat, and an
+    empty point cloud (so depth bounds come from the unit sphere)."""
+    import cv2
+    from stages.common.io import read_rgb
+    cams_npz = np.load(Path(src) / "cameras.npz")
+    folder = Path(folder)
+    names, imgs, cams = [], [], []
+    for i in ids:
+        P = cams_npz[f"world_mat_{i}"][:3, :4]
+        K, R, c, *_ = cv2.decomposeProjectionMatrix(P)
+        K = K / K[2, 2]
+        K[0, 2] -= 200
+        K[:2] *= 384 / 1200
+        c = (c[:3] / c[3]).ravel()
+        M = np.eye(4)
+        M[:3, :3] = R
+        M[:3, 3] = -R @ c
+        im = read_rgb(Path(src) / f"{i:06d}_rgb.png")
+        names.append(f"{i:06d}")
+        imgs.append(im)
+        cams.append(Camera(f"{i:06d}", im.shape[1], im.shape[0], K, M))
+    write_image_set(folder / "images", names, imgs)
+    write_camera_set(folder / "cameras", cams, cams_npz["scale_mat_0"])
+    (folder / "points").mkdir(parents=True, exist_ok=True)
+    write_ply(folder / "points" / "points.ply", np.zeros((0, 3)), vertex_attrs={"track_length": np.zeros(0, np.int32)})
+    write_json(folder / "points" / "index.json", {"schema": "point_cloud", "file": "points.ply", "count": 0,
+                                                   "frame": "world"})
+    (folder / "gt").mkdir(parents=True, exist_ok=True)
+    write_json(folder / "gt" / "index.json", {"schema": "gt", "available": False, "mesh": None, "cameras": None})
+
+
+def reprojection_disagreement(out: Path, cameras: Path, min_conf: float) -> dict:
+    """Median relative disagreement when each view's depth (conf >= min_conf) is reprojected into its
+    listed sources and compared with their depth there (bilinear, both known)."""
+    import torch
+    from stages.common.io import read_exr, read_index
+    from stages.depth.consistency import check_pair
+    from stages.depth.views import View
+    from stages.common.cameras import cam_from_unit, read_camera_set
+    cams, wfu, _ = read_camera_set(cameras)
+    byid = {c.id: c for c in cams}
+    idx = read_index(out)
+    maps = {e["id"]: (read_exr(out / e["depth"]), read_exr(out / e["confidence"])) for e in idx["depths"]}
+    views = {i: View(i, np.zeros((byid[i].height, byid[i].width, 3), np.uint8), byid[i].K,
+                     cam_from_unit(byid[i].cam_from_world, wfu), None) for i in maps}
+    rels = []
+    for e in idx["depths"]:
+        d, c = maps[e["id"]]
+        d = torch.from_numpy(np.where(c >= min_conf, d, 0))
+        for s in e.get("sources", []):
+            ok, zr = check_pair(views[e["id"]], views[s], d, torch.from_numpy(maps[s][0]), 1e9, 1e9, "cpu")
+            r = ((zr - d).abs() / d.clamp_min(1e-9))[ok]
+            rels.append(r.numpy())
+    r = np.concatenate(rels)
+    return {"median_rel": float(np.median(r)), "p90_rel": float(np.percentile(r, 90)), "pairs_pixels": int(r.size)}

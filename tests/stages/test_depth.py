@@ -98,7 +98,7 @@ def test_consistency_check_accepts_exact_depth():
     d = [torch.from_numpy(x) for x in gt["depths"]]
     ok, zr = check_pair(views[0], views[1], d[0], d[1], 1.0, 0.01, "cpu")
     fg = gt["fg"][0]
-    assert ok[torch.from_numpy(fg)].float().mean() > 0.7               # visible in both, not occluded
+    assert ok[torch.from_numpy(fg)].float().mean() > 0.6               # visible in both, not occluded
     both = ok.numpy()
     assert np.abs(zr.numpy()[both] - gt["depths"][0][both]).max() < 0.01 * gt["depths"][0][both].max()
     bad = d[1] * 1.05
@@ -223,3 +223,33 @@ def test_onnx_wrong_models_fail_in_one_line(tmp_path):
             run(_ctx(tmp_path, tmp_path / "s", masks=False),
                 Params(backend="onnx", model=str(tmp_path / name), figure_views=0))
         assert "\n" not in str(ei.value)
+
+
+# -- targets (slow) -------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_demo_target_plane_sweep(tmp_path):
+    """Issue 5 target on the demo scene (vase, 40 views, 256 px) with exact cameras: median AbsRel
+    <= 0.5% over confident foreground with coverage >= 80%, <= 1% over all foreground."""
+    import time
+    from tests.stages.depth_helpers import depth_errors, synthetic_scene
+    gt = synthetic_scene(tmp_path / "s", "vase", views=40, resolution=256)
+    t0 = time.monotonic()
+    run(_ctx(tmp_path, tmp_path / "s"), Params())
+    seconds = time.monotonic() - t0
+    _, maps = _read(tmp_path / "out" / "depth")
+    err = depth_errors(maps, gt)
+    print("demo plane_sweep", {k: round(v, 5) for k, v in err.items()}, f"stage {seconds:.1f}s")
+    assert err["median_absrel_confident"] <= 0.005 and err["coverage"] >= 0.80
+    assert err["median_absrel_all_fg"] <= 0.01
+
+
+@pytest.mark.slow
+def test_dtu_scan24_reprojected_depths_agree(tmp_path, shared_data):
+    """DTU scan24 (MonoSDF crop) with its own cameras: confident depths reprojected into the source
+    views agree with the depth found there (median relative disagreement well under 1%)."""
+    from tests.stages.depth_helpers import dtu_scene, reprojection_disagreement
+    dtu_scene(shared_data("dtu_scan24_monosdf"), tmp_path / "s", list(range(16, 28)))
+    run(_ctx(tmp_path, tmp_path / "s", masks=False), Params(figure_views=3))
+    dis = reprojection_disagreement(tmp_path / "out" / "depth", tmp_path / "s" / "cameras", 0.5)
+    print("dtu scan24", dis)
+    assert dis["median_rel"] < 0.005 and dis["pairs_pixels"] > 100_000

@@ -12,7 +12,7 @@ from runner.context import StageContext, StageInputError
 from stages.common.align import similarity_matrix
 from stages.common.cameras import Camera, write_camera_set
 from stages.common.io import write_exr, write_json, write_mask, write_ply
-from stages.common.render import orbit_views, rasterize
+from stages.common.render import icosphere, orbit_views, rasterize
 from stages.evaluate import Params, evaluate, run
 from stages.evaluate.align import icp_refine, transform
 from stages.evaluate.distances import (brute_force_distance, closest_point_on_triangles, closest_points,
@@ -21,28 +21,6 @@ from stages.evaluate.geometry import compare_meshes
 from stages.evaluate.poses import camera_alignment, match_cameras, pose_errors
 
 FAST = dict(spacing_rel=0.02, max_dist_rel=0.1)
-
-
-def icosphere(level: int = 3, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Subdivided icosahedron on a sphere: (vertices [N, 3], outward faces [F, 3])."""
-    t = (1 + 5 ** 0.5) / 2
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
-                  [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    for _ in range(level):
-        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
-        ue, inv = np.unique(e, axis=0, return_inverse=True)
-        mid = v[ue].mean(1)
-        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-        m = inv.reshape(3, -1).T + len(v)
-        v = np.concatenate([v, mid])
-        a, b, c = f.T
-        ab, bc, ca = m.T
-        f = np.concatenate([np.stack(x, 1) for x in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))])
-    return v * radius, f
 
 
 def test_point_triangle_distance_matches_independent_reference():
@@ -134,12 +112,8 @@ def _move(cams, S):
     s = np.cbrt(np.linalg.det(S[:3, :3]))
     out = []
     for c in cams:
-        M = c.cam_from_world @ S
-        M[:3, :] /= 1.0
-        R = M[:3, :3] / s
-        t = M[:3, 3] / s
-        E = np.eye(4)
-        E[:3, :3], E[:3, 3] = R, t
+        E = c.cam_from_world @ S / s
+        E[3] = [0, 0, 0, 1]
         out.append(Camera(c.id, c.width, c.height, c.K, E))
     return out
 
@@ -153,7 +127,6 @@ def test_sim3_from_cameras_recovers_known_transform_and_pose_errors():
     gt = _posed_cameras()
     S = _known_sim3()
     est = _move(gt, S)
-    rng = np.random.default_rng(3)
     # one wild camera: the trimmed fit must ignore it
     bad = est[0].cam_from_world.copy()
     bad[:3, 3] += 0.7
@@ -164,7 +137,6 @@ def test_sim3_from_cameras_recovers_known_transform_and_pose_errors():
     pe = pose_errors(pairs, M, 1.0)
     assert pe["rot_deg_median"] < 1e-6 and pe["center_err_rel_median"] < 1e-8
     assert pe["views"][0]["center_err_rel"] > 0.1
-    del rng
 
 
 def test_icp_recovers_small_rigid_offset():
@@ -226,14 +198,24 @@ def _scene(tmp, S, prior_noise=0.0, with_mesh=True):
     return inputs
 
 
+def _validate(doc: dict, schema: str) -> None:
+    import jsonschema
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    jsonschema.validate(doc, json.loads((root / f"data_schemas/{schema}.schema.json").read_text()))
+
+
 def test_stage_on_posed_scene_aligns_and_scores_perfectly(tmp_path):
     inputs = _scene(tmp_path, _known_sim3())
     ctx = StageContext.for_test(tmp_path, inputs=inputs, outputs=["metrics", "figures"])
     run(ctx, Params(spacing_rel=0.02, icp_points=3000))
     m = json.loads((tmp_path / "out/metrics/metrics.json").read_text())
+    _validate(m, "metrics")
+    _validate(json.loads((tmp_path / "out/figures/index.json").read_text()), "figures")
     assert m["has_gt"] and m["alignment"]["mode"] == "cameras+icp"
-    assert np.abs(np.array(m["gt_from_rec"]) - _known_sim3()).max() < 1e-6
-    assert m["chamfer_rel"] < 1e-6 and m["f1"] == 1.0
+    # ICP against GT samples (point-to-plane) may move a perfect alignment by ~1e-5 of the scale
+    assert np.abs(np.array(m["gt_from_rec"]) - _known_sim3()).max() < 1e-4
+    assert m["chamfer_rel"] < 2e-5 and m["f1"] == 1.0
     assert m["pose"]["rot_deg_max"] < 1e-5
     d = m["depth"]
     assert d["absrel_median"] < 1e-5 and d["coverage"] == pytest.approx(0.75, abs=0.01)
@@ -257,7 +239,13 @@ def test_no_gt_writes_nulls(tmp_path):
     gt = tmp_path / "gt"
     gt.mkdir()
     write_json(gt / "index.json", {"schema": "gt", "available": False, "mesh": None, "cameras": None})
-    m = evaluate(gt, tmp_path / "m", tmp_path / "f")
+    sdf = tmp_path / "sdf"
+    sdf.mkdir()
+    write_json(sdf / "index.json", {"schema": "sdf_model", "weights": "model.pt", "config": {},
+                                    "heldout": {"psnr": {"v1": 30.5, "v2": 29.5}, "mean_psnr": 30.0}})
+    m = evaluate(gt, tmp_path / "m", tmp_path / "f", sdf=sdf)
+    assert m["psnr"] == 30.0 and m["heldout"]["psnr"]["v2"] == 29.5
+    _validate(json.loads((tmp_path / "m/metrics.json").read_text()), "metrics")
     assert m["has_gt"] is False and all(m[k] is None for k in ("chamfer", "f1", "chamfer_rel", "pose"))
     assert json.loads((tmp_path / "f/index.json").read_text())["figures"] == []
 
@@ -282,3 +270,45 @@ def test_one_million_points_timing():
     dt = time.monotonic() - t0
     print(f"1M point-to-surface distances on {len(f)} faces: {dt:.1f} s")
     assert np.isfinite(d).all() and dt < 60
+
+
+def test_mask_culling_removes_floaters_outside_all_masks():
+    v, f = icosphere(3)
+    blob_v, blob_f = icosphere(1, 0.2)
+    rv = np.concatenate([v, blob_v + [1.5, 0, 0]])
+    rf = np.concatenate([f, blob_f + len(v)])
+    views = []
+    for c in _posed_cameras(radius=2.0, size=64):      # wide views: the floater is in every image
+        fid, _, _ = rasterize(v, f, c.K, c.cam_from_world, c.width, c.height)
+        views.append((c.K, c.cam_from_world, np.where(fid >= 0, 255, 0).astype(np.uint8)))
+    raw, _ = compare_meshes(rv, rf, v, f, 1.0, **FAST)
+    cut, _ = compare_meshes(rv, rf, v, f, 1.0, cull_views=views, cull_dilate_px=2, **FAST)
+    assert raw["precision"] < 0.97 and cut["precision"] == 1.0
+    assert cut["sampling"]["rec_points_culled"] == raw["sampling"]["rec_points"] - cut["sampling"]["rec_points"] > 0
+
+
+def test_mask_set_culling_in_the_reconstruction_frame(tmp_path):
+    S = _known_sim3()
+    inputs = _scene(tmp_path, S)
+    gi = json.loads((inputs["gt"] / "index.json").read_text())
+    ms = tmp_path / "masks"
+    ms.mkdir()
+    ents = []
+    for e in gi["masks"]:
+        (ms / e["file"]).write_bytes((inputs["gt"] / e["file"]).read_bytes())
+        ents.append({"id": e["id"], "file": e["file"], "width": 96, "height": 96})
+    write_json(ms / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": ents})
+    gi["masks"] = None
+    write_json(inputs["gt"] / "index.json", gi)
+    from stages.common.io import read_ply
+    v, f, _ = read_ply(inputs["mesh"] / "mesh.ply")
+    bv, bf = icosphere(1, 0.03)
+    floater = transform(bv + [0, 0, 0.5], np.linalg.inv(S))        # above the object, in the rec frame
+    write_ply(inputs["mesh"] / "mesh.ply", np.concatenate([v, floater]), np.concatenate([f, bf + len(v)]))
+    p = Params(spacing_rel=0.02, icp_points=2000, cull_dilate_rel=0.0)
+    raw = evaluate(inputs["gt"], tmp_path / "m0", tmp_path / "f0", Params(**{**p.__dict__, "cull_masks": False}),
+                   mesh=inputs["mesh"], cameras=inputs["cameras"])
+    cut = evaluate(inputs["gt"], tmp_path / "m1", tmp_path / "f1", p, mesh=inputs["mesh"],
+                   cameras=inputs["cameras"], masks=ms)
+    assert cut["culled_by"] == "mask_set" and cut["sampling"]["rec_points_culled"] > 0
+    assert raw["precision"] < 0.999 and cut["precision"] == 1.0

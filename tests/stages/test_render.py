@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from stages.common.cameras import look_at, project
-from stages.common.render import (intrinsics, orbit_views, rasterize, render_normals, render_points,
-                                  up_from_cameras)
-from tests.stages.test_evaluate import icosphere
+from stages.common.render import (icosphere, intrinsics, orbit_views, rasterize, render_normals,
+                                  render_points, up_from_cameras)
 
 
 def _front_camera(dist=4.0, size=64, fov=40.0):

@@ -16,8 +16,9 @@ import pytest
 
 from runner.context import SceneInfo, StageContext
 from stages.common.io import write_image_set, write_json, write_ply, write_rgb
+from stages.common.render import icosphere
 from stages.report import Params, build_report, run
-from tests.stages.test_evaluate import icosphere
+from tests.stages.test_evaluate import _validate
 
 CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -34,9 +35,13 @@ class DevTools:
         to_child_r, self._w = os.pipe()
         self._r, from_child_w = os.pipe()
 
-        def fds():
-            os.dup2(to_child_r, 3)
-            os.dup2(from_child_w, 4)
+        def fds():                      # child: fd 3 = commands in, fd 4 = answers out
+            r = os.dup(to_child_r)      # copies first, so that dup2 below cannot clobber a source
+            w = os.dup(from_child_w)    # (w > r, so w is never 3)
+            os.dup2(r, 3)
+            os.dup2(w, 4)
+            os.set_inheritable(3, True)  # dup2 onto the same fd keeps close-on-exec: clear it
+            os.set_inheritable(4, True)
         self.proc = subprocess.Popen([CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "about:blank"],
                                      preexec_fn=fds, close_fds=False, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE)
@@ -168,6 +173,7 @@ def test_report_builds_and_renders_in_chromium(tmp_path):
     run(ctx, Params(render_size=160, thumbnails=4))
     out = tmp_path / "out/report"
     assert json.loads((out / "report.json").read_text()) == {"schema": "report", "html": "index.html"}
+    _validate(json.loads((out / "report.json").read_text()), "report")
     html = (out / "index.html").read_text()
     assert "Camera &lt;poses&gt;" in html and "a &amp; b" in html and "missing.png" not in html
     assert "<script" not in html and "http://" not in html and "https://" not in html

@@ -211,8 +211,9 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
 
 def test_ablation_switches_all_run(tmp_path):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
-    for sw in ("no_triplane", "no_wavelet", "no_unet", "no_ce", "no_depth", "no_eikonal", "single_scale_wavelet"):
-        p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, sw: True})
+    for sw in ("no_triplane", "no_wavelet", "no_unet", "no_ce", "no_depth", "no_eikonal", "single_scale_wavelet",
+               "w_patch"):
+        p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, sw: 0.1 if sw == "w_patch" else True})
         idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
                       masks=sc["masks"], inpainted=None, out_model=tmp_path / sw, out_figures=tmp_path / f"{sw}_f",
                       params=p, log=lambda s: None)

@@ -232,4 +232,11 @@ def test_sequential_matching_and_global_mapper_fox_frames(tmp_path, shared_data)
     errs = pose_errors(cams, {c.id: c for c in cf.load_cameras(root / "transforms.json")})
     _report("fox-12 sequential+global", idx, errs, wall)
     assert idx["stats"]["options"]["matching"] == "sequential" and idx["stats"]["options"]["mapper"] == "global"
-    assert len(cams) >= 10 and errs[0] <= 2.0
+    # 12 frames of a short, nearly straight path: centre alignment leaves the roll about the path loose,
+    # so check alignment-free relative rotations between all pairs instead
+    gt = {c.id: c for c in cf.load_cameras(root / "transforms.json")}
+    rel = [rotation_error_deg(a.cam_from_world[:3, :3] @ b.cam_from_world[:3, :3].T,
+                              gt[a.id].cam_from_world[:3, :3] @ gt[b.id].cam_from_world[:3, :3].T)
+           for k, a in enumerate(cams) for b in cams[k + 1:]]
+    print(f"median relative rotation error {np.median(rel):.3f} deg")
+    assert len(cams) >= 10 and np.median(rel) <= 0.5 and errs[1] <= 0.01 * errs[2]

@@ -20,6 +20,15 @@ from stages.wavelet_ae.model import WaveletAE
 from stages.wavelet_ae.train import TrainConfig, train
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: one intra-op thread is faster and immune to other processes on the cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_haar_matches_pywt_and_inverts():
     pywt = pytest.importorskip("pywt")
     x = torch.from_numpy(np.random.default_rng(0).normal(size=(2, 3, 16, 12)))
