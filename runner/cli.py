@@ -38,6 +38,7 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> RunSumm
         else:
             res = sr.run_stage(s, force=s in force, fresh=fresh)
         summary.results.append(res)
+        sr.this_run[s] = res.state
         if res.state in ("ran", "cached"):
             rec = sr.receipt(s)
             if rec:

@@ -104,6 +104,7 @@ class SceneRun:
         self._params: dict[str, dict] = {}
         self._scene_digest: str | None = None
         self._code: dict[str, tuple[str, dict]] = {}
+        self.this_run: dict[str, str] = {}   # stage -> ran / cached, for the report's stage table
 
     # -- params ------------------------------------------------------------------------------
     def _layers(self, spec: StageSpec) -> list[tuple[str, dict]]:
@@ -361,7 +362,8 @@ class SceneRun:
         ck.mkdir(parents=True, exist_ok=True)
         log_path = scratch / "log.txt"
         result_path = scratch / "_result.json"
-        receipts = {s: r for s in self.pipe.order if (r := self.receipt(s))}
+        receipts = {s: {**r, "state": "done", "cache_hit": self.this_run.get(s) == "cached"}
+                    for s in self.pipe.order if (r := self.receipt(s))}
         job = {
             "repo": str(self.repo), "stage": stage, "kind": spec.kind,
             "target": str(spec.target) if spec.kind == "file" else spec.target,

@@ -111,9 +111,10 @@ def code_files(spec: StageSpec, repo: Path) -> list[Path]:
                 files += sorted(p for p in origin.parent.rglob("*.py") if "__pycache__" not in p.parts)
             else:
                 files.append(origin)
-        common = repo / "stages" / "common"
-        if spec.target.startswith("stages.") and common.is_dir():
-            files += sorted(common.glob("*.py"))
+        common = Path(ms.origin).parents[0 if Path(ms.origin).name != "__init__.py" else 1] / "common" \
+            if ms is not None and ms.origin else repo / "stages" / "common"
+        if common.is_dir():
+            files += _common_deps(files, common)
     elif spec.kind == "file":
         files.append(Path(spec.target))
     else:
@@ -130,6 +131,40 @@ def code_files(spec: StageSpec, repo: Path) -> list[Path]:
             seen.add(f.resolve())
             out.append(f)
     return out
+
+
+def _common_deps(files: list[Path], common: Path) -> list[Path]:
+    """The stages/common modules that ``files`` import, transitively (so editing one shared helper
+    reruns only the stages that use it)."""
+    import ast
+    seen: set[Path] = set()
+    todo = list(files)
+    while todo:
+        f = todo.pop()
+        try:
+            tree = ast.parse(f.read_text())
+        except (OSError, SyntaxError):
+            continue
+        names: set[str] = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if mod.endswith("common") or ".common." in f".{mod}." or (node.level and f.parent == common):
+                    sub = mod.split("common", 1)[1].lstrip(".") if "common" in mod else mod
+                    if sub:
+                        names.add(sub.split(".")[0])
+                    else:
+                        names |= {a.name for a in node.names}
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if ".common." in f".{a.name}.":
+                        names.add(a.name.split("common.", 1)[1].split(".")[0])
+        for n in names:
+            p = common / f"{n}.py"
+            if p.is_file() and p not in seen:
+                seen.add(p)
+                todo.append(p)
+    return sorted(seen)
 
 
 def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, repo: Path,

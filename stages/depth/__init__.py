@@ -27,7 +27,7 @@ from .plane_sweep import SweepConfig
 class Params:
     backend: Literal["plane_sweep", "onnx", "gt"] = "plane_sweep"
     """Depth source: built-in multi-view plane sweep, an ONNX monocular model (``model``), or the scene's GT."""
-    num_planes: int = 64
+    num_planes: int = 32
     """plane_sweep: fronto-parallel planes, uniform in inverse depth between the sparse points' bounds."""
     num_sources: int = 5
     """plane_sweep: source views per reference, chosen by viewing angle (about 10 degrees preferred)."""
@@ -53,7 +53,7 @@ class Params:
     """plane_sweep: geometric consistency, max relative depth difference."""
     full_views: int = 2
     """plane_sweep: consistent neighbour views for confidence 1 (confidence = count / this)."""
-    min_ncc: float = 0.3
+    min_ncc: float = 0.1
     """plane_sweep: pixels whose best-k NCC is below this get confidence 0."""
     fuse: bool = True
     """plane_sweep: average each depth with its consistent neighbours' reprojected depths."""
@@ -61,6 +61,8 @@ class Params:
     """Refill unconfident pixels (foreground, or whole image without masks) by an edge-aware fill."""
     fill_confidence: float = 0.2
     """Confidence given to refilled pixels."""
+    recheck_filled: bool = True
+    """plane_sweep: refilled pixels on which the neighbours' filled maps agree (2 views) get confidence 0.5."""
     model: str | None = None
     """onnx: path of the .onnx model (absolute, or relative to the scene folder / working directory)."""
     family: Literal["depth_anything_v2", "midas", "metric"] = "depth_anything_v2"
@@ -88,7 +90,8 @@ def run(ctx: StageContext, params: Params) -> None:
                         ncc_radius=p.ncc_radius, agg_radius=p.aggregation_radius, agg_eps=p.aggregation_eps,
                         refine_iters=p.refine_iters, refine_hypotheses=p.refine_hypotheses, chunk=p.plane_chunk)
     sweep_opts = dict(margin=p.depth_margin, check_px=p.check_px, check_rel=p.check_rel, full_views=p.full_views,
-                      min_ncc=p.min_ncc, fuse=p.fuse, fill=p.fill_holes, fill_conf=p.fill_confidence)
+                      min_ncc=p.min_ncc, fuse=p.fuse, fill=p.fill_holes, fill_conf=p.fill_confidence,
+                      recheck_filled=p.recheck_filled)
     onnx_opts = dict(model=p.model, family=p.family, input_size=p.input_size, mean=p.mean, std=p.std,
                      outlier=p.align_outlier, size_multiple=p.size_multiple, scene_dir=ctx.scene.dir)
     run_depth(ctx.input("images"), ctx.input("cameras"), ctx.input("points"),

@@ -17,7 +17,7 @@ from .views import View, load_points, load_views, visible_points, write_depth_se
 
 def plane_sweep_depths(views: list[View], pts: np.ndarray, cfg: SweepConfig, *, margin: float,
                        check_px: float, check_rel: float, full_views: int, min_ncc: float, fuse: bool,
-                       fill: bool, fill_conf: float, device: str,
+                       fill: bool, fill_conf: float, recheck_filled: bool, device: str,
                        progress: Callable[[Iterable, str], Iterable] = lambda it, d: it,
                        ) -> tuple[list[np.ndarray], list[np.ndarray], list[dict]]:
     """Depth [H, W] (unit frame z) and confidence [H, W] per view, plus per-view stats."""
@@ -42,17 +42,28 @@ def plane_sweep_depths(views: list[View], pts: np.ndarray, cfg: SweepConfig, *, 
         out_d, out_c = [], []
         for v, d, c, st in zip(views, fused, confs, stats):
             roi = np.ones(v.hw, bool) if v.mask is None else v.mask
-            st["coverage"] = float((c.cpu().numpy()[roi] >= 0.5).mean()) if roi.any() else 0.0
+            st["coverage_measured"] = float((c.cpu().numpy()[roi] >= 0.5).mean()) if roi.any() else 0.0
             if fill:
                 d, c = fill_holes(v, d, c, fill_conf, device)
             elif v.mask is not None:
                 m = torch.from_numpy(v.mask).to(device)
                 d, c = d * m, c * m
+            out_d.append(d)
+            out_c.append(c)
+        if fill and recheck_filled:
+            # filled pixels whose 3D surface the neighbours' (filled) maps agree with get confidence 0.5
+            _, c2 = consistency_confidence(views, out_d, [torch.ones_like(d) for d in out_d], srcs, check_px,
+                                           check_rel, full_views, 0.0, False, device)
+            out_c = [torch.where((c < 0.5) & (c2 >= 1.0), torch.full_like(c, 0.5), c) for c, c2 in zip(out_c, c2)]
+        res_d, res_c = [], []
+        for v, d, c, st in zip(views, out_d, out_c, stats):
+            roi = np.ones(v.hw, bool) if v.mask is None else v.mask
             d_np, c_np = d.cpu().numpy(), c.cpu().numpy()
+            st["coverage"] = float((c_np[roi] >= 0.5).mean()) if roi.any() else 0.0
             st.update(_point_agreement(v, pts, d_np))
-            out_d.append(d_np)
-            out_c.append(c_np)
-    return out_d, out_c, stats
+            res_d.append(d_np)
+            res_c.append(c_np)
+    return res_d, res_c, stats
 
 
 def _point_agreement(v: View, pts: np.ndarray, depth: np.ndarray) -> dict:

@@ -28,7 +28,7 @@ MODEL_FIELDS = ("detector_model", "sam_encoder", "sam_decoder", "sky_model", "in
 @dataclass(frozen=True)
 class Params:
     background: Literal["none", "dark", "sky", "auto"] = "auto"
-    """Background step: none, dark (SparseNeuS DTU recipe), sky (outdoor), auto (dark if mostly black, else sky)."""
+    """Background: none, dark (SparseNeuS DTU recipe), sky (outdoor), auto (dark if >= 10 % views have it, else sky)."""
     dark_threshold: int = 10
     """DTU recipe: grey intensity below this is background (0..255)."""
     dark_kernel: int = 5
@@ -45,8 +45,8 @@ class Params:
     """Sky label of the ONNX segmentation model (2 = sky in ADE20K)."""
     sky_norm: Literal["imagenet", "unit"] = "imagenet"
     """Input normalisation of the ONNX sky model: ImageNet mean/std, or plain [0, 1]."""
-    detect: bool = True
-    """Run distractor detection at all."""
+    detect: Literal["auto", "on", "off"] = "auto"
+    """Distractor detection: auto = on unless the background is dark (turntable; HOG fires on DTU windows)."""
     detector_model: str | None = None
     """Optional YOLO-style ONNX detector (path); OpenCV HOG people detector when empty."""
     detect_classes: tuple[str, ...] = ("person", "animal", "vehicle")
@@ -71,8 +71,8 @@ class Params:
     """Optional SAM image encoder ONNX (path); GrabCut when empty."""
     sam_decoder: str | None = None
     """Optional SAM prompt decoder ONNX (path), box prompts."""
-    multiview: bool = False
-    """Plane-sweep photo-consistency: pixels no view confirms are transient, a backdrop at infinity background."""
+    multiview: Literal["auto", "on", "off"] = "auto"
+    """Plane-sweep check (pixels no other view confirms are transient); auto = on when views share a camera."""
     mv_threshold: float = 0.04
     """Multi-view: minimum 5x5 colour disagreement (0..1, sampling-insensitive) that marks a transient."""
     mv_planes: int = 32
@@ -81,7 +81,7 @@ class Params:
     """Multi-view: nearest views compared with each view (the best 2 count)."""
     mv_side: int = 192
     """Multi-view: working resolution, longest side in pixels."""
-    dilate_px: int = 4
+    dilate_px: int = 2
     """Dilation of distractor masks, pixels (removes halo and shadow edges)."""
     feather_px: int = 2
     """Soft border: the foreground ramps from 0 to 255 over this many pixels next to removed pixels."""
@@ -113,13 +113,18 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
         core.write_outputs(results, entries, images, masks_out, images_out, figures_out, "user", params.figure_views,
                            {"source": "user", "background": "user"})
         return {"source": "user", "background": "user", "counts": [0] * len(results)}
-    detector, segmenter, sky_model, inpainter = core.build_steps(params, models or {})
     mode = bgm_mode = params.background
     if mode == "auto":
         bgm_mode = core.bgm.choose_background("auto", images, params.dark_threshold)
-    log.info("background: %s%s", bgm_mode, " (auto)" if mode == "auto" else "")
+    detect = params.detect == "on" or (params.detect == "auto" and bgm_mode != "dark")
+    detector, segmenter, sky_model, inpainter = core.build_steps(params, models or {}, detect)
+    posed = [e["id"] for e in entries if e["id"] in cam["cameras"]]
+    multiview = params.multiview == "on" or (params.multiview == "auto" and core.one_camera(
+        [cam["cameras"][i] for i in posed]) and len(posed) >= 3)
+    log.info("background: %s%s; detection %s; multi-view check %s", bgm_mode, " (auto)" if mode == "auto" else "",
+             "on" if detect else "off", "on" if multiview else "off")
     transients, fars = [None] * len(images), [None] * len(images)
-    if params.multiview:
+    if multiview:
         have = [i for i, e in enumerate(entries) if e["id"] in cam["cameras"]]
         if len(have) < 2:
             raise StageInputError(f"{cameras_dir}/index.json: masks.multiview needs >= 2 posed views, got {len(have)}")
@@ -138,8 +143,8 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
     counts = [len(r.detections) for r in results]
     log.info("distractors per view: %s", counts)
     core.write_outputs(results, entries, images, masks_out, images_out, figures_out, bgm_mode, params.figure_views,
-                       {"source": "computed", "background": bgm_mode})
-    return {"source": "computed", "background": bgm_mode, "counts": counts,
+                       {"source": "computed", "background": bgm_mode, "multiview": multiview, "detect": detect})
+    return {"source": "computed", "background": bgm_mode, "counts": counts, "multiview": multiview, "detect": detect,
             "distractor_fraction": [float(r.distractor.mean()) for r in results]}
 
 

@@ -9,7 +9,7 @@ All functions return a boolean [H, W] *background* mask (True = not the object).
   resolution with a guided filter on the grey image so the skyline follows the real edge.
 - ``OnnxSky``: a semantic segmentation model [1, 3, H, W] -> [1, C, h, w]; sky = argmax == class
   (C > 1) or probability / logit > 0.5 / 0 (C == 1).
-- ``choose_background``: ``auto`` picks ``dark`` when the median view is > 15 % near-black, else sky.
+- ``choose_background``: ``auto`` picks ``dark`` when >= 10 % of the views hold a black backdrop, else sky.
 """
 from __future__ import annotations
 
@@ -114,9 +114,10 @@ class OnnxSky:
         return cv2.resize(score, (w, h), interpolation=cv2.INTER_LINEAR) > 0.0
 
 
-def choose_background(mode: str, images: list[np.ndarray], tau: int = 10, dark_share: float = 0.15) -> str:
-    """Resolve ``auto`` for a whole scene: dark when the median view is mostly near-black, else sky."""
+def choose_background(mode: str, images: list[np.ndarray], tau: int = 10, view_share: float = 0.10) -> str:
+    """Resolve ``auto`` for a whole scene: ``dark`` when the DTU recipe finds a black backdrop (a
+    component > 10 % of the image) in at least ``view_share`` of the views, else ``sky``."""
     if mode != "auto":
         return mode
-    frac = float(np.median([dark_fraction(im, tau) for im in images])) if images else 0.0
-    return "dark" if frac > dark_share else "sky"
+    hits = [bool(dark_background(im, tau).any()) for im in images]
+    return "dark" if hits and np.mean(hits) >= view_share else "sky"

@@ -167,9 +167,19 @@ def write_outputs(results: list[ViewResult], entries: list[dict], images: list[n
     write_figures(figures_dir, det_t, mask_t, pairs, background_mode)
 
 
-def build_steps(p, models: dict[str, Path | None]) -> tuple:
-    """(detector, segmenter, background factory args, inpainter) from Params + resolved model paths."""
-    if not p.detect:
+def one_camera(cams: list) -> bool:
+    """True when all views share one image size and K (within 1 %): a single-camera capture, where
+    colours agree across views; internet photo collections mix cameras and exposures."""
+    if not cams:
+        return False
+    K0 = cams[0].K
+    return all((c.width, c.height) == (cams[0].width, cams[0].height)
+               and np.allclose(c.K, K0, rtol=0.01, atol=0.01 * max(c.width, c.height)) for c in cams)
+
+
+def build_steps(p, models: dict[str, Path | None], detect: bool = True) -> tuple:
+    """(detector, segmenter, ONNX sky model or None, inpainter) from Params + resolved model paths."""
+    if not detect:
         detector = None
     elif models.get("detector_model"):
         detector = OnnxDetector(str(models["detector_model"]), tuple(p.detect_classes), tuple(p.detector_class_ids),

@@ -84,6 +84,8 @@ class Params:
     """Hidden layers of the SDF MLP."""
     color_hidden: int = 64
     """Width of the colour MLP."""
+    color_layers: int = 2
+    """Hidden layers of the colour MLP."""
     feature_dim: int = 32
     """Feature vector from the SDF MLP to the colour head."""
     pe_freqs: int = 6
@@ -265,7 +267,8 @@ def model_config(p: Params, wavelet_channels: int) -> ModelConfig:
                        wavelet_channels=0 if (p.no_wavelet or p.no_triplane) else wavelet_channels,
                        use_triplane=not p.no_triplane, use_unet=not p.no_unet, unet_base=p.unet_base,
                        pe_freqs=p.pe_freqs, dir_freqs=p.dir_freqs, hidden=p.hidden, sdf_layers=p.sdf_layers,
-                       color_hidden=p.color_hidden, feature_dim=p.feature_dim, init_radius=p.init_radius)
+                       color_hidden=p.color_hidden, color_layers=p.color_layers, feature_dim=p.feature_dim,
+                       init_radius=p.init_radius)
 
 
 def train_config(p: Params) -> TrainConfig:

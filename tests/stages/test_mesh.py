@@ -41,6 +41,9 @@ def test_sphere_radius_in_world_units(tmp_path):
     ctx = StageContext.for_test(tmp_path, inputs={"model": model, "cameras": tmp_path / "cameras", "masks": None},
                                 outputs=["mesh", "figures"])
     run(ctx, Params(resolution=64, coarse_resolution=16, chunk=4))
+    from data_schemas.payload import check_artifact
+    check_artifact(ctx.output("mesh"), "mesh", "mesh.mesh")
+    check_artifact(ctx.output("figures"), "figures", "mesh.figures")
     idx = read_index(ctx.output("mesh"))
     v, f, _ = read_ply(ctx.output("mesh") / idx["file"])
     assert idx["frame"] == "world" and idx["faces"] == len(f) and idx["vertices"] == len(v)

@@ -190,6 +190,9 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
     assert idx_a["schema"] == "sdf_model" and idx_a["heldout"]["ids"] == ["v02", "v06"]
     assert set(idx_a["heldout"]["psnr"]) == {"v02", "v06"} and idx_a["throughput"]["samples_per_s_fwd_bwd"] > 0
     assert (ctx.output("model") / "sdf.pt").exists()
+    from data_schemas.payload import check_artifact
+    check_artifact(ctx.output("model"), "sdf_model", "sdf.model")
+    check_artifact(ctx.output("figures"), "figures", "sdf.figures")
     figs = read_index(ctx.output("figures"))["figures"]
     assert {f["file"] for f in figs} == {"loss_curves.png", "heldout_views.png"}
     # "killed" after 6 steps (checkpoint at 4), then resumed in a fresh call
@@ -206,15 +209,26 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
         assert torch.allclose(a[k], b[k], atol=1e-6, rtol=1e-5), k
     exported = torch.jit.load(str(tmp_path / "b2" / "sdf.pt"))
     x = torch.zeros(1, 3)
-    assert float(exported(x)) < 0  # the origin is inside
+    with torch.no_grad():
+        assert float(exported(x)) < 0  # the origin is inside
 
 
-def test_ablation_switches_all_run(tmp_path):
+def _ablations(tmp_path, switches):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
-    for sw in ("no_triplane", "no_wavelet", "no_unet", "no_ce", "no_depth", "no_eikonal", "single_scale_wavelet",
-               "w_patch"):
+    for sw in switches:
         p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, sw: 0.1 if sw == "w_patch" else True})
         idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
                       masks=sc["masks"], inpainted=None, out_model=tmp_path / sw, out_figures=tmp_path / f"{sw}_f",
                       params=p, log=lambda s: None)
         assert idx["final"]["loss"] == idx["final"]["loss"]  # finite, not NaN
+
+
+def test_structural_switches_run(tmp_path):
+    """The switches that change the network or add a loss path (fast)."""
+    _ablations(tmp_path, ("no_triplane", "no_unet", "w_patch"))
+
+
+@pytest.mark.slow
+def test_all_ablation_switches_run(tmp_path):
+    _ablations(tmp_path, ("no_triplane", "no_wavelet", "no_unet", "no_ce", "no_depth", "no_eikonal",
+                          "single_scale_wavelet", "w_patch"))
