@@ -4,8 +4,9 @@ Backends (param ``backend``):
 - ``plane_sweep`` (default, no model): fronto-parallel sweep in inverse depth with 5x5 NCC over the
   best k of K sources, guided-filter aggregation, parabolic WTA, then a surface-following
   refinement (sources re-warped by the current depth map) that removes the fronto-parallel floor;
-  multi-view geometric consistency gives the confidence, consistent neighbours are fused and the
-  rest is refilled by an edge-aware fill (low confidence). See plane_sweep.py / consistency.py.
+  multi-view geometric consistency gives the confidence (>= 0.5: agrees with another view), consistent
+  neighbours are fused, the rest is refilled by an edge-aware fill (confidence 0.2, or 0.5 where two
+  neighbours' filled maps agree). See plane_sweep.py / consistency.py.
 - ``onnx``: a user's monocular model (Depth Anything V2 / MiDaS relative inverse depth, or metric
   depth) via onnxruntime, scale/shift-aligned to the SfM points seen in each view (align.py).
 - ``gt``: the scene's GT depth mapped into the unit frame by a robust similarity of camera centres.

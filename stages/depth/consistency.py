@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .ops import edge_aware_fill
+from .ops import box_mean, edge_aware_fill
 from .views import View
 
 
@@ -89,6 +89,8 @@ def fill_holes(view: View, depth: torch.Tensor, conf: torch.Tensor, fill_conf: f
     an edge-aware fill from confident ones, in inverse depth. Returns (depth, confidence)."""
     roi = torch.ones_like(depth, dtype=torch.bool) if view.mask is None else torch.from_numpy(view.mask).to(device)
     known = (conf >= 0.5) & roi
+    # seeds need local support: isolated confident specks (wrong but consistent by chance) would spread
+    known = known & (box_mean(known[None, None].float(), 2)[0, 0] >= 0.3)
     if not bool(known.any()):
         return depth * roi, conf * roi
     guide = torch.from_numpy(view.image).to(device=device, dtype=torch.float32).permute(2, 0, 1) / 255.0

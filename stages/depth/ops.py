@@ -7,11 +7,13 @@ a-trous normalised convolution (positive weights, so it never overshoots).
 """
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import torch
 import torch.nn.functional as F
 
 
-_COUNTS: dict = {}
+_COUNTS: "OrderedDict[tuple, torch.Tensor]" = OrderedDict()  # small LRU: crops differ per view
 
 
 def _box_sum_1d(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
@@ -35,6 +37,9 @@ def box_mean(x: torch.Tensor, radius: int) -> torch.Tensor:
     if key not in _COUNTS:
         ones = torch.ones((1, 1, h, w), device=x.device, dtype=x.dtype)
         _COUNTS[key] = 1.0 / _box_sum_1d(_box_sum_1d(ones, radius, -1), radius, -2)
+        while len(_COUNTS) > 8:
+            _COUNTS.popitem(last=False)
+    _COUNTS.move_to_end(key)
     return _box_sum_1d(_box_sum_1d(x, radius, -1), radius, -2) * _COUNTS[key]
 
 

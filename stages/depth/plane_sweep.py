@@ -9,6 +9,8 @@ neighbouring costs for a parabolic sub-plane fit), so memory never holds the who
 Then a surface-following refinement beats the fronto-parallel floor: the sources are re-warped
 with the current (median-smoothed) depth map itself shifted by small inverse-depth offsets, so each
 NCC window follows the local slant and curvature, and the best offset is fitted by a parabola again.
+With a mask only its bounding box (plus the filter support) is swept. Defaults: 32 planes suffice
+because the refinement recovers sub-plane precision (measured: same error as 64 planes, half the time).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from .views import View
 
 @dataclass(frozen=True)
 class SweepConfig:
-    num_planes: int = 64
+    num_planes: int = 32
     num_sources: int = 5
     best_k: int = 3
     ncc_radius: int = 2

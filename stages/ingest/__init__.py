@@ -21,12 +21,14 @@ from runner.context import StageContext, StageInputError
 from stages.common.cameras import Camera
 from stages.common.io import write_json, write_rgb
 
-from .figures import contact_sheet, gt_sheet, thumbnail
-from .gt import write_no_gt, write_photo_gt, write_synthetic_gt
+from .gt import contact_sheet, gt_sheet, thumbnail, write_no_gt, write_photo_gt, write_synthetic_gt
 from .objects import OBJECTS
 from .photos import read_photos
 
 BACKGROUNDS = ("black", "white", "sky")
+SYNTHETIC_KEYS = ("object", "views", "resolution", "seed", "distractors", "background")
+# scene.yaml keys the runner accepts for synthetic scenes that this renderer does not use (yet)
+UNUSED_SYNTHETIC_KEYS = ("fov_deg", "distance", "elevation", "texture", "light", "supersample", "n_distractors")
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,10 @@ def ingest_synthetic(cfg: Mapping[str, Any], images_out: Path, gt_out: Path, fig
     """Render the synthetic scene described by ``cfg`` and write images, GT and figures."""
     from .synthetic import render_synthetic
     args = synthetic_config(cfg)
+    for k in UNUSED_SYNTHETIC_KEYS:
+        if k in cfg:
+            log.warning("scene.yaml %s: not used by the built-in renderer (it uses %s); ignored", k,
+                        ", ".join(SYNTHETIC_KEYS))
     t0 = time.monotonic()
     sc = render_synthetic(**args, threads=params.render_threads)
     log.info("rendered %s: %d views at %d px in %.1f s", args["object"], args["views"], args["resolution"],

@@ -13,7 +13,8 @@ import torch
 from .objects import ObjectMaps
 
 MIN_STEP = 0.003       # world units; smaller than any relief feature
-BISECT = 12
+BISECT = 5
+SECANT = 3
 MAX_ITERS = 400
 
 
@@ -163,37 +164,60 @@ class Field:
         uv = torch.zeros(len(O), 2, dtype=O.dtype)
         tn, tf = self._entry_exit(O, D)
         idx = torch.nonzero(tf > tn).squeeze(1)
-        tn, tf = tn[idx], tf[idx]
-        o, d = O[idx], D[idx]
-        cur, prev = tn.clone(), tn.clone()
+        # active state, compacted with one index_select per step: o (3), d (3), t_far, t_prev
+        S = torch.cat([O[idx], D[idx], tf[idx, None], tn[idx, None]], 1)
+        cur = tn[idx]
         lo_list, hi_list, id_list = [], [], []
         for _ in range(MAX_ITERS):
             if len(idx) == 0:
                 break
-            fv, vv, rr = self._eval(o + cur[:, None] * d)
+            fv, vv, rr = self._eval(S[:, 0:3] + cur[:, None] * S[:, 3:6])
             crossed = fv <= 0
-            if crossed.any():
-                lo_list.append(prev[crossed]); hi_list.append(cur[crossed]); id_list.append(idx[crossed])
+            nc = int(crossed.sum())
+            if nc:
+                lo_list.append(S[crossed, 7]); hi_list.append(cur[crossed]); id_list.append(idx[crossed])
             nxt = cur + torch.clamp(self.safe_step(fv, vv, rr), min=MIN_STEP)
-            keep = (~crossed) & (cur <= tf)
-            idx, o, d, prev, cur, tf = idx[keep], o[keep], d[keep], cur[keep], nxt[keep], tf[keep]
+            keep = (~crossed) & (cur <= S[:, 6])
+            k = torch.nonzero(keep).squeeze(1)
+            S[:, 7] = cur
+            S, idx, cur = S.index_select(0, k), idx.index_select(0, k), nxt.index_select(0, k)
         if not id_list:
             return t, hit, uv
         lo, hi, ids = torch.cat(lo_list), torch.cat(hi_list), torch.cat(id_list)
         o, d = O[ids], D[ids]
-        for _ in range(BISECT):  # invariant: f(lo) > 0 >= f(hi)
-            mid = 0.5 * (lo + hi)
-            inside = self.f(o + mid[:, None] * d) <= 0
-            hi = torch.where(inside, mid, hi)
-            lo = torch.where(inside, lo, mid)
         flo, fhi = self.f(o + lo[:, None] * d), self.f(o + hi[:, None] * d)
+        for k in range(BISECT + SECANT):  # invariant: f(lo) > 0 >= f(hi); bisection, then secant steps
+            if k < BISECT:
+                mid = 0.5 * (lo + hi)
+            else:                          # false position, kept inside the bracket
+                w = torch.clamp(flo / torch.clamp(flo - fhi, min=1e-20), 0.02, 0.98)
+                mid = lo + w * (hi - lo)
+            fm = self.f(o + mid[:, None] * d)
+            inside = fm <= 0
+            hi, fhi = torch.where(inside, mid, hi), torch.where(inside, fm, fhi)
+            lo, flo = torch.where(inside, lo, mid), torch.where(inside, flo, fm)
         w = torch.clamp(flo / torch.clamp(flo - fhi, min=1e-20), 0, 1)   # final secant step
         th = lo + w * (hi - lo)
         t[ids] = th
         hit[ids] = True
-        u, v, _, _ = self._param(o + th[:, None] * d)
-        uv[ids] = torch.stack([u, v], 1)
+        uv[ids] = self.texcoords(o + th[:, None] * d)
         return t, hit, uv
+
+    def texcoords(self, P: torch.Tensor) -> torch.Tensor:
+        """Texture coordinates [M, 2] in map units (u in [0, nu), v in [0, nv-1]) of surface points:
+        the (theta, v) parameters on the side; for cyl caps a planar (x, y) map at the side's texel
+        density (so caps are textured too, not smeared radially)."""
+        u, v, rho, cap = self._param(P)
+        if cap is None:
+            return torch.stack([u, v], 1)
+        side = rho - self._radius(u, v)
+        on_cap = cap > side
+        su = self.nu / (2 * np.pi * 0.5)                   # texels per world unit along u (radius 0.5)
+        sv = (self.nv - 1) / (self.v1 - self.v0)
+        top = P[:, 2] > 0.5 * (self.v0 + self.v1)
+        cu = torch.remainder(P[:, 0] * su + torch.where(top, 0.25, 0.75) * self.nu, float(self.nu))
+        cv = torch.clamp(P[:, 1] * sv + 0.5 * (self.nv - 1), 0, self.nv - 1)
+        return torch.stack([torch.where(on_cap, cu, u), torch.where(on_cap, cv, v)], 1)
 
     # -- mesh ----------------------------------------------------------------------------------
     def mesh(self) -> tuple[np.ndarray, np.ndarray]:

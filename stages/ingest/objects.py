@@ -69,7 +69,7 @@ def _vase(rng) -> tuple[np.ndarray, tuple]:
     TH, Z = _cyl_grid(nv, nu, z0, z1)
     prof = PchipInterpolator([-0.9, -0.7, -0.2, 0.3, 0.55, 0.8, 0.9], [0.34, 0.45, 0.62, 0.45, 0.30, 0.38, 0.42])
     R = prof(Z)
-    rows = (np.linspace(z0, z1, nv))
+    rows = np.linspace(z0, z1, nv)
     text_row = np.searchsorted(rows, -0.2)
     letters = _carve_text((nv, nu), "FINE DETAIL  3D  VASE", text_row, 40, 5, 1.2)
     R -= 0.018 * letters

@@ -37,9 +37,8 @@ import torch
 from stages.common.cameras import look_at, pixel_rays
 
 from .objects import OBJECTS, ObjectMaps, build_object
-from .texture import albedo_map, linear_to_srgb, sky_colour
 from .field import Field
-from .distractors import add_distractors
+from .texture import add_distractors, albedo_map, linear_to_srgb, sky_colour
 
 __all__ = ["OBJECTS", "SyntheticScene", "render_synthetic", "orbit_cameras", "object_mesh"]
 LIGHT = np.array([0.55, -0.35, 0.76]) / np.linalg.norm([0.55, -0.35, 0.76])  # world, towards the light

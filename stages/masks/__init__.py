@@ -72,7 +72,7 @@ class Params:
     sam_decoder: str | None = None
     """Optional SAM prompt decoder ONNX (path), box prompts."""
     multiview: Literal["auto", "on", "off"] = "auto"
-    """Plane-sweep check (pixels no other view confirms are transient); auto = on when views share a camera."""
+    """Plane-sweep check (pixels no view confirms are transient); auto = on for one camera, not dark turntables."""
     mv_threshold: float = 0.04
     """Multi-view: minimum 5x5 colour disagreement (0..1, sampling-insensitive) that marks a transient."""
     mv_planes: int = 32
@@ -91,7 +91,7 @@ class Params:
     """Optional LaMa-style ONNX inpainting model (path); overrides inpaint."""
     inpaint_radius: int = 5
     """Radius of cv2.inpaint, pixels."""
-    figure_views: int = 4
+    figure_views: int = 6
     """Views shown in the overlay figures (those with most detections first)."""
     threads: int = 2
     """CPU threads for ONNX sessions."""
@@ -119,8 +119,8 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
     detect = params.detect == "on" or (params.detect == "auto" and bgm_mode != "dark")
     detector, segmenter, sky_model, inpainter = core.build_steps(params, models or {}, detect)
     posed = [e["id"] for e in entries if e["id"] in cam["cameras"]]
-    multiview = params.multiview == "on" or (params.multiview == "auto" and core.one_camera(
-        [cam["cameras"][i] for i in posed]) and len(posed) >= 3)
+    multiview = params.multiview == "on" or (params.multiview == "auto" and bgm_mode != "dark" and len(posed) >= 3
+                                             and core.one_camera([cam["cameras"][i] for i in posed]))
     log.info("background: %s%s; detection %s; multi-view check %s", bgm_mode, " (auto)" if mode == "auto" else "",
              "on" if detect else "off", "on" if multiview else "off")
     transients, fars = [None] * len(images), [None] * len(images)

@@ -59,7 +59,9 @@ def read_inputs(images_dir: Path, cameras_dir: Path) -> tuple[dict, list[np.ndar
 
 
 def _key(name: str) -> str:
-    k = re.sub(r"(_mask|_rgb|\.mask|_msk)$", "", Path(name).stem.lower()) if "." in name else name.lower()
+    k = name.lower()
+    k = k[: -len(Path(k).suffix)] if Path(k).suffix in MASK_EXT else k
+    k = re.sub(r"(_mask|_rgb|\.mask|_msk)$", "", k)
     return str(int(k)) if k.isdigit() else k
 
 

@@ -9,13 +9,15 @@ from stages.common.io import write_json, write_rgb
 
 from .detect import Detection
 
-TILE_W = 360
+TILE_W, TILE_H = 360, 300
 
 
-def _fit(rgb: np.ndarray, width: int = TILE_W) -> tuple[np.ndarray, float]:
+def _fit(rgb: np.ndarray) -> tuple[np.ndarray, float]:
+    """Resize to fit a TILE_W x TILE_H box (mixed portrait / landscape photos share one grid)."""
     import cv2
-    s = width / rgb.shape[1]
-    return cv2.resize(rgb, (width, max(1, round(rgb.shape[0] * s))), interpolation=cv2.INTER_AREA), s
+    s = min(TILE_W / rgb.shape[1], TILE_H / rgb.shape[0])
+    size = (max(1, round(rgb.shape[1] * s)), max(1, round(rgb.shape[0] * s)))
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR), s
 
 
 def _label(im: np.ndarray, text: str) -> np.ndarray:
@@ -27,8 +29,8 @@ def _label(im: np.ndarray, text: str) -> np.ndarray:
 
 
 def _grid(tiles: list[np.ndarray], cols: int) -> np.ndarray:
-    h = max(t.shape[0] for t in tiles)
-    w = max(t.shape[1] for t in tiles)
+    h, w = TILE_H, TILE_W
+    cols = max(1, min(cols, len(tiles)))
     rows = [tiles[i:i + cols] for i in range(0, len(tiles), cols)]
     canvas = np.full((len(rows) * (h + 4), cols * (w + 4), 3), 255, np.uint8)
     for r, row in enumerate(rows):
@@ -67,11 +69,11 @@ def write_figures(folder: Path, det_tiles: list[np.ndarray], mask_tiles: list[np
     folder.mkdir(parents=True, exist_ok=True)
     figs = []
     if det_tiles:
-        write_rgb(folder / "detections.png", _grid(det_tiles, 2))
+        write_rgb(folder / "detections.png", _grid(det_tiles, 3))
         figs.append({"file": "detections.png", "title": "Distractor detections",
                      "caption": "Green boxes: detector hits after NMS; red: segmented distractor pixels (dilated)."})
     if mask_tiles:
-        write_rgb(folder / "masks.png", _grid(mask_tiles, 2))
+        write_rgb(folder / "masks.png", _grid(mask_tiles, 3))
         figs.append({"file": "masks.png", "title": "Foreground masks",
                      "caption": f"Kept (object) pixels in full colour; blue = background ({background_mode}); "
                                 "red = distractors; dark = other removed pixels."})

@@ -4,7 +4,8 @@ Choices: SIFT on images downscaled to ``max_image_size``; a fixed PINHOLE camera
 carries a known K (synthetic scenes, scene.yaml ``intrinsics``), else ``SIMPLE_RADIAL`` with one camera
 per size/EXIF group; exhaustive matching up to ``exhaustive_max_images`` images, sequential (with
 quadratic overlap) above; incremental mapping; the largest model is kept and failed images are listed
-(``unregistered`` in the camera_set, and a figure). Principal-point refinement is off by default
+(``unregistered`` in the camera_set, and a figure); then points with reprojection error above 2x the
+median are dropped and the model bundle-adjusted again (COLMAP keeps up to 4 px). Principal-point refinement is off by default
 (it needs strong geometry; on Strecha-like sets it cuts rotation error ~5x). ``poses: import`` reads
 scene.yaml ``cameras:`` instead. The feature/match database and the model live in ctx.checkpoint_dir,
 so an interrupted run resumes without re-extracting. Bounds: percentile-trimmed sparse points seen by
@@ -42,11 +43,17 @@ class Params:
     """pycolmap incremental mapping, or its built-in global (GLOMAP) mapper."""
     refine_principal_point: bool = False
     """Refine the principal point in bundle adjustment (helps on wide, well-textured sets such as Strecha)."""
+    refine_outlier_factor: float = 2.0
+    """After mapping, drop points with reprojection error > this x the median and bundle-adjust (0: off)."""
+    refine_rounds: int = 3
+    """Rounds of that outlier filter + global bundle adjustment."""
+    peak_threshold: float | None = None
+    """SIFT DoG threshold; None: 0.002 for images of <= 640 px (more features), else COLMAP's 0.0067."""
     min_registered_fraction: float = 0.5
     """Fail when fewer than this share of the images register."""
     bounds_from: Literal["points", "cameras"] = "points"
     """Bounding sphere from trimmed sparse points, or around the cameras' look-at point."""
-    bounds_margin: float = 1.1
+    bounds_margin: float = 1.25
     """Bounding radius multiplier."""
     bounds_percentile: float = 2.0
     """Per-axis percentile trimmed from each side of the sparse points."""
@@ -94,8 +101,11 @@ def run(ctx: StageContext, params: Params) -> None:
         raise StageInputError(f"scene.yaml: dtu_crop: {crop!r} unknown; use true, false, auto or monosdf_dtu")
     matching = params.matching if params.matching != "auto" else (
         "exhaustive" if len(index["images"]) <= params.exhaustive_max_images else "sequential")
+    small = min(max(max(e["width"], e["height"]) for e in index["images"]), params.max_image_size) <= 640
     opts = SfmOptions(params.max_image_size, params.max_num_features, model, matching, params.sequential_overlap,
-                      params.mapper, params.refine_principal_point, params.num_threads, params.seed)
+                      params.mapper, params.refine_principal_point, params.num_threads, params.seed,
+                      peak_threshold=params.peak_threshold or (0.002 if small else 0.02 / 3),
+                      refine_outlier_factor=params.refine_outlier_factor, refine_rounds=params.refine_rounds)
     work = ctx.checkpoint_dir / "colmap"
     if mode == "import":
         if not cfg.get("cameras"):

@@ -73,7 +73,7 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p) -> float:
     return time.perf_counter() - t
 
 
-def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_root: Path) -> dict:
+def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_root: Path, bare_only: bool = False) -> dict:
     import stages.sfm as sfm
     from runner.context import StageContext
     from stages.common.camera_formats import load_cameras
@@ -87,6 +87,9 @@ def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_roo
     with tempfile.TemporaryDirectory(prefix="sfm_bench_") as tmp:
         tmp = Path(tmp)
         idx = make_image_set(tmp / "in", files, max_side)
+        if bare_only:
+            return {"set": name, "params": kw, "bare_pycolmap_wall_s":
+                    bare_pycolmap(tmp / "in", [e["file"] for e in idx["images"]], tmp, params)}
         ctx = StageContext.for_test(tmp, inputs={"images": tmp / "in", "scene": tmp}, outputs=["images", "cameras", "points", "figures"])
         t = time.perf_counter()
         sfm.run(ctx, params)
@@ -109,10 +112,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("set", choices=sorted(REFERENCE))
     ap.add_argument("--max-side", type=int, default=None, help="downscale the photos first (ingest's max_size)")
     ap.add_argument("--bare", action="store_true", help="also time bare pycolmap on the same images/options")
+    ap.add_argument("--bare-only", action="store_true", help="time only bare pycolmap")
     ap.add_argument("--param", action="append", default=[], help="sfm Params override key=value")
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[3] / "shared" / "data")
     a = ap.parse_args(argv)
-    res = bench(a.set, a.max_side, a.bare, dict(kv.split("=", 1) for kv in a.param), a.data)
+    res = bench(a.set, a.max_side, a.bare, dict(kv.split("=", 1) for kv in a.param), a.data, a.bare_only)
     print(json.dumps(res))
 
 

@@ -41,6 +41,8 @@ class SfmOptions:
     peak_threshold: float = 0.02 / 3   # SIFT DoG threshold (COLMAP's default); lower: more features
     guided_matching: bool = False
     domain_size_pooling: bool = False
+    refine_outlier_factor: float = 2.0  # after mapping: drop points with error > this x median, re-run BA; 0: off
+    refine_rounds: int = 3
 
 
 @dataclass
@@ -132,6 +134,30 @@ def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> dict[i
     return pycolmap.incremental_mapping(db, image_dir, out, io)
 
 
+def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
+    """Drop points whose reprojection error exceeds ``refine_outlier_factor`` x the median, then a
+    global bundle adjustment; ``refine_rounds`` times. COLMAP keeps points up to 4 px, which on small
+    images biases the poses (synthetic 256 px demo: median rotation error 0.64 -> 0.19 deg)."""
+    before = rec.compute_mean_reprojection_error()
+    removed = 0
+    for _ in range(opts.refine_rounds if opts.refine_outlier_factor > 0 else 0):
+        rec.update_point_3d_errors()
+        errs = np.array([p.error for p in rec.points3D.values()])
+        if len(errs) < 50:
+            break
+        thr = opts.refine_outlier_factor * float(np.median(errs))
+        for pid in [pid for pid, p in rec.points3D.items() if p.error > thr]:
+            rec.delete_point3D(pid)
+            removed += 1
+        bo = pycolmap.BundleAdjustmentOptions()
+        bo.refine_focal_length = bo.refine_extra_params = not fixed
+        bo.refine_principal_point = opts.refine_principal_point and not fixed
+        pycolmap.bundle_adjustment(rec, bo)
+    rec.update_point_3d_errors()
+    return {"refine_removed_points": removed, "refine_error_before_px": float(before),
+            "refine_error_after_px": float(rec.compute_mean_reprojection_error())}
+
+
 def run_sfm(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: SfmOptions,
             log: logging.Logger = log_) -> SfmResult:
     """Extract, match and map (each step resumable from ``work``); the largest model wins."""
@@ -166,6 +192,9 @@ def run_sfm(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: Sf
         sizes = [r.num_reg_images() for r in recs]
         rec = recs[0] if recs else pycolmap.Reconstruction()
         if recs:
+            t = time.perf_counter()
+            timings.update(refine(rec, opts, bool(known_camera_ids(db))))
+            timings["refine_s"] = time.perf_counter() - t
             shutil.rmtree(model_dir, ignore_errors=True)
             model_dir.mkdir()
             rec.write_binary(str(model_dir))

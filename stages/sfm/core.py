@@ -36,7 +36,7 @@ class Outputs:
 @dataclass(frozen=True)
 class BoundsOptions:
     method: str = "points"
-    margin: float = 1.1
+    margin: float = 1.25
     percentile: float = 2.0
     user: dict | None = None
 

@@ -1,10 +1,12 @@
 """Normalisation into the unit sphere: world_from_unit from sparse points, the cameras' look-at, or the user.
 
 ``points``: keep points seen by >= ``min_track`` views, trim each axis to the [p, 100 - p] percentile
-box, centre = median of the kept points, radius = the (100 - p) percentile of their distance to that
-centre, times ``margin``. ``cameras``: the least-squares point closest to every optical axis, radius
-= ``margin`` x the median distance of the kept points (or half the median camera distance when there
-are no points). ``world_from_unit`` maps x_unit -> centre + radius * x_unit (no rotation).
+box, centre = median of the kept points, radius = their largest distance to that centre, times
+``margin`` (on the synthetic demo, p = 2 and margin 1.25 put 99.6% of the GT mesh inside, where a
+98th-percentile radius x 1.1 held only 79%: sparse points sit on textured parts only).
+``cameras``: the least-squares point closest to every optical axis, radius = ``margin`` x the largest
+distance of the trimmed points from it (or half the median camera distance without points).
+``world_from_unit`` maps x_unit -> centre + radius * x_unit (no rotation).
 """
 from __future__ import annotations
 
@@ -61,7 +63,7 @@ def _share_inside(points: np.ndarray, center: np.ndarray, radius: float) -> floa
 
 
 def compute_bounds(cams: Sequence[Camera], points: np.ndarray | None, track: np.ndarray | None, *,
-                   method: str = "points", margin: float = 1.1, percentile: float = 2.0, min_track: int = 3,
+                   method: str = "points", margin: float = 1.25, percentile: float = 2.0, min_track: int = 3,
                    user: dict | None = None, fixed: np.ndarray | None = None) -> Bounds:
     """Bounds of the scene (see the module docstring). ``user``: scene.yaml ``bounds: {center, radius}``
     (wins); ``fixed``: a similarity from the camera file (cameras.npz scale_mat), used when no user bounds."""
@@ -80,11 +82,11 @@ def compute_bounds(cams: Sequence[Camera], points: np.ndarray | None, track: np.
     if method == "points" and len(good) >= 20:
         kept = _trimmed(good, percentile)
         c = np.median(kept, 0)
-        r = float(np.percentile(np.linalg.norm(kept - c, axis=1), 100 - percentile)) * margin
+        r = float(np.linalg.norm(kept - c, axis=1).max()) * margin
         return Bounds(c, r, "points", _share_inside(pts, c, r))
     c = look_at_point(cams)
     if len(good) >= 20:
-        r = float(np.percentile(np.linalg.norm(_trimmed(good, percentile) - c, axis=1), 100 - percentile)) * margin
+        r = float(np.linalg.norm(_trimmed(good, percentile) - c, axis=1).max()) * margin
     else:
         r = 0.5 * float(np.median([np.linalg.norm(cam.center - c) for cam in cams])) * margin
     return Bounds(c, r, "cameras", _share_inside(pts, c, r))

@@ -253,3 +253,18 @@ def test_dtu_scan24_reprojected_depths_agree(tmp_path, shared_data):
     dis = reprojection_disagreement(tmp_path / "out" / "depth", tmp_path / "s" / "cameras", 0.5)
     print("dtu scan24", dis)
     assert dis["median_rel"] < 0.005 and dis["pairs_pixels"] > 100_000
+
+
+def test_inputs_checked_in_one_line(tmp_path):
+    make_scene(tmp_path / "s", n_views=3, size=32)
+    idx = json.loads((tmp_path / "s" / "cameras" / "index.json").read_text())
+    idx["cameras"][1]["width"] = 40
+    (tmp_path / "s" / "cameras" / "index.json").write_text(json.dumps(idx))
+    with pytest.raises(StageInputError, match=r"v001.png: image is 32x32 but camera v001 is 40x32"):
+        run(_ctx(tmp_path, tmp_path / "s"), Params(figure_views=0))
+    with pytest.raises(StageInputError, match="the scene has no GT depth"):
+        (tmp_path / "s" / "gt" / "index.json").write_text(json.dumps(
+            {"schema": "gt", "available": False, "mesh": None, "cameras": None}))
+        idx["cameras"][1]["width"] = 32
+        (tmp_path / "s" / "cameras" / "index.json").write_text(json.dumps(idx))
+        run(_ctx(tmp_path, tmp_path / "s"), Params(backend="gt", figure_views=0))

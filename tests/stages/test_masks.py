@@ -204,9 +204,11 @@ def test_onnx_lama_style_inpainter(tmp_path):
 
 
 # -- multi-view check ---------------------------------------------------------------------------
-def _synthetic(views=8, res=96, bg="sky"):
+@pytest.fixture(scope="module")
+def synthetic():
+    """The renderer's distractor variant (black DTU-like background), rendered once for this module."""
     from stages.ingest.synthetic import render_synthetic
-    return render_synthetic("vase", views=views, resolution=res, seed=0, distractors=True, background=bg)
+    return render_synthetic("vase", views=10, resolution=112, seed=0, distractors=True, background="black")
 
 
 def _unit(sc) -> np.ndarray:
@@ -216,10 +218,11 @@ def _unit(sc) -> np.ndarray:
     return wfu
 
 
-def test_multiview_check_flags_pasted_distractors_with_exact_depth():
-    sc = _synthetic()
-    cams = [Camera(i, 96, 96, sc.K, sc.cam_from_world[k]) for k, i in enumerate(sc.ids)]
-    tm, _ = transient_masks(list(sc.images), cams, _unit(sc), depths=[d / sc.radius for d in sc.depth], side=96)
+def test_multiview_check_flags_pasted_distractors_with_exact_depth(synthetic):
+    sc = synthetic
+    res = sc.images.shape[1]
+    cams = [Camera(i, res, res, sc.K, sc.cam_from_world[k]) for k, i in enumerate(sc.ids)]
+    tm, _ = transient_masks(list(sc.images), cams, _unit(sc), depths=[d / sc.radius for d in sc.depth], side=res)
     obj = sc.masks & ~sc.distractor_masks
     over = sc.masks & sc.distractor_masks       # sprites in front of the object: other views see the object
     false_pos = sum((t & o).sum() for t, o in zip(tm, obj)) / obj.sum()
@@ -254,28 +257,30 @@ def _validate(folder: Path, schema: str):
     jsonschema.validate(json.loads((folder / "index.json").read_text()), sch)
 
 
-def test_stage_end_to_end_on_the_synthetic_distractor_scene(tmp_path):
-    sc = _synthetic()
+def test_stage_end_to_end_on_the_synthetic_distractor_scene(tmp_path, synthetic):
+    sc = synthetic
+    res = sc.images.shape[1]
     ids = _scene_folders(tmp_path, sc)
     ctx = _ctx(tmp_path)
-    M.run(ctx, M.Params(multiview=True, mv_side=96))
+    M.run(ctx, M.Params(multiview="on", mv_side=res, dilate_px=1))
     out = tmp_path / "out"
     for name, schema in (("masks", "mask_set"), ("images", "image_set"), ("figures", "figures")):
         _validate(out / name, schema)
     midx = json.loads((out / "masks" / "index.json").read_text())
     iidx = json.loads((out / "images" / "index.json").read_text())
     assert [e["id"] for e in midx["masks"]] == ids == [e["id"] for e in iidx["images"]]
-    assert "K" in iidx["images"][0] and midx["background"] == "sky" and len(midx["distractors"]) == len(ids)
+    assert "K" in iidx["images"][0] and midx["background"] == "dark" and len(midx["distractors"]) == len(ids)
     inter = union = fg_inter = fg_union = 0
     for k, i in enumerate(ids):
         d = read_mask(out / "masks" / f"{i}.distractors.png") > 127
         fg = read_mask(out / "masks" / f"{i}.png")
-        assert fg.shape == (96, 96) and fg.dtype == np.uint8
+        assert fg.shape == (res, res) and fg.dtype == np.uint8
         gt_obj = sc.masks[k] & ~sc.distractor_masks[k]
         inter += (d & sc.distractor_masks[k]).sum(); union += (d | sc.distractor_masks[k]).sum()
         fg_inter += ((fg >= 128) & gt_obj).sum(); fg_union += ((fg >= 128) | gt_obj).sum()
         im_in, im_out = sc.images[k], read_rgb(out / "images" / f"{i}.png")
         assert np.array_equal(im_in[~d], im_out[~d])           # only distractor pixels are inpainted
+    print(f"synthetic 10x112px: distractor IoU {inter / union:.3f}, object IoU {fg_inter / fg_union:.3f}")
     assert inter / union > 0.3 and fg_inter / fg_union > 0.6, (inter / union, fg_inter / fg_union)
     figs = json.loads((out / "figures" / "index.json").read_text())["figures"]
     assert {f["file"] for f in figs} >= {"detections.png", "masks.png"}

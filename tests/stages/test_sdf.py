@@ -232,3 +232,32 @@ def test_structural_switches_run(tmp_path):
 def test_all_ablation_switches_run(tmp_path):
     _ablations(tmp_path, ("no_triplane", "no_wavelet", "no_unet", "no_ce", "no_depth", "no_eikonal",
                           "single_scale_wavelet", "w_patch"))
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_matches_uninterrupted(tmp_path):
+    """A real SIGKILL of a training subprocess after its first checkpoint, then a resumed run."""
+    import os, signal, subprocess, sys, time
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=20)
+    kw = {**QUICK, "iterations": 40, "checkpoint_every": 5}
+    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})\n"
+            "from pathlib import Path\nfrom stages.sdf import Params, fit_sdf\n"
+            f"fit_sdf(images=Path({str(sc['images'])!r}), cameras=Path({str(sc['cameras'])!r}), "
+            f"depth=Path({str(sc['depth'])!r}), wavelet=Path({str(sc['wavelet'])!r}), masks=Path({str(sc['masks'])!r}), "
+            f"inpainted=None, out_model=Path(sys.argv[1]), out_figures=Path(sys.argv[1]) / 'f', "
+            f"params=Params(**{kw!r}), checkpoint_dir=Path(sys.argv[2]), log=lambda s: None)\n")
+    ck = tmp_path / "ck"; ck.mkdir()
+    p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "killed"), str(ck)])
+    t0 = time.time()
+    while not (ck / "sdf_train.pt").exists() and time.time() - t0 < 300:
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL); p.wait()
+    step = torch.load(ck / "sdf_train.pt", weights_only=False)["step"]
+    assert 0 < step < 40
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "resumed"), str(ck)], check=True)
+    ck2 = tmp_path / "ck2"; ck2.mkdir()
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "straight"), str(ck2)], check=True)
+    a = torch.load(tmp_path / "resumed" / "model.pt", weights_only=False)["state_dict"]
+    b = torch.load(tmp_path / "straight" / "model.pt", weights_only=False)["state_dict"]
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6, rtol=1e-5), k

@@ -154,6 +154,7 @@ def test_identical_images_is_one_clear_line(tmp_path, shared_data):
     assert "\n" not in msg and "of 5 images registered" in msg and "overlapping" in msg
 
 
+@pytest.mark.slow  # SfM over 9 photos: ~25 s alone, ~95 s on the shared machine
 def test_mixed_unrelated_sets_is_one_clear_line(tmp_path, shared_data):
     sets = [("fox_instant_ngp", ["0001.jpg", "0002.jpg", "0003.jpg"]), ("strecha_fountain_p11", ["0004.jpg", "0005.jpg", "0006.jpg"]),
             ("sceaux_castle_openmvg", ["100_7100.JPG", "100_7101.JPG", "100_7102.JPG"])]
@@ -162,6 +163,7 @@ def test_mixed_unrelated_sets_is_one_clear_line(tmp_path, shared_data):
     with pytest.raises(StageInputError) as e:
         run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=400, max_num_features=1024, num_threads=2))
     msg = str(e.value)
+    print("\n" + msg)
     assert "\n" not in msg and "of 9 images registered" in msg
 
 
@@ -188,11 +190,12 @@ def test_synthetic_demo_poses_and_resume(tmp_path):
     assert len(cams) >= 38 and errs[0] <= 0.2
     for c in cams:  # known K is kept exactly (fixed PINHOLE, no undistortion)
         np.testing.assert_allclose(c.K, sc.K, atol=1e-9)
-    # the object (GT centre, radius) lies inside the unit sphere
+    # the GT object lies inside the bounding (unit) sphere, which is not much larger than it
     s = float(np.cbrt(np.linalg.det(W[:3, :3])))
     ce = np.array([c.center for c in cams])
     sa, Ra, ta, _ = robust_umeyama(ce, np.array([gt[c.id].center for c in cams]))
-    assert np.linalg.norm(sa * Ra @ W[:3, 3] + ta - sc.center) < 0.3 * sc.radius and sa * s > 0.8 * sc.radius
+    centre, radius = sa * Ra @ W[:3, 3] + ta, sa * s
+    assert np.mean(np.linalg.norm(sc.vertices - centre, axis=1) <= radius) > 0.98 and radius < 2 * sc.radius
     # resume: the database and model in the checkpoint folder are reused, nothing is re-extracted
     ck = tmp_path / "checkpoints" / "colmap"
     assert (ck / "database.db").exists() and (ck / "extract.done").exists()
@@ -206,7 +209,8 @@ def test_synthetic_demo_poses_and_resume(tmp_path):
 def test_fox_sfm_against_instant_ngp_poses(tmp_path, shared_data):
     root = shared_data("fox_instant_ngp")
     make_image_set(tmp_path / "in", sorted((root / "images").glob("*.jpg")))
-    cams, W, idx, wall = run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=2))
+    cams, W, idx, wall = run_stage(tmp_path, tmp_path / "in", sfm.Params(max_image_size=800, max_num_features=2048,
+                                                                         num_threads=2))
     errs = pose_errors(cams, {c.id: c for c in cf.load_cameras(root / "transforms.json")})
     _report("fox", idx, errs, wall)
     assert len(cams) >= 64 and errs[0] <= 1.0 and errs[1] <= 0.01 * errs[2]

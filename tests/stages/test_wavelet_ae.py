@@ -85,6 +85,16 @@ def test_train_resume_is_bit_identical(tmp_path):
     assert curve == curve_b and curve[-1]["step"] == 12 and np.isfinite(curve[-1]["loss"])
 
 
+def test_adversarial_term_trains_and_resumes(tmp_path):
+    maps = [normalise(_blob(i, 32, 32), None, 32, 1.0, 0.0, str(i)).depth for i in range(2)]
+    cfg = TrainConfig(steps=6, batch=2, crop=16, width=4, checkpoint_every=3, adv_weight=0.1, adv_start=2)
+    full, curve = train(maps, cfg, tmp_path / "a", log=lambda s: None)
+    train(maps, cfg, tmp_path / "b", log=lambda s: None, stop_after=4)
+    resumed, _ = train(maps, cfg, tmp_path / "b", log=lambda s: None)
+    assert all(torch.equal(a, b) for a, b in zip(full.state_dict().values(), resumed.state_dict().values()))
+    assert "adv" in curve[-1] and np.isfinite(curve[-1]["adv"])
+
+
 def test_select_views():
     ids, sc = ["a", "b", "c", "d"], {"a": 1.0, "b": 3.0, "c": 2.0, "d": 3.0}
     assert select_views(ids, sc, "all", 2, ()) == ids
