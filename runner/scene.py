@@ -15,8 +15,7 @@ SCENE_KEYS = {
     "source", "poses", "cameras", "masks", "gt_mesh", "gt_cameras", "profile", "params", "stages",
     "bounds", "intrinsics", "camera_model", "gt_depth", "dtu_crop", "description",
     # synthetic scenes
-    "object", "views", "resolution", "seed", "distractors", "background", "fov_deg", "distance",
-    "elevation", "texture", "light", "supersample", "n_distractors",
+    "object", "views", "resolution", "seed", "distractors", "background",
 }
 PATH_KEYS = ("cameras", "masks", "gt_mesh", "gt_cameras", "gt_depth")
 

@@ -19,13 +19,6 @@ from .ops import box_mean, edge_aware_fill
 from .views import View
 
 
-def _rays(view: View, device: str) -> torch.Tensor:
-    h, w = view.hw
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    r = np.linalg.inv(view.K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    return torch.tensor(r, dtype=torch.float32, device=device)  # [3, HW]
-
-
 def _t(m: np.ndarray, device: str) -> torch.Tensor:
     return torch.tensor(m, dtype=torch.float32, device=device)
 
@@ -36,31 +29,32 @@ def check_pair(ref: View, src: View, d_ref: torch.Tensor, d_src: torch.Tensor, p
     The neighbour depth is read bilinearly at the exact projection (all four taps known), as MVSNet."""
     h, w = ref.hw
     hs, ws = src.hw
-    rays = _rays(ref, device)
-    X = rays * d_ref.reshape(1, -1)                                  # ref camera frame, [3, HW]
+    sel = torch.nonzero(d_ref.reshape(-1) > 0)[:, 0]                # only pixels with a depth
+    d0 = d_ref.reshape(-1)[sel]
+    u0 = (sel % w).float() + 0.5
+    v0 = torch.div(sel, w, rounding_mode="floor").float() + 0.5
+    X = torch.linalg.inv(_t(ref.K, device)) @ torch.stack([u0, v0, torch.ones_like(u0)]) * d0[None]
     rel_m = _t(src.pose @ np.linalg.inv(ref.pose), device)          # src_from_ref
-    Xs = rel_m[:3, :3] @ X + rel_m[:3, 3:4]
-    p = _t(src.K, device) @ Xs
+    p = _t(src.K, device) @ (rel_m[:3, :3] @ X + rel_m[:3, 3:4])
     zs = p[2]
     us, vs = p[0] / zs.clamp_min(1e-8), p[1] / zs.clamp_min(1e-8)
-    inside = (zs > 1e-6) & (us >= 0) & (us < ws) & (vs >= 0) & (vs < hs) & (d_ref.reshape(-1) > 0)
+    inside = (zs > 1e-6) & (us >= 0) & (us < ws) & (vs >= 0) & (vs < hs)
     grid = torch.stack([2 * us / ws - 1, 2 * vs / hs - 1], -1).reshape(1, 1, -1, 2)
-    dn = F.grid_sample(d_src[None, None], grid, mode="bilinear", align_corners=False)[0, 0, 0]
-    known = F.grid_sample((d_src > 0).float()[None, None], grid, mode="bilinear", align_corners=False)[0, 0, 0]
-    dn = torch.where(known > 0.999, dn, torch.zeros_like(dn))      # bilinear neighbour depth, all 4 taps known
-    ray_s = torch.linalg.inv(_t(src.K, device)) @ torch.stack([us, vs, torch.ones_like(us)])
-    Xn = ray_s * dn[None]                                             # neighbour camera frame
+    both = torch.stack([d_src, (d_src > 0).float()])[None]          # [1, 2, Hs, Ws]
+    dn, known = F.grid_sample(both, grid, mode="bilinear", align_corners=False)[0, :, 0]
+    dn = torch.where(inside & (known > 0.999), dn, torch.zeros_like(dn))  # bilinear, all 4 taps known
+    Xn = torch.linalg.inv(_t(src.K, device)) @ torch.stack([us, vs, torch.ones_like(us)]) * dn[None]
     inv_rel = torch.linalg.inv(rel_m)
-    Xr = inv_rel[:3, :3] @ Xn + inv_rel[:3, 3:4]
-    q = _t(ref.K, device) @ Xr
+    q = _t(ref.K, device) @ (inv_rel[:3, :3] @ Xn + inv_rel[:3, 3:4])
     zr = q[2]
     ur, vr = q[0] / zr.clamp_min(1e-8), q[1] / zr.clamp_min(1e-8)
-    u0 = torch.arange(w, device=device).repeat(h) + 0.5
-    v0 = torch.arange(h, device=device).repeat_interleave(w) + 0.5
     err = torch.sqrt((ur - u0) ** 2 + (vr - v0) ** 2)
-    d0 = d_ref.reshape(-1)
-    ok = inside & (dn > 0) & (err < px) & ((zr - d0).abs() < rel * d0)
-    return ok.reshape(h, w), zr.reshape(h, w)
+    ok_s = (dn > 0) & (err < px) & ((zr - d0).abs() < rel * d0)
+    ok = torch.zeros(h * w, dtype=torch.bool, device=device)
+    z_out = torch.zeros(h * w, device=device)
+    ok[sel] = ok_s
+    z_out[sel] = torch.where(dn > 0, zr, torch.zeros_like(zr))
+    return ok.reshape(h, w), z_out.reshape(h, w)
 
 
 def consistency_confidence(views: list[View], depths: list[torch.Tensor], nccs: list[torch.Tensor],
@@ -93,10 +87,15 @@ def fill_holes(view: View, depth: torch.Tensor, conf: torch.Tensor, fill_conf: f
     known = known & (box_mean(known[None, None].float(), 2)[0, 0] >= 0.3)
     if not bool(known.any()):
         return depth * roi, conf * roi
-    guide = torch.from_numpy(view.image).to(device=device, dtype=torch.float32).permute(2, 0, 1) / 255.0
-    inv = torch.where(known, 1.0 / depth.clamp_min(1e-8), torch.zeros_like(depth))
-    todo = roi & ~known
-    filled_inv, filled = edge_aware_fill(inv, known, guide, todo)
+    ys, xs = torch.nonzero(roi, as_tuple=True)
+    y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1   # work in the ROI box
+    img = np.ascontiguousarray(view.image[y0:y1, x0:x1])
+    guide = torch.from_numpy(img).to(device=device, dtype=torch.float32).permute(2, 0, 1) / 255.0
+    kc, dc = known[y0:y1, x0:x1], depth[y0:y1, x0:x1]
+    inv_c = torch.where(kc, 1.0 / dc.clamp_min(1e-8), torch.zeros_like(dc))
+    f_inv, f_ok = edge_aware_fill(inv_c, kc, guide, roi[y0:y1, x0:x1] & ~kc)
+    filled_inv, filled = torch.zeros_like(depth), torch.zeros_like(known)
+    filled_inv[y0:y1, x0:x1], filled[y0:y1, x0:x1] = f_inv, f_ok
     d = torch.where(known, depth, torch.where(filled, 1.0 / filled_inv.clamp_min(1e-8), torch.zeros_like(depth)))
     c = torch.where(known, conf, torch.where(filled, torch.full_like(conf, fill_conf), torch.zeros_like(conf)))
     return d * roi, c * roi

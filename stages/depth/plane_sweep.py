@@ -93,10 +93,12 @@ class SweepProblem:
         self.ab = []
         for s in sources:
             rel = s.pose @ inv_ref  # src_from_ref
-            a = s.K @ rel[:3, :3] @ rays
-            b = s.K @ rel[:3, 3]
-            self.ab.append((torch.tensor(a.reshape(3, h, w), dtype=torch.float32, device=device),
-                            torch.tensor(b, dtype=torch.float32, device=device).reshape(3, 1, 1), s.hw))
+            a = (s.K @ rel[:3, :3] @ rays).reshape(3, 1, h, w)
+            b = (s.K @ rel[:3, 3]).reshape(3, 1, 1, 1)
+            hs, ws = s.hw
+            norm = np.array([2.0 / ws, 2.0 / hs, 1.0]).reshape(3, 1, 1, 1)  # pixels -> grid_sample units
+            self.ab.append((torch.tensor(a * norm, dtype=torch.float32, device=device),
+                            torch.tensor(b * norm, dtype=torch.float32, device=device)))
 
     def cost(self, inv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Aggregated matching cost [B, H, W] (1 - NCC, best k sources averaged, guided-filtered) and
@@ -105,20 +107,21 @@ class SweepProblem:
         z = (1.0 / inv.clamp_min(1e-8))[:, None]  # [B, 1, H, W]
         bsz = inv.shape[0]
         costs = []
-        for (a, b, (hs, ws)), img in zip(self.ab, self.src):
-            num = z * a[None] + b[None]  # [B, 3, H, W]
-            zs = num[:, 2:3]
-            zsafe = torch.where(zs > 1e-6, zs, torch.ones_like(zs))
-            uu, vv = num[:, 0:1] / zsafe, num[:, 1:2] / zsafe
-            ok = (zs > 1e-6) & (uu >= 0) & (uu <= ws) & (vv >= 0) & (vv <= hs)
-            grid = torch.stack([2 * uu / ws - 1, 2 * vv / hs - 1], -1).reshape(1, bsz * self.h, self.w, 2)
-            warped = F.grid_sample(img, grid, mode="bilinear", padding_mode="border",
-                                   align_corners=False).reshape(bsz, 1, self.h, self.w)
+        grid = torch.empty((bsz, self.h, self.w, 2), device=self.device)
+        for (a, b), img in zip(self.ab, self.src):
+            zs = torch.addcmul(b[2], z, a[2])                      # source z (x ~ z a + b, ray-linear)
+            ok = zs > 1e-6
+            rz = zs.clamp_min_(1e-6).reciprocal_()
+            for c in range(2):
+                grid[..., c] = (torch.addcmul(b[c], z, a[c]) * rz - 1)[:, 0]
+            ok &= (grid.abs().amax(-1) <= 1)[:, None]
+            warped = F.grid_sample(img, grid.reshape(1, bsz * self.h, self.w, 2), mode="bilinear",
+                                   padding_mode="border", align_corners=False).reshape(bsz, 1, self.h, self.w)
             ms = box_mean(warped, r)
-            vs = (box_mean(warped * warped, r) - ms * ms).clamp_min(0)
+            vs = (box_mean(warped * warped, r) - ms * ms).clamp_min_(0)
             cov = box_mean(warped * self.ref, r) - ms * self.mr
-            ncc = cov / torch.sqrt(vs * self.vr + 1e-6)
-            costs.append(torch.where(ok, 1 - ncc, torch.full_like(ncc, 2.0)))
+            cost = 1 - cov * torch.rsqrt(vs * self.vr + 1e-6)
+            costs.append(cost.masked_fill_(~ok, 2.0))
         best = mean_of_smallest(costs, cfg.best_k)  # [B, 1, H, W]
         return self.gf(best)[:, 0], 1 - best[:, 0]
 

@@ -4,7 +4,9 @@ Per view, composable steps (seed Sec. 3.2, Fig. 2-3): detect distractors (HOG pe
 NMS, or a YOLO-style ONNX model for person / animal / vehicle) -> segment each box (GrabCut, or a
 box-prompted SAM ONNX pair) -> optional multi-view check (plane-sweep photo-consistency: pixels no
 other view confirms are transient) -> background (``dark``: the SparseNeuS DTU recipe; ``sky``:
-bright low-texture region touching the top border, or an ONNX segmenter; ``auto`` picks per scene)
+bright low-texture region touching the top border, or an ONNX segmenter; ``backdrop``: sky plus
+smooth border regions; ``auto``: dark if >= 10 % of views hold a black backdrop, else backdrop for
+a one-camera capture, else sky for a photo collection)
 -> combine, dilate the distractors and feather the border -> inpaint the distractor pixels
 (cv2 Telea / NS, xphoto FSR, or a LaMa-style ONNX model). User masks (``<scene>/masks/`` or
 scene.yaml ``masks:``) override everything. mask_set PNGs: 255 = object; the index also lists
@@ -27,8 +29,8 @@ MODEL_FIELDS = ("detector_model", "sam_encoder", "sam_decoder", "sky_model", "in
 
 @dataclass(frozen=True)
 class Params:
-    background: Literal["none", "dark", "sky", "auto"] = "auto"
-    """Background: none, dark (SparseNeuS DTU recipe), sky (outdoor), auto (dark if >= 10 % views have it, else sky)."""
+    background: Literal["none", "dark", "sky", "backdrop", "auto"] = "auto"
+    """none | dark (SparseNeuS DTU) | sky | backdrop (+ smooth border regions) | auto (dark / backdrop / sky)."""
     dark_threshold: int = 10
     """DTU recipe: grey intensity below this is background (0..255)."""
     dark_kernel: int = 5
@@ -79,6 +81,8 @@ class Params:
     """Multi-view: depth planes swept in inverse depth over the unit sphere."""
     mv_sources: int = 4
     """Multi-view: nearest views compared with each view (the best 2 count)."""
+    mv_confirm: float = 0.3
+    """Multi-view: keep a detection only when this share of its silhouette is transient (when the check runs)."""
     mv_side: int = 192
     """Multi-view: working resolution, longest side in pixels."""
     dilate_px: int = 2
@@ -113,14 +117,15 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
         core.write_outputs(results, entries, images, masks_out, images_out, figures_out, "user", params.figure_views,
                            {"source": "user", "background": "user"})
         return {"source": "user", "background": "user", "counts": [0] * len(results)}
+    posed = [e["id"] for e in entries if e["id"] in cam["cameras"]]
+    single = len(posed) >= 3 and core.one_camera([cam["cameras"][i] for i in posed])
     mode = bgm_mode = params.background
     if mode == "auto":
         bgm_mode = core.bgm.choose_background("auto", images, params.dark_threshold)
+        bgm_mode = "backdrop" if (bgm_mode == "sky" and single) else bgm_mode
     detect = params.detect == "on" or (params.detect == "auto" and bgm_mode != "dark")
     detector, segmenter, sky_model, inpainter = core.build_steps(params, models or {}, detect)
-    posed = [e["id"] for e in entries if e["id"] in cam["cameras"]]
-    multiview = params.multiview == "on" or (params.multiview == "auto" and bgm_mode != "dark" and len(posed) >= 3
-                                             and core.one_camera([cam["cameras"][i] for i in posed]))
+    multiview = params.multiview == "on" or (params.multiview == "auto" and bgm_mode != "dark" and single)
     log.info("background: %s%s; detection %s; multi-view check %s", bgm_mode, " (auto)" if mode == "auto" else "",
              "on" if detect else "off", "on" if multiview else "off")
     transients, fars = [None] * len(images), [None] * len(images)
@@ -138,7 +143,7 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
     for i in progress(range(len(images)), "views"):
         r = process_view(images[i], detector, segmenter, bg_fn, inpainter, transients[i], params.dilate_px,
                          params.feather_px, entries[i]["id"], params.max_background_around_box,
-                         fars[i])
+                         fars[i], params.mv_confirm)
         results.append(r)
     counts = [len(r.detections) for r in results]
     log.info("distractors per view: %s", counts)

@@ -9,6 +9,8 @@ All functions return a boolean [H, W] *background* mask (True = not the object).
   resolution with a guided filter on the grey image so the skyline follows the real edge.
 - ``OnnxSky``: a semantic segmentation model [1, 3, H, W] -> [1, C, h, w]; sky = argmax == class
   (C > 1) or probability / logit > 0.5 / 0 (C == 1).
+- ``backdrop``: sky plus any smooth region >= 5 % of the image touching a border (plain ground or
+  studio backdrop around a textured object, as in the synthetic sky scene).
 - ``choose_background``: ``auto`` picks ``dark`` when >= 10 % of the views hold a black backdrop, else sky.
 """
 from __future__ import annotations
@@ -55,8 +57,10 @@ def _fill_small_holes(m: np.ndarray, max_area: int) -> np.ndarray:
 
 
 def sky_background(rgb: np.ndarray, bright: float = 0.55, texture: float = 0.035, work_side: int = 320,
-                   min_area: float = 0.01, refine_radius: int = 8) -> np.ndarray:
-    """Bright (or blue), low-texture region connected to the top border -> background [H, W] bool."""
+                   min_area: float = 0.01, refine_radius: int = 8, backdrop: bool = False) -> np.ndarray:
+    """Bright (or blue), low-texture region connected to the top border -> background [H, W] bool.
+    ``backdrop``: also any low-texture region of >= 5 % of the image touching any border (a plain
+    ground / studio backdrop around a textured object)."""
     import cv2
     h, w = rgb.shape[:2]
     s = min(1.0, work_side / max(h, w))
@@ -74,6 +78,14 @@ def sky_background(rgb: np.ndarray, bright: float = 0.55, texture: float = 0.035
     for i in top:
         keep[i] = stats[i, cv2.CC_STAT_AREA] >= min_area * cand.size
     sky = keep[lab]
+    if backdrop:
+        smooth = cv2.morphologyEx((std < texture).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n2, lab2, st2, _ = cv2.connectedComponentsWithStats(smooth, connectivity=4)
+        edge = set(np.unique(np.concatenate([lab2[0], lab2[-1], lab2[:, 0], lab2[:, -1]]))) - {0}
+        big = np.zeros(n2, bool)
+        for i in edge:
+            big[i] = st2[i, cv2.CC_STAT_AREA] >= 0.05 * smooth.size
+        sky |= big[lab2]
     if not sky.any():
         return np.zeros((h, w), bool)
     sky = cv2.morphologyEx(sky.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)).astype(bool)

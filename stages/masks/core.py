@@ -1,7 +1,6 @@
 """The masks stage's core: check inputs, run the steps per view, write mask_set + image_set + figures."""
 from __future__ import annotations
 
-import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,7 +113,7 @@ def ring_share(mask: np.ndarray, box: tuple[float, float, float, float], grow: f
 
 def process_view(rgb: np.ndarray, detector, segmenter, background_fn, inpainter, transient: np.ndarray | None,
                  dilate_px: int, feather_px: int, view_id: str = "", max_bg_around: float = 1.0,
-                 far: np.ndarray | None = None) -> ViewResult:
+                 far: np.ndarray | None = None, confirm: float = 0.3) -> ViewResult:
     """background -> detect (drop boxes ringed by background: turrets against the sky) -> segment
     -> combine -> dilate + feather -> inpaint, for one view."""
     import cv2
@@ -126,8 +125,15 @@ def process_view(rgb: np.ndarray, detector, segmenter, background_fn, inpainter,
     dets = [d for d in dets if ring_share(bg, d.box) <= max_bg_around]
     dist = np.zeros((h, w), bool)
     if dets and segmenter is not None:
-        for m in segmenter(rgb, dets):
-            dist |= m & ~bg
+        kept = []
+        for d, m in zip(dets, segmenter(rgb, dets)):
+            m = m & ~bg
+            # with the multi-view check, a detection must be confirmed: a silhouette that the other
+            # views see in the same place is static (HOG fires on vases, statues, window grids)
+            if transient is None or (m & transient).sum() >= confirm * max(1, m.sum()):
+                dist |= m
+                kept.append(d)
+        dets = kept
     if transient is not None:
         dist |= transient & ~bg
     if dilate_px > 0 and dist.any():
@@ -160,7 +166,8 @@ def write_outputs(results: list[ViewResult], entries: list[dict], images: list[n
     write_json(masks_dir / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": m_entries,
                                           "distractors": d_entries, **extra})
     write_json(images_dir / "index.json", {"schema": "image_set", "color": "srgb8", "images": i_entries})
-    order = sorted(range(len(results)), key=lambda i: (-len(results[i].detections), -results[i].distractor.mean(), i))
+    order = sorted(range(len(results)), key=lambda i: (-len(results[i].detections), -results[i].distractor.mean(),
+                                                       -results[i].background.mean(), i))
     pick = sorted(order[:max(0, figure_views)])
     det_t = [detection_tile(images[i], results[i].detections, results[i].distractor, results[i].id) for i in pick]
     mask_t = [mask_tile(images[i], results[i].foreground, results[i].background, results[i].distractor,
@@ -209,6 +216,7 @@ def build_steps(p, models: dict[str, Path | None], detect: bool = True) -> tuple
 def background_fn(mode: str, p, sky_model):
     if mode == "dark":
         return lambda im: bgm.dark_background(im, p.dark_threshold, p.dark_kernel, p.dark_min_area)
-    if mode == "sky":
-        return sky_model if sky_model is not None else (lambda im: bgm.sky_background(im, p.sky_bright, p.sky_texture))
+    if mode in ("sky", "backdrop"):
+        return sky_model if sky_model is not None else (
+            lambda im: bgm.sky_background(im, p.sky_bright, p.sky_texture, backdrop=mode == "backdrop"))
     return None

@@ -40,8 +40,8 @@ __all__ = ["Params", "run", "fit_sdf", "load_inputs", "build_wavelet_planes"]
 
 @dataclass(frozen=True)
 class Params:
-    iterations: int = 2000
-    """Optimisation steps (the lr schedule and s annealing are laid over this budget)."""
+    iterations: int = 1500
+    """Optimisation steps (the lr schedule and s annealing are laid over this budget; quick: ~5 min on 2 cores)."""
     rays: int = 512
     """Rays per step (a quarter from background pixels inside the sphere when masks exist)."""
     n_coarse: int = 32

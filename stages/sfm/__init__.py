@@ -82,8 +82,8 @@ def _intrinsics(cfg) -> np.ndarray | None:
 def run(ctx: StageContext, params: Params) -> None:
     cfg = ctx.scene.config
     images = ctx.input("images")
-    index = check_images(images)
     mode = cfg.get("poses", "sfm")
+    index = check_images(images, 1 if mode == "import" else 3)
     if mode not in ("sfm", "import"):
         raise StageInputError(f"scene.yaml: poses: {mode!r} unknown; use sfm or import")
     try:

@@ -78,13 +78,13 @@ def rigid(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_images(images: Path) -> dict:
+def check_images(images: Path, min_images: int = 3) -> dict:
     idx_path = Path(images) / "index.json"
     if not idx_path.exists():
         raise StageInputError(f"{idx_path}: missing; run the ingest stage first")
     index = read_index(images)
     n = len(index.get("images", []))
-    if n < 3:
+    if n < min_images:
         raise StageInputError(f"{idx_path}: only {n} image(s); SfM needs at least 3 overlapping photos "
                               "(add more views or give known poses with poses: import)")
     return index

@@ -25,7 +25,7 @@ def frustum_figure(path: Path, cams: Sequence[Camera], points: np.ndarray, color
         col = None if colors is None else np.asarray(colors)[sel] / 255.0
         ax.scatter(*pts[sel].T, s=0.5, c=col if col is not None else "0.4", depthshade=False)
     cs = np.array([c.center for c in cams])
-    size = 0.15 * (np.ptp(cs, 0).max() if len(cs) > 1 else radius)
+    size = 0.07 * (np.ptp(cs, 0).max() if len(cs) > 1 else radius)
     segs = []  # one line collection for every frustum (single ax.plot calls are slow in 3D)
     for c in cams:
         R, C = c.cam_from_world[:3, :3], c.center
@@ -43,7 +43,6 @@ def frustum_figure(path: Path, cams: Sequence[Camera], points: np.ndarray, color
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
     ax.set_title(f"{len(cams)} cameras, {len(pts)} points, bounding sphere r={radius:.3g}")
-    fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
 

@@ -345,7 +345,7 @@ def test_onnx_detector_and_sam_run_through_the_stage(tmp_path):
 def test_real_photos_hog_people_and_sky(shared_data):
     p = shared_data("sacre_coeur_hloc") / "images" / "02928139_3448003521.jpg"
     import cv2
-    from stages.masks.core import process_view, ring_share  # noqa: F401
+    from stages.masks.core import ring_share
     from stages.masks.detect import detect_hog
     im = read_rgb(p)
     im = cv2.resize(im, (im.shape[1] * 3 // 4, im.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA)
@@ -354,3 +354,16 @@ def test_real_photos_hog_people_and_sky(shared_data):
     dets = [d for d in detect_hog(im, 64) if ring_share(sky, d.box) <= 0.3]
     people = [d for d in dets if d.box[1] > im.shape[0] * 0.55]  # the crowd on the steps
     assert len(people) >= 3, dets
+
+
+def test_backdrop_mode_and_auto_choices():
+    h, w = 120, 160
+    im = np.full((h, w, 3), (120, 110, 95), np.uint8)   # plain grey-brown ground, no sky
+    im[20:100, 50:110] = _textured(80, 60, 7)
+    assert not B.sky_background(im).any()
+    bd = B.sky_background(im, backdrop=True)
+    assert bd[:, :40].all() and not bd[25:95, 55:105].any()
+    K = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    same = [Camera(str(k), w, h, K, np.eye(4)) for k in range(3)]
+    from stages.masks.core import one_camera
+    assert one_camera(same) and not one_camera(same + [Camera("x", w, h, K * [[1.2], [1.2], [1]], np.eye(4))])

@@ -131,7 +131,9 @@ def test_import_transforms_fox_subset(tmp_path, shared_data):
 def test_import_dtu_npz_honours_scale_mat(tmp_path, shared_data):
     root = shared_data("dtu_scan24_monosdf")
     files = sorted(root.glob("*_rgb.png"))
-    make_image_set(tmp_path / "in", files)
+    idx = make_image_set(tmp_path / "in", files, max_side=96)  # as if ingest had downscaled 384 -> 96
+    idx["images"] = [dict(e, orig_width=384, orig_height=384) for e in idx["images"]]
+    (tmp_path / "in" / "index.json").write_text(json.dumps(idx))
     scene = tmp_path / "scene"
     scene.mkdir()
     shutil.copy(root / "cameras.npz", scene / "cameras.npz")  # 6 kB, into the test's tmp folder
@@ -140,9 +142,13 @@ def test_import_dtu_npz_honours_scale_mat(tmp_path, shared_data):
     raw = np.load(root / "cameras.npz")
     np.testing.assert_allclose(W, raw["scale_mat_0"], atol=1e-9)
     assert len(cams) == 49 and idx["bounds"]["method"] == "file" and idx["unregistered"] == []
-    for c in cams:  # the unit sphere's centre projects inside every cropped 384x384 image
+    full = {c.id: c for c in cf.load_cameras(root / "cameras.npz", image_ids=[c.id for c in cams],
+                                              image_sizes={c.id: (384, 384) for c in cams})}
+    for c in cams:  # the unit sphere's centre projects inside every (cropped, downscaled) image
+        assert (c.width, c.height) == (96, 96)
+        np.testing.assert_allclose(c.K[:2], full[c.id].K[:2] / 4, atol=1e-4)  # skew (2e-5) dropped
         uv = c.K @ (c.cam_from_world[:3, :3] @ W[:3, 3] + c.cam_from_world[:3, 3])
-        assert 0 < uv[0] / uv[2] < 384 and 0 < uv[1] / uv[2] < 384
+        assert 0 < uv[0] / uv[2] < 96 and 0 < uv[1] / uv[2] < 96
 
 
 def test_identical_images_is_one_clear_line(tmp_path, shared_data):
