@@ -243,9 +243,33 @@ class SceneRun:
                 else:
                     return None, problem
             inputs[iname] = d
+        for pname, digest in self.param_file_digests(params).items():   # model files, pretrained folders
+            inputs[f"param:{pname}"] = digest
         kp = KeyParts(code, per, params, inputs)
         kp.key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
         return kp, ""
+
+    def param_file_digests(self, params: dict[str, Any]) -> dict[str, str]:
+        """Content digests of files or folders that string params name (ONNX models, pretrained
+        weights, extra depth folders), so replacing such a file reruns the stage. Paths resolve
+        against the scene folder first, then the repository."""
+        out: dict[str, str] = {}
+        for k, v in params.items():
+            vals = v if isinstance(v, list) else [v]
+            for i, x in enumerate(vals):
+                if not isinstance(x, str) or not x or len(x) > 4096 or "\n" in x:
+                    continue
+                for base in (self.scene.dir, self.repo):
+                    p = Path(x) if Path(x).is_absolute() else base / x
+                    try:
+                        exists = p.exists() and p.resolve() != base.resolve()
+                    except OSError:
+                        exists = False
+                    if exists:
+                        d, _, _ = folder_digest(p)
+                        out[k if len(vals) == 1 else f"{k}[{i}]"] = d
+                        break
+        return out
 
     # -- states ------------------------------------------------------------------------------
     def states(self) -> list[dict]:

@@ -89,10 +89,23 @@ def median3(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid & ~torch.isnan(med), med, x)
 
 
+def push_pull(value: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Fill pixels of value [H, W] with weight [H, W] == 0 from a weighted image pyramid (push-pull)."""
+    if bool((weight > 0).all()) or min(value.shape) <= 1:
+        return value
+    v, w = (value * weight)[None, None], weight[None, None]
+    ws = F.avg_pool2d(w, 2, ceil_mode=True)
+    vs = F.avg_pool2d(v, 2, ceil_mode=True) / ws.clamp_min(1e-12)
+    coarse = push_pull(vs[0, 0], ws[0, 0])
+    up = F.interpolate(coarse[None, None], size=value.shape, mode="bilinear", align_corners=False)[0, 0]
+    return torch.where(weight > 0, value, up)
+
+
 def edge_aware_fill(value: torch.Tensor, known: torch.Tensor, guide: torch.Tensor, todo: torch.Tensor,
-                    sigma_color: float = 0.1, levels: int = 7) -> tuple[torch.Tensor, torch.Tensor]:
+                    sigma_color: float = 0.1, levels: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
     """Fill ``todo`` pixels of value [H, W] from ``known`` [H, W] bool pixels, weighting 3x3 a-trous taps
-    (dilation 1, 2, 4, ...) by colour similarity in guide [C, H, W]. Returns (filled value, filled mask)."""
+    (dilation 1, 2, 4, 8) by colour similarity in guide [C, H, W]; what is still empty after that (large
+    holes) is filled by push-pull, which has no a-trous lattice artefacts. Returns (value, filled mask)."""
     h, w = value.shape
     val = torch.where(known, value, torch.zeros_like(value))
     have = known.clone()
@@ -115,4 +128,8 @@ def edge_aware_fill(value: torch.Tensor, known: torch.Tensor, guide: torch.Tenso
         out = torch.where(ok, est.reshape(h, w), out)
         have = have | ok
         filled = filled | ok
+    rest = todo & ~have
+    if bool(rest.any()) and bool(have.any()):
+        out = torch.where(rest, push_pull(out, have.float()), out)
+        filled = filled | rest
     return out, filled

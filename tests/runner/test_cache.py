@@ -88,3 +88,12 @@ def test_receipt_contents(tmp_path):
     assert r["params"] == {"value": "B", "sleep": 0.0, "fail": False, "count": 1}
     assert r["peak_mem_mb"] > 1
     assert (tmp_path / "runs/s1/b/log.txt").is_file()
+
+
+def test_file_named_by_a_param_is_part_of_the_key(tmp_path):
+    repo = make_repo(tmp_path, scene_yaml="params:\n  b: {value: fake/model.onnx}\n")
+    (repo / "fake/model.onnx").write_bytes(b"weights v1")
+    run_all(tmp_path)
+    (repo / "fake/model.onnx").write_bytes(b"weights v2")
+    rows = {r["stage"]: r for r in scene_run(tmp_path).states()}
+    assert rows["b"]["state"] == "stale" and "param:value" in rows["b"]["reason"]
