@@ -403,7 +403,7 @@ class SceneRun:
         before = self._snapshot_outside(stage)
         start, t0 = time.time(), time.monotonic()
         env = dict(os.environ)
-        env.setdefault("GOMP_SPINCOUNT", "2000")
+        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # spinning OpenMP threads stall when cores are shared
         code_root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join([code_root, str(self.repo)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
         proc = subprocess.Popen([sys.executable, "-m", "runner.worker", str(job_path)], cwd=str(self.repo),
