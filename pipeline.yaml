@@ -12,8 +12,8 @@ stages:
     description: read the scene's photos (or render the built-in synthetic scene), fix orientation, downscale, collect GT
     inputs: {scene: scene.dir}
     outputs: {images: image_set, gt: gt, figures: figures}
-    params: {}
-    resources: {cpus: 1}
+    params: {max_size: 1024, min_images: 3}
+    resources: {cpus: 2}
 
   sfm:
     run: stages.sfm
@@ -86,4 +86,12 @@ stages:
 
 profiles:
   quick: {}        # the Params defaults are the quick (2-core CPU) settings
-  paper: {}        # the paper's sizes, for a GPU
+  paper:           # the paper's sizes, for a GPU (not measured on this CPU machine)
+    ingest: {max_size: 1600}
+    sfm: {max_image_size: 3200, max_num_features: 8192}
+    masks: {mv_side: 384, mv_planes: 64, mv_sources: 6, grabcut_iters: 8, person_min_height: 40, inpaint: fsr, figure_views: 8}
+    depth: {num_planes: 64, num_sources: 7, best_k: 4, refine_iters: 3, refine_hypotheses: 7, plane_chunk: 16, figure_views: 8}
+    wavelet_ae: {width: 64, enc_blocks: 2, dec_blocks: 2, steps: 20000, batch: 16, crop: 256, checkpoint_every: 500,
+                 adv_weight: 0.05, adv_start: 10000}
+    evaluate: {spacing_rel: 0.002, icp_points: 50000, icp_iters: 30}
+    report: {render_size: 512, thumbnails: 24}
