@@ -186,7 +186,9 @@ class SceneRun:
             if self.scene.dir.is_dir():
                 d, fp, new = folder_digest(self.scene.dir, cache if isinstance(cache, dict) else None)
                 new.pop("scene.yaml", None)
-                d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())])
+                # a folder holding only scene.yaml digests like no folder (its keys are in cfg), so a
+                # scene.yaml copy of a built-in scene shares the built-in's upstream cache (bench variants)
+                d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
                 if new != cache:
                     self.runs.mkdir(parents=True, exist_ok=True)
                     _write_json(cache_path, new)
@@ -427,6 +429,8 @@ class SceneRun:
             if after != before:
                 changed = sorted(set(after.items()) ^ set(before.items()))
                 cause = f"wrote outside its output folders: {changed[0][0]}; a stage may only write to ctx.output(...)"
+                for rel in set(after) - set(before):   # files it created there are removed again
+                    (self.runs / rel.split("/", 2)[2]).unlink(missing_ok=True)
         if cause is None:
             for oname, schema in spec.outputs.items():
                 folder = scratch / oname

@@ -56,7 +56,7 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
             label = "runner/builtin_scenes.yaml"
             builtin = True
         elif (sdir / "images").is_dir():
-            data, lines, label, builtin = {}, {}, label, False
+            data, lines, label, builtin = {}, {}, f"scenes/{name}/scene.yaml", False
         else:
             known = sorted(list(builtins) + [p.name for p in root.glob("*") if p.is_dir()]) if root.is_dir() else sorted(builtins)
             raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "

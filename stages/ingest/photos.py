@@ -7,6 +7,8 @@ sRGB-encoded; grayscale replicated; alpha composited over black (the DTU convent
 expects). Downscaling with INTER_AREA to ``max_size`` on the longest side. Ids: the file stem with
 odd characters replaced (``camera_formats.id_from_name``, the same rule SfM imports use), sorted by
 file name; a clash (``a.jpg`` + ``a.png``) keeps the first and suffixes the others with the extension.
+Skipped (one log line each, listed in the index): empty, unreadable, truncated (a PNG without IEND, a JPEG
+whose data ends early, which OpenCV would grey-fill) and too-small files.
 """
 from __future__ import annotations
 
@@ -46,6 +48,31 @@ def apply_orientation(a: np.ndarray, orientation: int) -> np.ndarray:
            5: lambda x: np.swapaxes(x, 0, 1), 6: lambda x: np.rot90(x, -1),
            7: lambda x: np.swapaxes(x, 0, 1)[::-1, ::-1], 8: lambda x: np.rot90(x, 1)}
     return np.ascontiguousarray(ops[orientation](a)) if orientation in ops else a
+
+
+def _truncated(path: Path, decoded: bool) -> bool:
+    """A PNG without its IEND chunk (checked before decoding, which libpng would refuse noisily) or a
+    decodable JPEG whose entropy-coded data ends early (OpenCV fills the rest with grey, only warning)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            f.seek(max(0, path.stat().st_size - 4096))
+            tail = f.read()
+    except OSError:
+        return False
+    if head.startswith(b"\x89PNG") and not decoded:
+        return b"IEND" not in tail
+    if head.startswith(b"\xff\xd8") and decoded:
+        try:
+            from PIL import Image
+            with Image.open(path) as im:
+                im.draft("RGB", (max(1, im.size[0] // 8), max(1, im.size[1] // 8)))  # DCT-scaled: cheap
+                im.load()
+        except OSError as e:  # "image file is truncated (N bytes not processed)"
+            return "truncat" in str(e).lower()
+        except Exception:  # noqa: BLE001 - anything else is OpenCV's call
+            return False
+    return False
 
 
 def _read_raw(path: Path) -> np.ndarray | None:
@@ -137,10 +164,14 @@ def read_photos(folder: Path, max_size: int, min_size: int, log: logging.Logger)
     for p, pid in zip(files, assign_ids([p.name for p in files])):
         if p.stat().st_size == 0:
             problem = "empty file"
+        elif _truncated(p, decoded=False):
+            problem = "truncated (incomplete file)"
         else:
             raw = _read_raw(p)
             if raw is None:
                 problem = "unreadable (corrupt or not an image)"
+            elif _truncated(p, decoded=True):
+                problem = "truncated (incomplete file)"
             elif min(raw.shape[:2]) < min_size:
                 problem = f"too small ({raw.shape[1]}x{raw.shape[0]} px, need >= {min_size})"
             else:

@@ -40,8 +40,8 @@ __all__ = ["Params", "run", "fit_sdf", "load_inputs", "build_wavelet_planes"]
 
 @dataclass(frozen=True)
 class Params:
-    iterations: int = 1500
-    """Optimisation steps (the lr schedule and s annealing are laid over this budget; quick: ~5 min on 2 cores)."""
+    iterations: int = 1200
+    """Optimisation steps (the lr schedule and s annealing are laid over this budget; quick: ~6 min on 2 cores)."""
     rays: int = 512
     """Rays per step (a quarter from background pixels inside the sphere when masks exist)."""
     n_coarse: int = 32
@@ -118,8 +118,8 @@ class Params:
     """Seed of the init and of every random draw of the loop."""
     checkpoint_every: int = 100
     """Steps between checkpoints."""
-    threads: int = 0
-    """torch CPU threads (0 = torch's default)."""
+    threads: int = 1
+    """torch CPU threads (0 = torch's default). 1 measured faster than 2 on a shared 2-core box (3.6 vs 2.2 it/s)."""
 
 
 def run(ctx: StageContext, params: Params) -> None:

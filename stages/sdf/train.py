@@ -84,7 +84,7 @@ def build_pools(data: RayData, radius: float) -> None:
 # -- config of the loop ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrainConfig:
-    iterations: int = 1500
+    iterations: int = 1200
     rays: int = 512
     bg_fraction: float = 0.25
     eik_points: int = 256

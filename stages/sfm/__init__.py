@@ -50,7 +50,7 @@ class Params:
     peak_threshold: float | None = None
     """SIFT DoG threshold; None: 0.002 for images of <= 640 px (more features), else COLMAP's 0.0067."""
     min_registered_fraction: float = 0.5
-    """Fail when fewer than this share of the images register."""
+    """Fail when fewer than this share of the images register (>= 0.5: also when they split into two comparable models)."""
     bounds_from: Literal["points", "cameras"] = "points"
     """Bounding sphere from trimmed sparse points, or around the cameras' look-at point."""
     bounds_margin: float = 1.25

@@ -103,6 +103,14 @@ def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, mi
             f"sfm: only {k} of {n} images registered{others}, need at least 3 and {min_fraction:.0%}; "
             "take more overlapping photos of one textured scene from varied viewpoints (not identical shots), "
             "or lower sfm.min_registered_fraction, or try matching: exhaustive / a larger max_image_size")
+    sizes = sorted(res.model_sizes, reverse=True)
+    if len(sizes) > 1 and sizes[1] >= 3 and sizes[1] >= 0.5 * sizes[0] and min_fraction >= 0.5:
+        # e.g. [3, 3]: two unrelated photo sets; keeping one model would silently drop half the photos
+        raise StageInputError(
+            f"sfm: only {k} of {n} images registered in one model: the photos form {len(sizes)} separate models of "
+            f"{sizes} images that share no matches (unrelated scenes, or groups without overlap); put one scene per "
+            "scenes/NAME/images/ folder, add photos that link the groups, or set sfm.min_registered_fraction "
+            "below 0.5 to keep the largest model")
     rec = res.reconstruction
     by_name = {e["file"]: e["id"] for e in index["images"]}
     entries = {}

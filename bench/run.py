@@ -1,0 +1,609 @@
+"""``python -m bench.run --suite quick|full [--only SECTION ...] [--scenes a,b]``: the figures we stand behind.
+
+Sections: quality, ablation, peer, crosscheck, real, scale (see bench/README.md). Writes
+``bench/results/<YYYY-MM-DD>.json`` (merged with an existing file of the same day, section by
+section) and prints markdown tables. Variant scenes (ablations, the gt depth backend, scale
+points, real photos) live in ``runs/_bench/scenes/<name>/scene.yaml`` and run in
+``runs/_bench/runs/<name>/``; variants that differ from their base only in downstream params get
+the base's upstream stage folders copied (shutil.copytree keeps mtimes, so the runner's
+fingerprints match and the copies count as cached: checked and recorded per variant).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import shutil
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+UPSTREAM = ("ingest", "sfm", "masks", "depth", "wavelet_ae")
+STAGE_ORDER = ("ingest", "sfm", "masks", "depth", "wavelet_ae", "sdf", "mesh", "evaluate", "report")
+SECTIONS = ("quality", "ablation", "peer", "crosscheck", "real", "scale")
+DATA = Path(os.environ.get("BENCH_DATA", REPO.parent / "shared" / "data"))
+
+
+# -- paths and scenes --------------------------------------------------------------------------
+class Ctx:
+    def __init__(self, repo: Path = REPO, runs_root: Path | None = None, scenes_root: Path | None = None,
+                 echo=print):
+        self.repo = Path(repo)
+        self.runs_root = Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs")
+        self.scenes_root = Path(scenes_root) if scenes_root else (
+            Path(os.environ["RUNNER_SCENES_DIR"]) if os.environ.get("RUNNER_SCENES_DIR") else None)
+        self.bench_scenes = self.runs_root / "_bench" / "scenes"
+        self.bench_runs = self.runs_root / "_bench" / "runs"
+        self.echo = echo
+
+    def scene_run(self, name: str, bench: bool = False):
+        from runner.engine import SceneRun
+        if bench:
+            return SceneRun(self.repo, name, runs_root=self.bench_runs, scenes_root=self.bench_scenes,
+                            echo=lambda *a, **k: None)
+        return SceneRun(self.repo, name, runs_root=self.runs_root, scenes_root=self.scenes_root,
+                        echo=lambda *a, **k: None)
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in a.items()}
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(out.get(k), dict) and isinstance(v, dict) else v
+    return out
+
+
+def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cfg_over: dict | None = None,
+                 base_bench: bool = False) -> dict:
+    """Write runs/_bench/scenes/<vname>/scene.yaml = base scene's keys + params (+ cfg_over) and copy
+    the base's upstream stage folders the variant does not change. Returns what was copied and
+    whether the runner sees the copies as cached."""
+    from runner.scene import load_scene
+    base_sr = ctx.scene_run(base, bench=base_bench)
+    bscene = base_sr.scene
+    cfg = {k: v for k, v in bscene.config.items()}
+    cfg["params"] = _merge(cfg.get("params") or {}, params or {})
+    if not cfg["params"]:
+        cfg.pop("params")
+    if cfg_over:
+        cfg.update(cfg_over)
+    vdir = ctx.bench_scenes / vname
+    vdir.mkdir(parents=True, exist_ok=True)
+    if bscene.dir.is_dir() and bscene.dir.resolve() != vdir.resolve():   # real-photo bases: same files
+        for p in bscene.dir.iterdir():
+            if p.name == "scene.yaml":
+                continue
+            dst = vdir / p.name
+            if not dst.exists():
+                (shutil.copytree if p.is_dir() else shutil.copy2)(p, dst)
+    (vdir / "scene.yaml").write_text(f"# bench variant of {base} (written by bench/run.py)\n" +
+                                     yaml.safe_dump(cfg, sort_keys=False))
+    load_scene(ctx.repo, vname, ctx.bench_scenes)          # validates keys
+    sr = ctx.scene_run(vname, bench=True)
+    pipe = sr.pipe
+    changed = {s for s in (params or {}) if s in pipe.stages}
+    rerun = set(changed)
+    for s in changed:
+        rerun |= pipe.downstream(s)
+    copied = []
+    if not cfg_over:                                       # a changed scene config reruns everything
+        for s in UPSTREAM:
+            if s in rerun or s not in pipe.stages:
+                continue
+            src = base_sr.runs / s
+            if not (src / "_stage.json").is_file():
+                continue
+            dst = sr.runs / s
+            if dst.exists():
+                if (dst / "_stage.json").is_file() and (dst / "_stage.json").read_bytes() == (src / "_stage.json").read_bytes():
+                    copied.append(s)
+                    continue
+                shutil.rmtree(dst)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copytree(src, dst, copy_function=shutil.copy2)
+            copied.append(s)
+    states = {r["stage"]: r["state"] for r in sr.states()}
+    ok = all(states.get(s) == "done" for s in copied)
+    base_states = {r["stage"]: r["state"] for r in base_sr.states()} if copied else {}
+    base_stale = [s for s in copied if base_states.get(s) != "done"]
+    same = all(states.get(s) == base_states.get(s) for s in copied)
+    keys_match = True                    # the variant computes the base's cache key for every copied stage
+    for s in copied:
+        kv, kb = sr.key_parts(s)[0], base_sr.key_parts(s)[0]
+        keys_match &= kv is not None and kb is not None and kv.key == kb.key
+    if copied and not ok:
+        why = (f"the base itself is not up to date there ({ {s: base_states.get(s) for s in base_stale} }; "
+               f"run the base first)" if base_stale and same else "the copy is not recognised")
+        ctx.echo(f"warning: {vname}: copied {copied} from {base} but the runner does not see them as cached: "
+                 f"{ {s: states.get(s) for s in copied} }: {why}")
+    return {"name": vname, "base": base, "params": params or {}, "copied": copied, "upstream_cached": ok,
+            "same_state_as_base": same, "keys_match_base": keys_match, "base_not_done": base_stale, "states_before": states}
+
+
+def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | None = None) -> dict:
+    """Run every stale stage of a scene (under its lock); returns states and wall time."""
+    from runner.cli import run_scene_local
+    from runner.lock import SceneLock
+    sr = ctx.scene_run(name, bench=bench)
+    stages = sr.select(until=[until] if until else None)
+    sr.validate(stages)
+    sr.runs.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with SceneLock(sr.runs / ".lock", name):
+        summ = run_scene_local(sr, stages, set())
+    wall = time.monotonic() - t0
+    return {"states": {r.stage: r.state for r in summ.results}, "wall_s": round(wall, 2),
+            "failed": {r.stage: r.message for r in summ.failed}}
+
+
+def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
+    """Metrics (metrics.json) and per-stage time / peak memory (receipts) of a scene's runs."""
+    sr = ctx.scene_run(name, bench=bench)
+    stages = {}
+    for s in sr.pipe.order:
+        rec = sr.receipt(s)
+        if rec:
+            stages[s] = {"duration_s": rec.get("duration_s"), "peak_mem_mb": rec.get("peak_mem_mb")}
+    out: dict[str, Any] = {"scene": name, "stages": stages}
+    mpath = sr.runs / "evaluate" / "metrics" / "metrics.json"
+    if mpath.is_file():
+        out.update(summarize_metrics(json.loads(mpath.read_text())))
+    sidx = sr.runs / "sdf" / "model" / "index.json"
+    if sidx.is_file():
+        si = json.loads(sidx.read_text())
+        thr = si.get("throughput") or {}
+        out["sdf_samples_per_s"] = thr.get("samples_per_s_fwd_bwd")
+        out["sdf_iterations_per_s"] = thr.get("iterations_per_s")
+        out["sdf_iterations"] = sr.params("sdf").get("iterations") if sr.available("sdf") else None
+    midx = sr.runs / "mesh" / "mesh" / "index.json"
+    if midx.is_file():
+        mi = json.loads(midx.read_text())
+        out["mesh_stats"] = {k: mi[k] for k in ("vertices", "faces", "stats") if k in mi}
+    return out
+
+
+def summarize_metrics(m: dict) -> dict:
+    fs = m.get("fscore") or {}
+    pose = m.get("pose") or {}
+    depth = m.get("depth") or {}
+    return {"has_gt": m.get("has_gt"), "chamfer": m.get("chamfer"), "chamfer_rel": m.get("chamfer_rel"),
+            "f1_0.5pct": (fs.get("0.005") or {}).get("f1"), "f1_1pct": (fs.get("0.01") or {}).get("f1"),
+            "rot_deg_mean": pose.get("rot_deg_mean"), "center_err_rel_mean": pose.get("center_err_rel_mean"),
+            "depth_absrel_median": depth.get("absrel_median"), "psnr": m.get("psnr")}
+
+
+# -- sections ------------------------------------------------------------------------------------
+def section_quality(ctx: Ctx, cfg, scenes: list[str] | None) -> dict:
+    """cfg: a list of scenes (profile sdf iterations) or {scenes: [...], sdf_iterations: N}; with N
+    each scene runs as the variant <scene>__full__itN (the same one the ablation's full row uses)."""
+    if isinstance(cfg, list):
+        cfg = {"scenes": cfg}
+    iters = cfg.get("sdf_iterations")
+    rows = []
+    for name in scenes or cfg["scenes"]:
+        ctx.echo(f"== quality: {name}" + (f" (sdf iterations {iters})" if iters else ""))
+        if not iters:
+            r = run_pipeline(ctx, name)
+            rows.append({**collect(ctx, name), "run": r})
+            continue
+        run_pipeline(ctx, name, until="wavelet_ae")
+        v = make_variant(ctx, name, f"{name}__full__it{iters}", _iters_params(iters))
+        r = run_pipeline(ctx, v["name"], bench=True)
+        rows.append({**collect(ctx, v["name"], bench=True), "base": name, "run": r, "copied": v["copied"],
+                     "upstream_cached": v["upstream_cached"]})
+    return {"rows": rows, "profile": "quick", "sdf_iterations": iters}
+
+
+def _iters_params(iters) -> dict:
+    return {"sdf": {"iterations": int(iters)}} if iters else {}
+
+
+def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
+    rows = []
+    iters = cfg.get("sdf_iterations")
+    for base in scenes or cfg["scenes"]:
+        ctx.echo(f"== ablation on {base}: upstream of sdf")
+        run_pipeline(ctx, base, until="wavelet_ae")
+        for row in ["full"] + list(cfg["rows"]):
+            p = _iters_params(iters)
+            if row != "full":
+                p = _merge(p, {"sdf": {row: True}})
+            # re-establish the base before each copy (cheap when cached): code edited meanwhile
+            # in the shared tree would otherwise make every copy stale
+            run_pipeline(ctx, base, until="wavelet_ae")
+            if row == "full" and not iters:
+                run_pipeline(ctx, base)
+                rows.append({"base": base, "row": "full", "variant": base, **collect(ctx, base)})
+                continue
+            v = make_variant(ctx, base, f"{base}__{row}" + (f"__it{iters}" if iters else ""), p)
+            ctx.echo(f"== ablation {v['name']}: copied {v['copied']} (cached: {v['upstream_cached']})")
+            r = run_pipeline(ctx, v["name"], bench=True)
+            rows.append({"base": base, "row": row, "variant": v["name"], "copied": v["copied"],
+                         "upstream_cached": v["upstream_cached"], "run": r, **collect(ctx, v["name"], bench=True)})
+    return {"rows": rows, "sdf_iterations": iters, "ordering": ablation_ordering(rows)}
+
+
+def ablation_ordering(rows: list[dict]) -> list[dict]:
+    """The paper's Table 3 claim: every ablation is worse than the full model (lower F1, higher
+    chamfer). Per row: does ours agree?"""
+    out = []
+    full = {r["base"]: r for r in rows if r["row"] == "full"}
+    for r in rows:
+        if r["row"] == "full" or r["base"] not in full:
+            continue
+        f, c = r.get("f1_0.5pct"), r.get("chamfer_rel")
+        ff, fc = full[r["base"]].get("f1_0.5pct"), full[r["base"]].get("chamfer_rel")
+        if None in (f, c, ff, fc):
+            verdict = "not measured"
+        else:
+            worse_f1, worse_ch = f <= ff, c >= fc
+            verdict = ("matches (worse F1 and chamfer)" if worse_f1 and worse_ch else
+                       "partly (only " + ("F1" if worse_f1 else "chamfer") + " worse)" if worse_f1 or worse_ch
+                       else "does NOT match (better than full)")
+        out.append({"base": r["base"], "row": r["row"], "verdict": verdict})
+    return out
+
+
+def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -> dict:
+    from runner.params import build
+    from runner.spec import load_params_class
+    from stages.evaluate import evaluate
+    from .tsdf import fuse
+    sr = ctx.scene_run(name, bench=bench)
+    R = sr.runs
+    masks = R / "masks" / "masks" if (R / "masks" / "_stage.json").is_file() else None
+    mesh_dir = out_dir / "mesh"
+    if mesh_dir.exists():
+        shutil.rmtree(mesh_dir)
+    t0 = time.monotonic()
+    st = fuse(R / "sfm" / "images", R / "sfm" / "cameras", R / "ingest" / "gt" if gt_depth else R / "depth" / "depth",
+              masks, mesh_dir, gt_depth=gt_depth)
+    t_fuse = time.monotonic() - t0
+    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
+    t0 = time.monotonic()
+    # a mesh fused from GT depth with GT cameras is in the GT frame already: no camera alignment
+    # (cameras=None), and culling uses the GT masks; a depth_set mesh is in the sfm frame like ours
+    m = evaluate(R / "ingest" / "gt", out_dir / "metrics", out_dir / "figures", params=P, mesh=mesh_dir,
+                 cameras=None if gt_depth else R / "sfm" / "cameras", masks=masks,
+                 depth=None if gt_depth else R / "depth" / "depth")
+    return {"scene": name, "method": "tsdf(gt depth)" if gt_depth else "tsdf(depth_set)", "tsdf": st,
+            "fuse_mesh_s": round(t_fuse, 2), "eval_s": round(time.monotonic() - t0, 2), **summarize_metrics(m),
+            "mesh_dir": str(mesh_dir)}
+
+
+def section_peer(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
+    rows = []
+    for name in scenes or cfg["scenes"]:
+        ctx.echo(f"== peer: {name} (upstream of sdf)")
+        run_pipeline(ctx, name, until="depth")
+        base_dir = ctx.runs_root / "_bench" / "peer" / name
+        for gt in (False, True):
+            try:
+                rows.append(tsdf_eval(ctx, name, False, gt, base_dir / ("tsdf_gt" if gt else "tsdf")))
+            except Exception as e:  # noqa: BLE001 - one failing peer row must not lose the others
+                rows.append({"scene": name, "method": "tsdf(gt depth)" if gt else "tsdf(depth_set)",
+                             "error": f"{type(e).__name__}: {e}"})
+                traceback.print_exc()
+        ours = collect(ctx, name)
+        if ours.get("chamfer") is not None:
+            rows.append({**ours, "method": "ours (pipeline)"})
+        if cfg.get("gt_depth_variant"):
+            v = make_variant(ctx, name, f"{name}__depth_gt", {"depth": {"backend": "gt"}})
+            r = run_pipeline(ctx, v["name"], bench=True)
+            rows.append({**collect(ctx, v["name"], bench=True), "method": "ours, gt depth backend",
+                         "copied": v["copied"], "upstream_cached": v["upstream_cached"], "run": r})
+    return {"rows": rows}
+
+
+def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics: Path) -> dict:
+    from runner.params import build
+    from runner.spec import load_params_class
+    from stages.common.cameras import read_camera_set
+    from stages.common.io import read_ply
+    from stages.evaluate import _cull_views, _gt_cameras  # noqa: PLC2701 - same culling as the evaluator
+    from .crosscheck import crosscheck
+    m = json.loads(metrics.read_text())
+    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
+    gt = sr.runs / "ingest" / "gt"
+    gi = json.loads((gt / "index.json").read_text())
+    gv, gf, _ = read_ply(gt / gi["mesh"])
+    rv, rf, _ = read_ply(mesh_dir / "mesh.ply")
+    T = np.array(m.get("gt_from_rec") or np.eye(4))
+    rv = rv @ T[:3, :3].T + T[:3, 3]
+    gt_cams = _gt_cameras(gt, gi.get("cameras"))
+    masks = sr.runs / "masks" / "masks" if (sr.runs / "masks" / "_stage.json").is_file() else None
+    est = read_camera_set(sr.runs / "sfm" / "cameras")[0]
+    cull = _cull_views(gi, gt, gt_cams, masks, est, T) if P.cull_masks else None
+    size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
+    ctx.echo(f"== crosscheck {name} on the {which} ({mesh_dir})")
+    t0 = time.monotonic()
+    cc = crosscheck(rv, rf, gv, gf, m["radius"], spacing_rel=P.spacing_rel, max_dist_rel=P.max_dist_rel,
+                    taus_rel=tuple(P.taus_rel), tau_rel=P.tau_rel, seed=P.seed, oversample=P.oversample,
+                    cull_views=cull, cull_dilate_px=int(round(P.cull_dilate_rel * size)))
+    cc["metrics_json_chamfer"] = m.get("chamfer")
+    cc["metrics_json_f1"] = m.get("f1")
+    return {"scene": sr.scene.name, "mesh": which, "seconds": round(time.monotonic() - t0, 1), **cc}
+
+
+def section_crosscheck(ctx: Ctx, cfg: list, scenes: list[str] | None) -> dict:
+    rows = []
+    for name in scenes or cfg:
+        cands = []
+        for bench in (False, True):          # our pipeline's mesh (scene or bench variant), if evaluated
+            try:
+                sr = ctx.scene_run(name, bench=bench)
+            except Exception:  # noqa: BLE001 - not a scene in that root
+                continue
+            md, mj = sr.runs / "mesh" / "mesh", sr.runs / "evaluate" / "metrics" / "metrics.json"
+            if (md / "mesh.ply").is_file() and mj.is_file():
+                cands.append(("pipeline mesh", sr, md, mj))
+                break
+        try:
+            main_sr = ctx.scene_run(name)
+        except Exception:  # noqa: BLE001 - a bench-only variant: no TSDF row
+            main_sr = None
+        if main_sr is not None:
+            md = ctx.runs_root / "_bench" / "peer" / name / "tsdf" / "mesh"
+            if not (md / "mesh.ply").is_file():
+                ctx.echo(f"== crosscheck {name}: no TSDF mesh yet, running the TSDF peer first")
+                run_pipeline(ctx, name, until="depth")
+                tsdf_eval(ctx, name, False, False, md.parent)
+            cands.append(("tsdf mesh", main_sr, md, md.parent / "metrics" / "metrics.json"))
+        for which, sr, mesh_dir, metrics in cands:
+            rows.append(_crosscheck_one(ctx, name, which, sr, mesh_dir, metrics))
+    return {"rows": rows}
+
+
+def _copy_real(ctx: Ctx, name: str, spec: dict) -> Path:
+    src = DATA / name
+    dst = ctx.bench_scenes / name
+    dst.mkdir(parents=True, exist_ok=True)
+    for pattern, target in (spec.get("copy") or {}).items():
+        if "*" in pattern:
+            (dst / target).mkdir(exist_ok=True)
+            for p in sorted(src.glob(pattern)):
+                if not (dst / target / p.name).exists():
+                    shutil.copy2(p, dst / target / p.name)
+        elif (src / pattern).is_dir():
+            if not (dst / target).exists():
+                shutil.copytree(src / pattern, dst / target)
+        elif not (dst / target).exists():
+            shutil.copy2(src / pattern, dst / target)
+    (dst / "scene.yaml").write_text("# real-photo bench scene (written by bench/run.py)\n" +
+                                    yaml.safe_dump(spec.get("scene") or {}, sort_keys=False))
+    return dst
+
+
+def section_real(ctx: Ctx, cfg: list, scenes: list[str] | None, real: dict) -> dict:
+    rows = []
+    for name in scenes or cfg:
+        ctx.echo(f"== real photos: {name}")
+        try:
+            _copy_real(ctx, name, real[name])
+            r = run_pipeline(ctx, name, bench=True)
+            rows.append({**collect(ctx, name, bench=True), "run": r})
+        except Exception as e:  # noqa: BLE001
+            rows.append({"scene": name, "error": f"{type(e).__name__}: {e}"})
+    return {"rows": rows}
+
+
+def fit_exponent(x: list[float], y: list[float]) -> float | None:
+    """Least-squares slope of log y against log x (cost ~ x^k); None with < 2 usable points."""
+    pts = [(math.log(a), math.log(b)) for a, b in zip(x, y) if a and b and a > 0 and b > 0]
+    if len(pts) < 2 or len({p[0] for p in pts}) < 2:
+        return None
+    X, Y = np.array(pts).T
+    return float(np.polyfit(X, Y, 1)[0])
+
+
+def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
+    base = (scenes or [cfg["object_scene"]])[0]
+    iters = cfg.get("sdf_iterations")
+    bcfg = ctx.scene_run(base).scene.config
+    points = []
+    for axis, values in (("views", cfg["views"]), ("resolution", cfg["resolution"])):
+        for val in values:
+            over = {"views": cfg.get("fixed_views") or bcfg.get("views", 40),
+                    "resolution": cfg.get("fixed_resolution") or bcfg.get("resolution", 256), axis: val}
+            vname = f"{base}__v{over['views']}_r{over['resolution']}" + (f"__it{iters}" if iters else "")
+            v = make_variant(ctx, base, vname, _iters_params(iters), cfg_over=over)
+            ctx.echo(f"== scale {vname}")
+            r = run_pipeline(ctx, vname, bench=True)
+            points.append({"axis": axis, "views": over["views"], "resolution": over["resolution"], "run": r,
+                           **collect(ctx, vname, bench=True)})
+    fits = {}
+    for axis, key in (("views", "views"), ("resolution", "resolution")):
+        pts = [p for p in points if p["axis"] == axis]
+        for s in sorted({s for p in pts for s in p["stages"]}):
+            xs = [p[key] ** (2 if axis == "resolution" else 1) for p in pts if s in p["stages"]]
+            ys = [p["stages"][s]["duration_s"] for p in pts if s in p["stages"]]
+            fits.setdefault(s, {})[f"time_vs_{'pixels' if axis == 'resolution' else 'views'}"] = fit_exponent(xs, ys)
+    out = {"points": points, "sdf_iterations": iters, "exponents": fits,
+           "note": f"sdf iterations reduced to {iters} at every scale point" if iters else ""}
+    if cfg.get("cached_rerun") and points:       # rerun the last point, which has just completed
+        last = f"{base}__v{points[-1]['views']}_r{points[-1]['resolution']}" + (f"__it{iters}" if iters else "")
+        t0 = time.monotonic()
+        r = run_pipeline(ctx, last, bench=True)
+        out["cached_rerun"] = {"scene": last, "wall_s": round(time.monotonic() - t0, 2), "states": r["states"],
+                               "all_cached": all(v in ("cached", "not_implemented") for v in r["states"].values())}
+    return out
+
+
+# -- output ------------------------------------------------------------------------------------
+def machine() -> dict:
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import psutil
+        mem = round(psutil.virtual_memory().total / 2 ** 30, 1)
+        load = os.getloadavg()
+    except Exception:  # noqa: BLE001
+        mem, load = None, None
+    return {"cores": os.cpu_count(), "cpu_model": model, "mem_gib": mem, "loadavg_at_start": load,
+            "python": platform.python_version(), "host": platform.node(), "gpu": False}
+
+
+def _fmt(v, nd=4) -> str:
+    """Table cell: None -> '-', bools yes/no, floats to ``nd`` significant digits."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{nd}g}"
+    return str(v)
+
+
+def md_table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
+    """Markdown table: cols = [(header, key or dotted.key)]."""
+    def get(r, k):
+        if isinstance(r, dict) and k in r:
+            return r[k]
+        for part in k.split("."):
+            r = r.get(part) if isinstance(r, dict) else None
+        return r
+    head = "| " + " | ".join(h for h, _ in cols) + " |"
+    sep = "|" + "|".join("---" for _ in cols) + "|"
+    body = ["| " + " | ".join(_fmt(get(r, k)) for _, k in cols) + " |" for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+QUAL_COLS = [("scene", "scene"), ("chamfer", "chamfer"), ("chamfer_rel", "chamfer_rel"), ("F1@0.5%", "f1_0.5pct"),
+             ("F1@1%", "f1_1pct"), ("rot err deg", "rot_deg_mean"), ("centre err rel", "center_err_rel_mean"),
+             ("depth AbsRel", "depth_absrel_median"), ("PSNR", "psnr")]
+
+
+def render(res: dict) -> str:
+    out = [f"# bench {res.get('suite')} {res.get('date')}  ({res['machine']['cores']} cores, {res['machine']['cpu_model']})"]
+    if "quality" in res:
+        out += ["", "## Quality (quick profile)", md_table(res["quality"]["rows"], QUAL_COLS)]
+        seen = {s for r in res["quality"]["rows"] for s in r.get("stages", {})}
+        stages = [s for s in STAGE_ORDER if s in seen] + sorted(seen - set(STAGE_ORDER))
+        rows = [{"scene": r["scene"], **{s: f"{_fmt((r['stages'].get(s) or {}).get('duration_s'))} s / "
+                                          f"{_fmt((r['stages'].get(s) or {}).get('peak_mem_mb'))} MB"
+                                      for s in stages}} for r in res["quality"]["rows"]]
+        out += ["", "time / peak memory per stage", md_table(rows, [("scene", "scene")] + [(s, s) for s in stages])]
+    if "ablation" in res:
+        a = res["ablation"]
+        out += ["", f"## Table 3 ablations (sdf iterations: {a.get('sdf_iterations') or 'profile default'})",
+                md_table(a["rows"], [("scene", "base"), ("row", "row"), ("chamfer_rel", "chamfer_rel"),
+                                     ("F1@0.5%", "f1_0.5pct"), ("F1@1%", "f1_1pct"), ("PSNR", "psnr"),
+                                     ("upstream cached", "upstream_cached")]),
+                "", "Paper ordering (every ablation worse than the full model):",
+                md_table(a["ordering"], [("scene", "base"), ("row", "row"), ("verdict", "verdict")])]
+    if "peer" in res:
+        out += ["", "## Classical peer (TSDF fusion, Open3D ScalableTSDFVolume) and upper bounds",
+                md_table(res["peer"]["rows"], [("scene", "scene"), ("method", "method")] + QUAL_COLS[1:5] +
+                         [("fuse+mesh s", "fuse_mesh_s"), ("faces", "tsdf.faces"), ("error", "error")])]
+    if "crosscheck" in res:
+        rows = []
+        for r in res["crosscheck"]["rows"]:
+            A = r["A_open3d_point_to_triangle"]
+            row = {"scene": r["scene"], "mesh": r["mesh"], "n": f"{r['n_rec_samples']}/{r['n_gt_samples']}",
+                   "ours_ch": f"{r['evaluator']['chamfer']:.6g}", "o3d_ch": f"{A['chamfer']:.6g}",
+                   "ours_f1": f"{r['evaluator']['f1@0.005']:.6g}", "o3d_f1": f"{A['f1@0.005']:.6g}",
+                   "ours_f1b": f"{r['evaluator']['f1@0.01']:.6g}", "o3d_f1b": f"{A['f1@0.01']:.6g}",
+                   "maxrel": A["max_rel_diff"], "agree": A["agree_1pct"]}
+            for k, b in r["B_open3d_nearest_sample"].items():
+                row[f"B_{k}"] = f"ch {b['rel_diff']['chamfer'] * 100:+.2f}% / F1 {b['rel_diff']['f1@0.005'] * 100:.2f}%"
+            rows.append(row)
+        bcols = sorted({k for r in rows for k in r if k.startswith("B_")})
+        out += ["", "## Evaluator cross-check (A: Open3D RaycastingScene point-to-triangle on the evaluator's own "
+                "samples; B: Open3D nearest-sample distances to dense samplings, rel. diff)",
+                md_table(rows, [("scene", "scene"), ("mesh", "mesh"), ("samples rec/gt", "n"),
+                                ("chamfer ours", "ours_ch"), ("chamfer o3d", "o3d_ch"), ("F1@0.5% ours", "ours_f1"),
+                                ("F1@0.5% o3d", "o3d_f1"), ("F1@1% ours", "ours_f1b"), ("F1@1% o3d", "o3d_f1b"),
+                                ("max rel diff", "maxrel"), ("agree 1%", "agree")] + [(k, k) for k in bcols])]
+    if "real" in res:
+        out += ["", "## Real photos", md_table(res["real"]["rows"], [("scene", "scene"), ("PSNR", "psnr"),
+                                                                    ("faces", "mesh_stats.faces"), ("error", "error")])]
+    if "scale" in res:
+        s = res["scale"]
+        seen = {k for p in s["points"] for k in p["stages"]}
+        stg = [k for k in STAGE_ORDER if k in seen]
+        rows = [{"views": p["views"], "px": p["resolution"],
+                 **{k: f"{_fmt(p['stages'][k]['duration_s'])} s / {_fmt(p['stages'][k]['peak_mem_mb'])} MB"
+                    for k in stg if k in p["stages"]}, "sps": p.get("sdf_samples_per_s")} for p in s["points"]]
+        out += ["", f"## Speed and scale ({s.get('note') or 'profile sdf iterations'})",
+                md_table(rows, [("views", "views"), ("px", "px")] + [(k, k) for k in stg] + [("sdf samples/s", "sps")]),
+                "", "growth exponents (time ~ x^k)",
+                md_table([{"stage": k, **v} for k, v in s["exponents"].items()],
+                         [("stage", "stage"), ("k vs views", "time_vs_views"), ("k vs pixels", "time_vs_pixels")])]
+        if s.get("cached_rerun"):
+            out += ["", f"fully cached rerun of {s['cached_rerun']['scene']}: {s['cached_rerun']['wall_s']} s"]
+    return "\n".join(out)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.run")
+    ap.add_argument("--suite", choices=["quick", "full"], default="quick")
+    ap.add_argument("--only", action="append", choices=SECTIONS, metavar="SECTION",
+                    help=f"run only these sections ({', '.join(SECTIONS)}); repeatable")
+    ap.add_argument("--scenes", help="comma-separated scenes replacing the suite's scenes in every selected section")
+    ap.add_argument("--out", help="results JSON path (default bench/results/<date>.json)")
+    args = ap.parse_args(argv)
+    suites = yaml.safe_load((Path(__file__).parent / "suites.yaml").read_text())
+    cfg = suites[args.suite]
+    scenes = [s for s in args.scenes.split(",") if s] if args.scenes else None
+    ctx = Ctx()
+    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
+    out_path = Path(args.out) if args.out else Path(__file__).parent / "results" / f"{date}.json"
+    res: dict[str, Any] = {}
+    if out_path.is_file():
+        try:
+            res = json.loads(out_path.read_text())
+        except json.JSONDecodeError:
+            res = {}
+    res.update({"suite": args.suite, "date": date, "machine": machine(),
+                "command": "python -m bench.run " + " ".join(argv if argv is not None else sys.argv[1:])})
+    t_all = time.monotonic()
+    for sec in (args.only or SECTIONS):
+        t0 = time.monotonic()
+        try:
+            if sec == "real":
+                r = section_real(ctx, cfg["real"], scenes, suites.get("real", {}))
+            else:
+                r = globals()[f"section_{sec}"](ctx, cfg[sec], scenes)
+        except Exception as e:  # noqa: BLE001 - keep the other sections' results
+            traceback.print_exc()
+            r = {"error": f"{type(e).__name__}: {e}", "rows": []}
+        r["seconds"] = round(time.monotonic() - t0, 1)
+        r["suite"] = args.suite
+        res[sec] = r
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out_path.with_name(out_path.name + ".tmp")
+        tmp.write_text(json.dumps(res, indent=1, default=_json_default))
+        os.replace(tmp, out_path)
+    res["seconds_total"] = round(time.monotonic() - t_all, 1)
+    out_path.write_text(json.dumps(res, indent=1, default=_json_default))
+    print(render({k: v for k, v in res.items() if k in (args.only or SECTIONS) or k in ("suite", "date", "machine")}))
+    print(f"\nresults: {os.path.relpath(out_path)}")
+    return 1 if any(isinstance(res.get(s), dict) and res[s].get("error") for s in (args.only or SECTIONS)) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+# Bench suites (python -m bench.run --suite quick|full). Scene names are built-in scenes
+# (runner/builtin_scenes.yaml) or real-photo scenes defined under `real:`.
+# sdf_iterations: null = the profile's default; a number = reduced budget, reported in the output.
+quick:                             # ~20-25 min on 2 idle cores
+  quality:
+    scenes: [demo, synth_column]
+    sdf_iterations: 300            # reduced (profile: 1500); the same runs are the ablation's full row
+  ablation:
+    scenes: [demo]
+    rows: [no_wavelet, no_triplane]
+    sdf_iterations: 300
+  peer:
+    scenes: [demo]
+    gt_depth_variant: false        # the gt-backend pipeline variant costs a full sdf fit; TSDF on GT depth is run
+  crosscheck: [demo]
+  real: []
+  scale:
+    object_scene: demo
+    views: [10, 20]                # at fixed_resolution
+    resolution: [128, 256]         # at fixed_views
+    fixed_views: 10
+    fixed_resolution: 128
+    sdf_iterations: 100
+    cached_rerun: true
+full:
+  quality: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo, demo_distractors]
+  ablation:
+    scenes: [synth_vase, synth_column, synth_bust, synth_totem]
+    rows: [no_triplane, no_wavelet, single_scale_wavelet, no_unet, no_ce, no_depth, no_eikonal]
+    sdf_iterations: null
+  peer:
+    scenes: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo_distractors]
+    gt_depth_variant: true
+  crosscheck: [synth_vase, synth_column, synth_bust, synth_totem]
+  real: [fox_instant_ngp, strecha_fountain_p11, dtu_scan24_monosdf]
+  scale:
+    object_scene: demo
+    views: [10, 20, 40]
+    resolution: [128, 256, 512]
+    sdf_iterations: 200
+    cached_rerun: true
+
+# real photos: copied at run time from /work/shared/data (BENCH_DATA) into runs/_bench/scenes/NAME/
+real:
+  fox_instant_ngp:
+    copy: {images: images, transforms.json: transforms.json}
+    scene: {poses: import, cameras: transforms.json}
+  strecha_fountain_p11:
+    copy: {images: images, cameras.json: cameras.json}
+    scene: {gt_cameras: cameras.json}   # SfM from the photos; the Strecha cameras give pose errors
+  dtu_scan24_monosdf:
+    copy: {"*_rgb.png": images, cameras.npz: cameras.npz}
+    scene: {poses: import, cameras: cameras.npz}

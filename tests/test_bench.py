@@ -1,0 +1,81 @@
+"""bench harness logic on the fake pipeline: variant scenes, upstream copy seen as cached, tables, fits."""
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from bench.run import Ctx, _merge, ablation_ordering, fit_exponent, make_variant, md_table, run_pipeline
+from tests.runner.fake_repo import make_repo
+
+BUILTINS = """
+base:
+  source: synthetic
+  object: vase
+  views: 4
+"""
+
+
+def _ctx(tmp_path):
+    repo = make_repo(tmp_path)
+    (repo / "runner").mkdir()
+    (repo / "runner" / "builtin_scenes.yaml").write_text(BUILTINS)
+    return Ctx(repo, runs_root=tmp_path / "runs", scenes_root=tmp_path / "scenes", echo=lambda *a: None)
+
+
+def _patch_upstream(monkeypatch):
+    import bench.run as br
+    monkeypatch.setattr(br, "UPSTREAM", ("a", "b"))
+
+
+def test_variant_of_builtin_reuses_upstream(tmp_path, monkeypatch):
+    _patch_upstream(monkeypatch)
+    ctx = _ctx(tmp_path)
+    r = run_pipeline(ctx, "base")
+    assert r["states"] == {"a": "ran", "b": "ran", "c": "ran"}
+    mt = os.stat(tmp_path / "runs/base/a/out/x.txt").st_mtime_ns
+    time.sleep(0.01)
+    v = make_variant(ctx, "base", "base__z", {"c": {"value": "Z"}})
+    assert v["copied"] == ["a", "b"] and v["upstream_cached"] and v["keys_match_base"], v
+    assert os.stat(tmp_path / "runs/_bench/runs/base__z/a/out/x.txt").st_mtime_ns == mt   # mtimes kept
+    text = (tmp_path / "runs/_bench/scenes/base__z/scene.yaml").read_text()
+    assert "object: vase" in text and "value: Z" in text
+    r = run_pipeline(ctx, "base__z", bench=True)
+    assert r["states"] == {"a": "cached", "b": "cached", "c": "ran"}
+    assert (tmp_path / "runs/_bench/runs/base__z/c/out/x.txt").read_text() == "ABZ"
+    # a mid-pipeline param: only what is upstream of it is copied
+    v = make_variant(ctx, "base", "base__b", {"b": {"value": "Q"}})
+    assert v["copied"] == ["a"] and v["upstream_cached"]
+    # a changed scene config copies nothing
+    v = make_variant(ctx, "base", "base__v8", {}, cfg_over={"views": 8})
+    assert v["copied"] == [] and v["states_before"]["a"] == "missing"
+
+
+def test_variant_of_scene_folder_copies_files(tmp_path, monkeypatch):
+    _patch_upstream(monkeypatch)
+    ctx = _ctx(tmp_path)
+    run_pipeline(ctx, "s1")
+    v = make_variant(ctx, "s1", "s1__z", {"c": {"value": "Z"}})
+    assert (tmp_path / "runs/_bench/scenes/s1__z/images/note.txt").is_file()
+    assert v["upstream_cached"] and v["copied"] == ["a", "b"]
+
+
+def test_merge_and_ordering_and_table():
+    assert _merge({"sdf": {"iterations": 3}}, {"sdf": {"no_ce": True}}) == {"sdf": {"iterations": 3, "no_ce": True}}
+    rows = [{"base": "s", "row": "full", "f1_0.5pct": 0.8, "chamfer_rel": 0.01},
+            {"base": "s", "row": "no_ce", "f1_0.5pct": 0.7, "chamfer_rel": 0.02},
+            {"base": "s", "row": "no_unet", "f1_0.5pct": 0.9, "chamfer_rel": 0.005},
+            {"base": "s", "row": "no_depth", "f1_0.5pct": 0.7, "chamfer_rel": 0.005},
+            {"base": "s", "row": "no_eikonal"}]
+    v = {o["row"]: o["verdict"] for o in ablation_ordering(rows)}
+    assert v["no_ce"].startswith("matches") and v["no_unet"].startswith("does NOT")
+    assert v["no_depth"].startswith("partly") and v["no_eikonal"] == "not measured"
+    t = md_table([{"a": 1.23456, "b": {"c": None}}, {"a": 2e-5, "b": {"c": True}}], [("A", "a"), ("C", "b.c")])
+    assert t.splitlines() == ["| A | C |", "|---|---|", "| 1.235 | - |", "| 2e-05 | yes |"]
+
+
+def test_fit_exponent():
+    assert fit_exponent([10, 20, 40], [3.0, 12.0, 48.0]) == pytest.approx(2.0)
+    assert fit_exponent([128 ** 2, 256 ** 2], [1.0, 4.0]) == pytest.approx(1.0)
+    assert fit_exponent([10], [1.0]) is None and fit_exponent([10, 10], [1.0, 2.0]) is None
