@@ -131,14 +131,32 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
 def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | None = None) -> dict:
     """Run every stale stage of a scene (under its lock); returns states and wall time."""
     from runner.cli import run_scene_local
+    from runner.errors import RunError
     from runner.lock import SceneLock
     sr = ctx.scene_run(name, bench=bench)
     stages = sr.select(until=[until] if until else None)
     sr.validate(stages)
     sr.runs.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    with SceneLock(sr.runs / ".lock", name):
+    if until:      # only upstream wanted: when it is all done, no lock is needed (another run may hold it)
+        st = {r["stage"]: r["state"] for r in sr.states()}
+        if all(st.get(s) in ("done", "not_implemented") for s in stages):
+            return {"states": {s: "cached" for s in stages}, "wall_s": round(time.monotonic() - t0, 2), "failed": {}}
+    lock = SceneLock(sr.runs / ".lock", name)
+    deadline = time.monotonic() + float(os.environ.get("BENCH_LOCK_WAIT", 1800))
+    while True:    # the machine is shared: wait for another run of the same scene to finish
+        try:
+            lock.acquire()
+            break
+        except RunError as e:
+            if time.monotonic() > deadline:
+                raise
+            ctx.echo(f"waiting: {e}")
+            time.sleep(15)
+    try:
         summ = run_scene_local(sr, stages, set())
+    finally:
+        lock.release()
     wall = time.monotonic() - t0
     return {"states": {r.stage: r.state for r in summ.results}, "wall_s": round(wall, 2),
             "failed": {r.stage: r.message for r in summ.failed}}
@@ -223,11 +241,16 @@ def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                 run_pipeline(ctx, base)
                 rows.append({"base": base, "row": "full", "variant": base, **collect(ctx, base)})
                 continue
-            v = make_variant(ctx, base, f"{base}__{row}" + (f"__it{iters}" if iters else ""), p)
-            ctx.echo(f"== ablation {v['name']}: copied {v['copied']} (cached: {v['upstream_cached']})")
-            r = run_pipeline(ctx, v["name"], bench=True)
-            rows.append({"base": base, "row": row, "variant": v["name"], "copied": v["copied"],
-                         "upstream_cached": v["upstream_cached"], "run": r, **collect(ctx, v["name"], bench=True)})
+            vname = f"{base}__{row}" + (f"__it{iters}" if iters else "")
+            try:
+                v = make_variant(ctx, base, vname, p)
+                ctx.echo(f"== ablation {v['name']}: copied {v['copied']} (cached: {v['upstream_cached']})")
+                r = run_pipeline(ctx, v["name"], bench=True)
+                rows.append({"base": base, "row": row, "variant": v["name"], "copied": v["copied"],
+                             "upstream_cached": v["upstream_cached"], "run": r, **collect(ctx, v["name"], bench=True)})
+            except Exception as e:  # noqa: BLE001 - keep the other rows
+                traceback.print_exc()
+                rows.append({"base": base, "row": row, "variant": vname, "error": f"{type(e).__name__}: {e}"})
     return {"rows": rows, "sdf_iterations": iters, "ordering": ablation_ordering(rows)}
 
 
@@ -502,7 +525,7 @@ def render(res: dict) -> str:
         out += ["", f"## Table 3 ablations (sdf iterations: {a.get('sdf_iterations') or 'profile default'})",
                 md_table(a["rows"], [("scene", "base"), ("row", "row"), ("chamfer_rel", "chamfer_rel"),
                                      ("F1@0.5%", "f1_0.5pct"), ("F1@1%", "f1_1pct"), ("PSNR", "psnr"),
-                                     ("upstream cached", "upstream_cached")]),
+                                     ("upstream cached", "upstream_cached"), ("error", "error")]),
                 "", "Paper ordering (every ablation worse than the full model):",
                 md_table(a["ordering"], [("scene", "base"), ("row", "row"), ("verdict", "verdict")])]
     if "peer" in res:
@@ -558,6 +581,23 @@ def _json_default(o):
     return str(o)
 
 
+def _save_section(out_path: Path, res: dict, sec: str) -> None:
+    """Merge one finished section into the day's file (re-read first: another bench process may
+    have written other sections meanwhile)."""
+    cur = {}
+    if out_path.is_file():
+        try:
+            cur = json.loads(out_path.read_text())
+        except json.JSONDecodeError:
+            cur = {}
+    cur.update({k: res[k] for k in ("suite", "date", "machine", "command") if k in res})
+    cur[sec] = res[sec]
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f"{out_path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(cur, indent=1, default=_json_default))
+    os.replace(tmp, out_path)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run")
     ap.add_argument("--suite", choices=["quick", "full"], default="quick")
@@ -583,6 +623,7 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.monotonic()
     for sec in (args.only or SECTIONS):
         t0 = time.monotonic()
+        ctx.echo(f"# section {sec} ({args.suite})")
         try:
             if sec == "real":
                 r = section_real(ctx, cfg["real"], scenes, suites.get("real", {}))
@@ -594,13 +635,14 @@ def main(argv: list[str] | None = None) -> int:
         r["seconds"] = round(time.monotonic() - t0, 1)
         r["suite"] = args.suite
         res[sec] = r
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out_path.with_name(out_path.name + ".tmp")
-        tmp.write_text(json.dumps(res, indent=1, default=_json_default))
-        os.replace(tmp, out_path)
+        _save_section(out_path, res, sec)
     res["seconds_total"] = round(time.monotonic() - t_all, 1)
-    out_path.write_text(json.dumps(res, indent=1, default=_json_default))
-    print(render({k: v for k, v in res.items() if k in (args.only or SECTIONS) or k in ("suite", "date", "machine")}))
+    shown = {k: v for k, v in res.items() if (k in (args.only or SECTIONS) and not v.get("error"))
+             or k in ("suite", "date", "machine")}
+    print(render(shown))
+    for s in (args.only or SECTIONS):
+        if res.get(s, {}).get("error"):
+            print(f"\nsection {s} FAILED: {res[s]['error']}")
     print(f"\nresults: {os.path.relpath(out_path)}")
     return 1 if any(isinstance(res.get(s), dict) and res[s].get("error") for s in (args.only or SECTIONS)) else 0
 

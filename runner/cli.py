@@ -66,6 +66,7 @@ def _print_result(sr: SceneRun, i: int, n: int, res: StageResult) -> None:
 
 
 def cmd_run(args) -> int:
+    t0 = time.monotonic()
     names = args.names
     runs = []
     for name in names:
@@ -93,7 +94,6 @@ def cmd_run(args) -> int:
                                        f"'python -m runner run {name} --until {r.stage}' first")
         runs.append((sr, stages))
     locks = [SceneLock(sr.runs / ".lock", sr.scene.name) for sr, _ in runs]
-    t0 = time.monotonic()
     try:
         for lk in locks:
             lk.acquire()
@@ -238,3 +238,5 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; resume with the same command", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into head & co.
+        return 0

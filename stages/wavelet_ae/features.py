@@ -54,14 +54,19 @@ def select_views(ids: list[str], scores: dict[str, float], mode: str, k: int,
 
 def write_features(folder: Path, model: WaveletAE, views: list, scores: dict[str, float],
                    selected: list[str], extra: dict, device: str = "cpu") -> dict:
-    """Write <id>.npy for every view plus index.json; returns the index."""
+    """Write <id>.npy (Z_wave) and <id>_s1..3.npy (the per-scale maps mu_k, finest first, for the
+    single_scale_wavelet ablation) for every view plus index.json; returns the index."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     entries = []
     for v in views:
         z = encode_view(model, v.depth, device).astype(np.float32)
         np.save(folder / f"{v.id}.npy", z, allow_pickle=False)
-        entries.append({"id": v.id, "file": f"{v.id}.npy", "shape": list(z.shape),
+        scales = []
+        for k, part in enumerate(encoder_parts(model, v.depth, device), 1):
+            np.save(folder / f"{v.id}_s{k}.npy", part.astype(np.float32), allow_pickle=False)
+            scales.append({"file": f"{v.id}_s{k}.npy", "scale": k})
+        entries.append({"id": v.id, "file": f"{v.id}.npy", "shape": list(z.shape), "scales": scales,
                         "image_width": v.width, "image_height": v.height,
                         "map_width": int(v.depth.shape[1]), "map_height": int(v.depth.shape[0]),
                         "depth_lo": v.lo, "depth_hi": v.hi, "score": scores.get(v.id, 0.0)})
