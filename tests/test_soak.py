@@ -19,8 +19,8 @@ from data_schemas.payload import check_artifact
 REPO = Path(__file__).resolve().parents[1]
 SCENE = """source: synthetic
 object: vase
-views: 16
-resolution: 128
+views: 24
+resolution: 256
 seed: 0
 params:
   wavelet_ae: {steps: 120, checkpoint_every: 20}
