@@ -143,7 +143,10 @@ def load_inputs(images: Path, cameras: Path, depth: Path | None, masks: Path | N
     cam_by_id = {c.id: c for c in cams}
     img_idx = read_index(images)
     paint = {e["id"]: Path(inpainted) / e["file"] for e in read_index(inpainted)["images"]} if inpainted else {}
-    mask_files = {e["id"]: Path(masks) / e["file"] for e in read_index(masks)["masks"]} if masks else None
+    mask_idx = read_index(masks) if masks else None
+    mask_files = {e["id"]: Path(masks) / e["file"] for e in mask_idx["masks"]} if masks else None
+    # distractor pixels (255) hide the object: they are neither foreground nor background (mask -1)
+    distractor_files = {e["id"]: Path(masks) / e["file"] for e in (mask_idx or {}).get("distractors") or []}
     dep = {e["id"]: e for e in read_index(depth)["depths"]} if depth else {}
     ids = [e["id"] for e in img_idx["images"] if e["id"] in cam_by_id]
     if not ids:
@@ -170,7 +173,14 @@ def load_inputs(images: Path, cameras: Path, depth: Path | None, masks: Path | N
             if m.shape != (h, w):
                 import cv2
                 m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
-            ms.append((m.reshape(-1) > 127).astype(np.float32))
+            mv = (m.reshape(-1) > 127).astype(np.float32)
+            if e["id"] in distractor_files:
+                dm = read_mask(distractor_files[e["id"]])
+                if dm.shape != (h, w):
+                    import cv2
+                    dm = cv2.resize(dm, (w, h), interpolation=cv2.INTER_NEAREST)
+                mv[(dm.reshape(-1) > 127) & (mv < 0.5)] = -1.0
+            ms.append(mv)
         if depth is not None:
             de = dep.get(e["id"])
             if de is None:

@@ -37,7 +37,7 @@ class RayData:
     view: torch.Tensor                    # [P] int64 view index
     uv: torch.Tensor                      # [P, 2] pixel centres
     rgb: torch.Tensor                     # [P, 3] in [0, 1] (inpainted colour where given)
-    mask: torch.Tensor | None             # [P] {0, 1} or None
+    mask: torch.Tensor | None             # [P] {0, 1, -1 = distractor: ignored} or None
     depth: torch.Tensor | None            # [P] z-depth prior, unit frame, 0 = unknown
     conf: torch.Tensor | None             # [P] in [0, 1]
     train_views: list[int]
@@ -75,7 +75,7 @@ def build_pools(data: RayData, radius: float) -> None:
         hit[idx] = near_far_sphere(o, d, radius)[2]
     if data.mask is not None:
         data.fg_pool = torch.nonzero(keep & hit & (data.mask > 0.5))[:, 0]
-        data.bg_pool = torch.nonzero(keep & hit & (data.mask <= 0.5))[:, 0]
+        data.bg_pool = torch.nonzero(keep & hit & (data.mask <= 0.5) & (data.mask >= 0))[:, 0]  # -1: distractor
     else:
         data.fg_pool = torch.nonzero(keep & hit)[:, 0]
         data.bg_pool = torch.zeros(0, dtype=torch.long)

@@ -261,3 +261,24 @@ def test_resume_after_sigkill_matches_uninterrupted(tmp_path):
     b = torch.load(tmp_path / "straight" / "model.pt", weights_only=False)["state_dict"]
     for k in a:
         assert torch.allclose(a[k], b[k], atol=1e-6, rtol=1e-5), k
+
+
+def test_distractor_pixels_are_neither_foreground_nor_background(tmp_path):
+    """masks-stage distractor PNGs (255 = distractor) become ignore pixels: no colour, no mask loss."""
+    from stages.sdf import load_inputs
+    from stages.sdf.train import build_pools
+    sc = make_sphere_scene(tmp_path, views=3, res=16)
+    idx = read_index(sc["masks"])
+    ents = []
+    for e in idx["masks"]:
+        d = np.zeros((16, 16), bool)
+        d[:4, :] = True                      # a distractor band across the top (background there)
+        write_mask(sc["masks"] / f"{e['id']}_d.png", d)
+        ents.append({"id": e["id"], "file": f"{e['id']}_d.png", "width": 16, "height": 16})
+    idx["distractors"] = ents
+    write_json(sc["masks"] / "index.json", idx)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    top = (data.uv[:, 1] < 4)
+    assert torch.all(data.mask[top & (data.mask != 1)] == -1)
+    build_pools(data, 1.0)
+    assert not top[data.bg_pool].any() and not (data.mask[data.fg_pool] < 1).any()
