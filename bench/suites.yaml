@@ -16,10 +16,10 @@ quick:                             # ~20-25 min on 2 idle cores
   real: []
   scale:
     object_scene: demo
-    views: [10, 20]                # at fixed_resolution
+    views: [20, 40]                # at fixed_resolution (10 views: SfM registers 0 of 10 on the vase)
     resolution: [128, 256]         # at fixed_views
-    fixed_views: 10
-    fixed_resolution: 128
+    fixed_views: 40
+    fixed_resolution: 256
     sdf_iterations: 100
     cached_rerun: true
 full:
