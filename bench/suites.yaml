@@ -4,7 +4,7 @@
 quick:                             # ~20-25 min on 2 idle cores
   quality:
     scenes: [demo, synth_column]
-    sdf_iterations: 300            # reduced (profile: 1500); the same runs are the ablation's full row
+    sdf_iterations: 300            # reduced (quick profile default: 1200); the same runs are the ablation's full row
   ablation:
     scenes: [demo]
     rows: [no_wavelet, no_triplane]
