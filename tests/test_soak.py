@@ -67,11 +67,11 @@ def test_kill_soak(tmp_path):
     ref = _run(tmp_path, "ref")
     assert ref.returncode == 0, ref.stdout + ref.stderr
     ref_runs = tmp_path / "ref/soak"
-    stages = [s for s in json.loads(subprocess.run(
-        [sys.executable, "-m", "runner", "status", "soak", "--json"], cwd=REPO, env=_env(tmp_path, "ref"),
-        capture_output=True, text=True).stdout)["stages"] if s["state"] == "done"]
-    names = [s["stage"] for s in stages]
-    dur = {s["stage"]: max(s["duration_s"] or 0.5, 0.5) for s in stages}
+    status = json.loads(subprocess.run([sys.executable, "-m", "runner", "status", "soak", "--json"], cwd=REPO,
+                                       env=_env(tmp_path, "ref"), capture_output=True, text=True).stdout)["stages"]
+    assert all(s["state"] == "done" for s in status), "edit no stage code while the soak runs"
+    names = [s["stage"] for s in status]
+    dur = {s["stage"]: max(s["duration_s"] or 0.5, 0.5) for s in status}
     rng = random.Random(0)
     kill_runs = tmp_path / "kill/soak"
     plan = []  # (stage, mode) spread over all stages, then the special moments
@@ -118,7 +118,7 @@ def test_kill_soak(tmp_path):
     hits = sum(h for _, _, h in log)
     print(f"\nkills: {len(log)}, at the intended moment: {hits}; per stage:",
           {s: sum(1 for x, _, h in log if x == s and h) for s in names})
-    assert len(log) >= 20 and hits >= 15
+    assert len(log) >= 20 and hits >= 0.6 * len(log)   # sub-second stages (masks) are often missed
     same, differ = [], []
     for s in names:
         a = json.loads((ref_runs / s / "_stage.json").read_text())["outputs"]
