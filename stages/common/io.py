@@ -115,6 +115,7 @@ def write_exr(path: Path, arr: np.ndarray) -> None:
     a = np.ascontiguousarray(np.asarray(arr, dtype=np.float32).reshape(arr.shape[0], arr.shape[1], 1))
     spec = oiio.ImageSpec(a.shape[1], a.shape[0], 1, oiio.FLOAT)
     spec.attribute("compression", "zip")
+    spec.attribute("DateTime", "1970:01:01 00:00:00")  # OIIO stamps the time otherwise: same pixels must give same bytes
     out = oiio.ImageOutput.create(str(path))
     if out is None or not out.open(str(path), spec):
         raise OSError(f"could not open EXR for writing {path}: {oiio.geterror()}")
