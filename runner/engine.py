@@ -131,7 +131,7 @@ class SceneRun:
         try:
             cls = load_params_class(spec)
         except SpecError:
-            raise
+            raise  # already names file:line
         except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
             raise SpecError(f"{spec.line('run')}: stage {stage!r}: importing {spec.target} failed: "
                             f"{type(e).__name__}: {e}") from None
@@ -533,7 +533,6 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
         pass
-    os.setpgrp() if os.environ.get("RUNNER_SETPGRP") == "1" else None
 
 
 @dataclass

@@ -125,7 +125,7 @@ def defaults(params_cls: type | None) -> dict[str, Any]:
             v = f.default_factory()  # type: ignore[misc]
         else:
             continue
-        out[f.name] = check_value(v, hints[f.name], f.name) if v is not None or True else v
+        out[f.name] = check_value(v, hints[f.name], f.name)
     return out
 
 

@@ -29,8 +29,6 @@ def load_yaml_text(text: str, label: str) -> tuple[Any, Lines]:
         mark = getattr(e, "problem_mark", None)
         line = f"{mark.line + 1}" if mark else "?"
         raise SpecError(f"{label}:{line}: invalid YAML: {getattr(e, 'problem', e)}; fix the syntax") from None
-    finally:
-        pass
     lines: Lines = {}
     if node is None:
         loader.dispose()
