@@ -29,7 +29,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 UPSTREAM = ("ingest", "sfm", "masks", "depth", "wavelet_ae")
 STAGE_ORDER = ("ingest", "sfm", "masks", "depth", "wavelet_ae", "sdf", "mesh", "evaluate", "report")
-SECTIONS = ("quality", "ablation", "peer", "crosscheck", "real", "scale")
+SECTIONS = ("quality", "ablation", "peer", "crosscheck", "masks", "real", "scale")
 DATA = Path(os.environ.get("BENCH_DATA", REPO.parent / "shared" / "data"))
 
 
@@ -174,6 +174,15 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
     mpath = sr.runs / "evaluate" / "metrics" / "metrics.json"
     if mpath.is_file():
         out.update(summarize_metrics(json.loads(mpath.read_text())))
+    cidx = sr.runs / "sfm" / "cameras" / "index.json"
+    if cidx.is_file():
+        ci = json.loads(cidx.read_text())
+        st = ci.get("stats") or {}
+        out["sfm"] = {"source": ci.get("source"), "registered": st.get("registered", len(ci.get("cameras", []))),
+                      "images": st.get("images"), "unregistered": len(ci.get("unregistered") or []),
+                      "mean_reprojection_error_px": st.get("mean_reprojection_error_px"),
+                      "points": st.get("points"), "bound_radius": (ci.get("bounds") or {}).get("radius")}
+    out["total_stage_s"] = round(sum((v.get("duration_s") or 0) for v in stages.values()), 1)
     sidx = sr.runs / "sdf" / "model" / "index.json"
     if sidx.is_file():
         si = json.loads(sidx.read_text())
@@ -224,46 +233,78 @@ def _iters_params(iters) -> dict:
     return {"sdf": {"iterations": int(iters)}} if iters else {}
 
 
+def _row_params(row: str) -> dict:
+    """'full' -> {}; 'no_depth+no_wavelet' -> {"sdf": {"no_depth": True, "no_wavelet": True}}."""
+    return {} if row == "full" else {"sdf": {r: True for r in row.split("+")}}
+
+
 def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
+    """Rows of Table 3 (a row may combine switches with '+'), each fitted with every seed of
+    ``seeds`` (default [0]) so the differences can be set against the seed-to-seed spread."""
     rows = []
     iters = cfg.get("sdf_iterations")
+    seeds = [int(x) for x in cfg.get("seeds") or [0]]
     for base in scenes or cfg["scenes"]:
         ctx.echo(f"== ablation on {base}: upstream of sdf")
         run_pipeline(ctx, base, until="wavelet_ae")
         for row in ["full"] + list(cfg["rows"]):
-            p = _iters_params(iters)
-            if row != "full":
-                p = _merge(p, {"sdf": {row: True}})
-            # re-establish the base before each copy (cheap when cached): code edited meanwhile
-            # in the shared tree would otherwise make every copy stale
-            run_pipeline(ctx, base, until="wavelet_ae")
-            if row == "full" and not iters:
-                run_pipeline(ctx, base)
-                rows.append({"base": base, "row": "full", "variant": base, **collect(ctx, base)})
-                continue
-            vname = f"{base}__{row}" + (f"__it{iters}" if iters else "")
-            try:
-                v = make_variant(ctx, base, vname, p)
-                ctx.echo(f"== ablation {v['name']}: copied {v['copied']} (cached: {v['upstream_cached']})")
-                r = run_pipeline(ctx, v["name"], bench=True)
-                rows.append({"base": base, "row": row, "variant": v["name"], "copied": v["copied"],
-                             "upstream_cached": v["upstream_cached"], "run": r, **collect(ctx, v["name"], bench=True)})
-            except Exception as e:  # noqa: BLE001 - keep the other rows
-                traceback.print_exc()
-                rows.append({"base": base, "row": row, "variant": vname, "error": f"{type(e).__name__}: {e}"})
-    return {"rows": rows, "sdf_iterations": iters, "ordering": ablation_ordering(rows)}
+            for seed in seeds:
+                p = _merge(_iters_params(iters), _row_params(row))
+                if seed:
+                    p = _merge(p, {"sdf": {"seed": seed}})
+                # re-establish the base before each copy (cheap when cached): code edited meanwhile
+                # in the shared tree would otherwise make every copy stale
+                run_pipeline(ctx, base, until="wavelet_ae")
+                if row == "full" and not iters and not seed:
+                    run_pipeline(ctx, base)
+                    rows.append({"base": base, "row": "full", "seed": 0, "variant": base, **collect(ctx, base)})
+                    continue
+                vname = f"{base}__{row.replace('+', '_')}" + (f"__it{iters}" if iters else "") + \
+                    (f"__s{seed}" if seed else "")
+                try:
+                    v = make_variant(ctx, base, vname, p)
+                    ctx.echo(f"== ablation {v['name']}: copied {v['copied']} (cached: {v['upstream_cached']})")
+                    r = run_pipeline(ctx, v["name"], bench=True)
+                    rows.append({"base": base, "row": row, "seed": seed, "variant": v["name"], "copied": v["copied"],
+                                 "upstream_cached": v["upstream_cached"], "run": r,
+                                 **collect(ctx, v["name"], bench=True)})
+                except Exception as e:  # noqa: BLE001 - keep the other rows
+                    traceback.print_exc()
+                    rows.append({"base": base, "row": row, "seed": seed, "variant": vname,
+                                 "error": f"{type(e).__name__}: {e}"})
+    summary = ablation_summary(rows)
+    return {"rows": rows, "sdf_iterations": iters, "seeds": seeds, "summary": summary,
+            "ordering": ablation_ordering(summary)}
 
 
-def ablation_ordering(rows: list[dict]) -> list[dict]:
-    """The paper's Table 3 claim: every ablation is worse than the full model (lower F1, higher
-    chamfer). Per row: does ours agree?"""
-    out = []
-    full = {r["base"]: r for r in rows if r["row"] == "full"}
+def ablation_summary(rows: list[dict]) -> list[dict]:
+    """Mean and spread (max - min) over seeds per (base, row)."""
+    groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
+        groups.setdefault((r["base"], r["row"]), []).append(r)
+    out = []
+    for (base, row), rs in groups.items():
+        e = {"base": base, "row": row, "n_seeds": 0}
+        for k in ("chamfer_rel", "f1_0.5pct", "f1_1pct", "psnr"):
+            vals = [x[k] for x in rs if x.get(k) is not None]
+            e["n_seeds"] = max(e["n_seeds"], len(vals))
+            e[k] = float(np.mean(vals)) if vals else None
+            e[f"{k}_spread"] = float(np.ptp(vals)) if len(vals) > 1 else None
+        out.append(e)
+    return out
+
+
+def ablation_ordering(summary: list[dict]) -> list[dict]:
+    """The paper's Table 3 claim: every ablation is worse than the full model (lower F1, higher
+    chamfer). Per row (seed means): does ours agree, and is the gap larger than the seed spread?"""
+    out = []
+    full = {r["base"]: r for r in summary if r["row"] == "full"}
+    for r in summary:
         if r["row"] == "full" or r["base"] not in full:
             continue
         f, c = r.get("f1_0.5pct"), r.get("chamfer_rel")
-        ff, fc = full[r["base"]].get("f1_0.5pct"), full[r["base"]].get("chamfer_rel")
+        F0 = full[r["base"]]
+        ff, fc = F0.get("f1_0.5pct"), F0.get("chamfer_rel")
         if None in (f, c, ff, fc):
             verdict = "not measured"
         else:
@@ -271,6 +312,11 @@ def ablation_ordering(rows: list[dict]) -> list[dict]:
             verdict = ("matches (worse F1 and chamfer)" if worse_f1 and worse_ch else
                        "partly (only " + ("F1" if worse_f1 else "chamfer") + " worse)" if worse_f1 or worse_ch
                        else "does NOT match (better than full)")
+            noise = [x for x in (F0.get("chamfer_rel_spread"), r.get("chamfer_rel_spread")) if x is not None]
+            if noise:
+                gap = abs(c - fc)
+                verdict += (f"; chamfer gap {100 * gap:.3f}% vs seed spread {100 * max(noise):.3f}%: "
+                            + ("within seed noise" if gap <= max(noise) else "beyond seed noise"))
         out.append({"base": r["base"], "row": r["row"], "verdict": verdict})
     return out
 
@@ -383,6 +429,46 @@ def section_crosscheck(ctx: Ctx, cfg: list, scenes: list[str] | None) -> dict:
         for which, sr, mesh_dir, metrics in cands:
             rows.append(_crosscheck_one(ctx, name, which, sr, mesh_dir, metrics))
     return {"rows": rows}
+
+
+def section_masks(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
+    """Issue 8's comparison on the distractor scene, all with the renderer's exact cameras imported
+    (``poses: import``) so SfM registration does not confound it: the same object and sky without
+    distractors (clean), with distractors and the masks stage's default (masks), and with distractors
+    but distractor detection and the multi-view check off (no distractor masks)."""
+    import json as _json
+
+    from stages.common.camera_formats import write_transforms_json
+    from stages.common.cameras import Camera
+    rows = []
+    for base in scenes or cfg["scenes"]:
+        run_pipeline(ctx, base, until="ingest")
+        gt = _json.loads((ctx.scene_run(base).runs / "ingest" / "gt" / "cameras.json").read_text())
+        cams = [Camera(c["id"], int(c["width"]), int(c["height"]), np.array(c["K"]), np.array(c["cam_from_world"]))
+                for c in gt["cameras"]]
+        base_cfg = dict(ctx.scene_run(base).scene.config)
+        variants = [("clean", {"distractors": False}, None), ("masks", {}, None),
+                    ("no_distractor_masks", {}, {"masks": {"detect": "off", "multiview": "off"}})]
+        for tag, over, params in variants:
+            vname = f"{base}__{tag}__gtposes"
+            vdir = ctx.bench_scenes / vname
+            vdir.mkdir(parents=True, exist_ok=True)
+            write_transforms_json(vdir / "transforms.json", cams)
+            cfg_over = {**{k: v for k, v in base_cfg.items() if k != "params"}, **over,
+                        "poses": "import", "cameras": "transforms.json"}
+            try:
+                make_variant(ctx, base, vname, params, cfg_over=cfg_over)
+                r = run_pipeline(ctx, vname, bench=True)
+                rows.append({"base": base, "variant": tag, "scene": vname, "run": r, **collect(ctx, vname, bench=True)})
+            except Exception as e:  # noqa: BLE001 - keep the other rows
+                traceback.print_exc()
+                rows.append({"base": base, "variant": tag, "scene": vname, "error": f"{type(e).__name__}: {e}"})
+        by = {r["variant"]: r for r in rows if r["base"] == base}
+        c0 = (by.get("clean") or {}).get("chamfer_rel")
+        for r in by.values():
+            if c0 and r.get("chamfer_rel") is not None:
+                r["chamfer_vs_clean"] = r["chamfer_rel"] / c0
+    return {"rows": rows, "poses": "imported from the renderer's GT cameras"}
 
 
 def _copy_real(ctx: Ctx, name: str, spec: dict) -> Path:
@@ -523,9 +609,14 @@ def render(res: dict) -> str:
     if "ablation" in res:
         a = res["ablation"]
         out += ["", f"## Table 3 ablations (sdf iterations: {a.get('sdf_iterations') or 'profile default'})",
-                md_table(a["rows"], [("scene", "base"), ("row", "row"), ("chamfer_rel", "chamfer_rel"),
+                md_table(a["rows"], [("scene", "base"), ("row", "row"), ("seed", "seed"), ("chamfer_rel", "chamfer_rel"),
                                      ("F1@0.5%", "f1_0.5pct"), ("F1@1%", "f1_1pct"), ("PSNR", "psnr"),
                                      ("upstream cached", "upstream_cached"), ("error", "error")]),
+                "", f"mean over seeds {a.get('seeds', [0])} (spread = max - min)",
+                md_table(a.get("summary") or [], [("scene", "base"), ("row", "row"), ("seeds", "n_seeds"),
+                                                  ("chamfer_rel", "chamfer_rel"), ("spread", "chamfer_rel_spread"),
+                                                  ("F1@0.5%", "f1_0.5pct"), ("spread", "f1_0.5pct_spread"),
+                                                  ("F1@1%", "f1_1pct"), ("PSNR", "psnr")]),
                 "", "Paper ordering (every ablation worse than the full model):",
                 md_table(a["ordering"], [("scene", "base"), ("row", "row"), ("verdict", "verdict")])]
     if "peer" in res:
@@ -551,9 +642,22 @@ def render(res: dict) -> str:
                                 ("chamfer ours", "ours_ch"), ("chamfer o3d", "o3d_ch"), ("F1@0.5% ours", "ours_f1"),
                                 ("F1@0.5% o3d", "o3d_f1"), ("F1@1% ours", "ours_f1b"), ("F1@1% o3d", "o3d_f1b"),
                                 ("max rel diff", "maxrel"), ("agree 1%", "agree")] + [(k, k) for k in bcols])]
+    if "masks" in res:
+        out += ["", f"## Distractor masks ({res['masks'].get('poses')})",
+                md_table(res["masks"]["rows"], [("scene", "base"), ("variant", "variant")] + QUAL_COLS[1:5] +
+                         [("chamfer / clean", "chamfer_vs_clean"), ("PSNR", "psnr"), ("error", "error")])]
     if "real" in res:
-        out += ["", "## Real photos", md_table(res["real"]["rows"], [("scene", "scene"), ("PSNR", "psnr"),
-                                                                    ("faces", "mesh_stats.faces"), ("error", "error")])]
+        out += ["", "## Real photos", md_table(res["real"]["rows"], [
+            ("scene", "scene"), ("poses", "sfm.source"), ("registered", "sfm.registered"), ("of", "sfm.images"),
+            ("reproj px", "sfm.mean_reprojection_error_px"), ("rot err deg", "rot_deg_mean"),
+            ("held-out PSNR", "psnr"), ("faces", "mesh_stats.faces"), ("stages s", "total_stage_s"),
+            ("error", "error")])]
+        seen = {s for r in res["real"]["rows"] for s in r.get("stages", {})}
+        stg = [s for s in STAGE_ORDER if s in seen]
+        out += ["", "time / peak memory per stage", md_table(
+            [{"scene": r["scene"], **{s: f"{_fmt((r['stages'].get(s) or {}).get('duration_s'))} s / "
+                                         f"{_fmt((r['stages'].get(s) or {}).get('peak_mem_mb'))} MB" for s in stg}}
+             for r in res["real"]["rows"] if r.get("stages")], [("scene", "scene")] + [(s, s) for s in stg])]
     if "scale" in res:
         s = res["scale"]
         seen = {k for p in s["points"] for k in p["stages"]}
@@ -600,14 +704,22 @@ def _save_section(out_path: Path, res: dict, sec: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run")
-    ap.add_argument("--suite", choices=["quick", "full"], default="quick")
+    suites = yaml.safe_load((Path(__file__).parent / "suites.yaml").read_text())
+    ap.add_argument("--suite", choices=[k for k in suites if k != "real"], default="quick")
     ap.add_argument("--only", action="append", choices=SECTIONS, metavar="SECTION",
                     help=f"run only these sections ({', '.join(SECTIONS)}); repeatable")
     ap.add_argument("--scenes", help="comma-separated scenes replacing the suite's scenes in every selected section")
     ap.add_argument("--out", help="results JSON path (default bench/results/<date>.json)")
+    ap.add_argument("--rows", help="comma-separated ablation rows replacing the suite's (combine switches with '+')")
+    ap.add_argument("--seeds", help="comma-separated sdf seeds for the ablation rows (default: the suite's, else 0)")
     args = ap.parse_args(argv)
-    suites = yaml.safe_load((Path(__file__).parent / "suites.yaml").read_text())
-    cfg = suites[args.suite]
+    cfg = dict(suites[args.suite])
+    if (args.rows or args.seeds) and "ablation" in cfg:
+        cfg["ablation"] = dict(cfg["ablation"])
+        if args.rows:
+            cfg["ablation"]["rows"] = [r for r in args.rows.split(",") if r]
+        if args.seeds:
+            cfg["ablation"]["seeds"] = [int(x) for x in args.seeds.split(",") if x]
     scenes = [s for s in args.scenes.split(",") if s] if args.scenes else None
     ctx = Ctx()
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
@@ -620,8 +732,9 @@ def main(argv: list[str] | None = None) -> int:
             res = {}
     res.update({"suite": args.suite, "date": date, "machine": machine(),
                 "command": "python -m bench.run " + " ".join(argv if argv is not None else sys.argv[1:])})
+    secs = args.only or [x for x in SECTIONS if x in cfg]
     t_all = time.monotonic()
-    for sec in (args.only or SECTIONS):
+    for sec in secs:
         t0 = time.monotonic()
         ctx.echo(f"# section {sec} ({args.suite})")
         try:
@@ -637,14 +750,14 @@ def main(argv: list[str] | None = None) -> int:
         res[sec] = r
         _save_section(out_path, res, sec)
     res["seconds_total"] = round(time.monotonic() - t_all, 1)
-    shown = {k: v for k, v in res.items() if (k in (args.only or SECTIONS) and not v.get("error"))
+    shown = {k: v for k, v in res.items() if (k in secs and not v.get("error"))
              or k in ("suite", "date", "machine")}
     print(render(shown))
-    for s in (args.only or SECTIONS):
+    for s in secs:
         if res.get(s, {}).get("error"):
             print(f"\nsection {s} FAILED: {res[s]['error']}")
     print(f"\nresults: {os.path.relpath(out_path)}")
-    return 1 if any(isinstance(res.get(s), dict) and res[s].get("error") for s in (args.only or SECTIONS)) else 0
+    return 1 if any(isinstance(res.get(s), dict) and res[s].get("error") for s in secs) else 0
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ full:
     scenes: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo_distractors]
     gt_depth_variant: true
   crosscheck: [synth_vase, synth_column, synth_bust, synth_totem]
+  masks: {scenes: [demo_distractors]}
   real: [fox_instant_ngp, strecha_fountain_p11, dtu_scan24_monosdf]
   scale:
     object_scene: demo
@@ -39,6 +40,20 @@ full:
     resolution: [128, 256, 512]
     sdf_iterations: 200
     cached_rerun: true
+
+# does the wavelet branch help (the seed's central claim)? full vs no_wavelet at the quick profile's
+# sdf budget, with two seeds to see the seed-to-seed spread; --rows no_depth,no_depth+no_wavelet asks
+# whether the wavelet features only repeat what the depth loss already gives. ~6 min per fit.
+wavelet:
+  ablation:
+    scenes: [demo]
+    rows: [no_wavelet]
+    seeds: [0, 1]
+    sdf_iterations: null
+
+# issue 8: clean vs masked vs unmasked reconstruction of the distractor scene (GT poses), ~25 min
+masks:
+  masks: {scenes: [demo_distractors]}
 
 # real photos: copied at run time from /work/shared/data (BENCH_DATA) into runs/_bench/scenes/NAME/
 real:

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from bench.run import Ctx, _merge, ablation_ordering, fit_exponent, make_variant, md_table, run_pipeline
+from bench.run import Ctx, _merge, _row_params, ablation_ordering, ablation_summary, fit_exponent, make_variant, md_table, run_pipeline
 from tests.runner.fake_repo import make_repo
 
 BUILTINS = """
@@ -68,9 +68,22 @@ def test_merge_and_ordering_and_table():
             {"base": "s", "row": "no_unet", "f1_0.5pct": 0.9, "chamfer_rel": 0.005},
             {"base": "s", "row": "no_depth", "f1_0.5pct": 0.7, "chamfer_rel": 0.005},
             {"base": "s", "row": "no_eikonal"}]
-    v = {o["row"]: o["verdict"] for o in ablation_ordering(rows)}
+    v = {o["row"]: o["verdict"] for o in ablation_ordering(ablation_summary(rows))}
     assert v["no_ce"].startswith("matches") and v["no_unet"].startswith("does NOT")
     assert v["no_depth"].startswith("partly") and v["no_eikonal"] == "not measured"
+    assert "seed" not in v["no_ce"]                       # one seed: no noise statement
+    # two seeds: means, spreads, and the gap set against the spread
+    rows = [{"base": "s", "row": "full", "seed": 0, "f1_0.5pct": 0.8, "chamfer_rel": 0.010},
+            {"base": "s", "row": "full", "seed": 1, "f1_0.5pct": 0.7, "chamfer_rel": 0.012},
+            {"base": "s", "row": "no_wavelet", "seed": 0, "f1_0.5pct": 0.7, "chamfer_rel": 0.0115},
+            {"base": "s", "row": "no_wavelet", "seed": 1, "f1_0.5pct": 0.7, "chamfer_rel": 0.0115},
+            {"base": "s", "row": "no_ce", "seed": 0, "f1_0.5pct": 0.5, "chamfer_rel": 0.02}]
+    summ = {r["row"]: r for r in ablation_summary(rows)}
+    assert summ["full"]["chamfer_rel"] == pytest.approx(0.011) and summ["full"]["chamfer_rel_spread"] == pytest.approx(0.002)
+    assert summ["no_ce"]["chamfer_rel_spread"] is None and summ["full"]["n_seeds"] == 2
+    v = {o["row"]: o["verdict"] for o in ablation_ordering(list(summ.values()))}
+    assert v["no_wavelet"].endswith("within seed noise") and v["no_ce"].endswith("beyond seed noise")
+    assert _row_params("full") == {} and _row_params("no_depth+no_wavelet") == {"sdf": {"no_depth": True, "no_wavelet": True}}
     t = md_table([{"a": 1.23456, "b": {"c": None}}, {"a": 2e-5, "b": {"c": True}}], [("A", "a"), ("C", "b.c")])
     assert t.splitlines() == ["| A | C |", "|---|---|", "| 1.235 | - |", "| 2e-05 | yes |"]
 
@@ -79,3 +92,37 @@ def test_fit_exponent():
     assert fit_exponent([10, 20, 40], [3.0, 12.0, 48.0]) == pytest.approx(2.0)
     assert fit_exponent([128 ** 2, 256 ** 2], [1.0, 4.0]) == pytest.approx(1.0)
     assert fit_exponent([10], [1.0]) is None and fit_exponent([10, 10], [1.0, 2.0]) is None
+
+
+def test_masks_section_variants(tmp_path, monkeypatch):
+    """clean / masks / no_distractor_masks variants: GT cameras imported, distractors and mask params
+    set as documented, and each chamfer set against the clean one."""
+    import json
+
+    import numpy as np
+    import yaml
+
+    import bench.run as br
+    ctx = _ctx(tmp_path)
+    gt = tmp_path / "runs/base/ingest/gt"
+    gt.mkdir(parents=True)
+    cams = [{"id": f"v{i}", "width": 8, "height": 6, "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]],
+             "cam_from_world": np.eye(4).tolist()} for i in range(3)]
+    (gt / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    ran = []
+    monkeypatch.setattr(br, "run_pipeline", lambda c, name, bench=False, until=None: ran.append((name, until)) or {})
+    chamfer = {"base__clean__gtposes": 0.01, "base__masks__gtposes": 0.011, "base__no_distractor_masks__gtposes": 0.03}
+    monkeypatch.setattr(br, "collect", lambda c, name, bench=False: {"chamfer_rel": chamfer[name]})
+    res = br.section_masks(ctx, {"scenes": ["base"]}, None)
+    by = {r["variant"]: r for r in res["rows"]}
+    assert set(by) == {"clean", "masks", "no_distractor_masks"} and not any("error" in r for r in res["rows"])
+    assert by["masks"]["chamfer_vs_clean"] == pytest.approx(1.1) and by["no_distractor_masks"]["chamfer_vs_clean"] == pytest.approx(3.0)
+    for tag in by:
+        d = tmp_path / f"runs/_bench/scenes/base__{tag}__gtposes"
+        cfg = yaml.safe_load((d / "scene.yaml").read_text())
+        assert cfg["poses"] == "import" and cfg["cameras"] == "transforms.json" and cfg["object"] == "vase"
+        assert len(json.loads((d / "transforms.json").read_text())["frames"]) == 3
+    assert yaml.safe_load((tmp_path / "runs/_bench/scenes/base__clean__gtposes/scene.yaml").read_text())["distractors"] is False
+    nm = yaml.safe_load((tmp_path / "runs/_bench/scenes/base__no_distractor_masks__gtposes/scene.yaml").read_text())
+    assert nm["params"]["masks"] == {"detect": "off", "multiview": "off"}
+    assert ("base", "ingest") in ran

@@ -12,9 +12,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from data_schemas.payload import check_artifact
+from stages.common.cameras import Camera, read_camera_set
+from stages.evaluate.poses import camera_alignment, match_cameras, pose_errors
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE = """source: synthetic
@@ -79,7 +82,7 @@ def test_kill_soak(tmp_path):
         plan += [(s, "mid") for s in names]
     plan = plan[: N_KILLS - 4] + [("sdf", "checkpoint"), ("wavelet_ae", "checkpoint"), ("depth", "publish"),
                                   ("sdf", "publish")]
-    log = []
+    log, lost = [], []   # lost: (training stage, seconds since its last checkpoint) per kill
     for stage, mode in plan:
         status = json.loads(subprocess.run([sys.executable, "-m", "runner", "status", "soak", "--json"], cwd=REPO,
                                            env=_env(tmp_path, "kill"), capture_output=True, text=True).stdout)
@@ -106,6 +109,10 @@ def test_kill_soak(tmp_path):
                 break
             time.sleep(0.005)
         if p.poll() is None:
+            if stage in TRAINING:  # steps since the last checkpoint are lost: estimate them from its age
+                ck = [c for c in (kill_runs / ".checkpoints" / stage).glob("*.pt")] if kill_runs.exists() else []
+                age = time.time() - max(c.stat().st_mtime for c in ck) if ck else None
+                lost.append((stage, age))
             p.send_signal(signal.SIGKILL)
         p.wait()
         time.sleep(0.2)
@@ -126,13 +133,29 @@ def test_kill_soak(tmp_path):
         (same if {k: v["digest"] for k, v in a.items()} == {k: v["digest"] for k, v in b.items()} else differ).append(s)
     print("bit-equal:", same, "differ:", differ)
     assert "ingest" in same, f"ingest is deterministic but differs after resume: {differ}"
-    if "sfm" not in same:  # multi-threaded SfM need not be bit-equal: poses within tolerance
-        import numpy as np
-        ca = json.loads((ref_runs / "sfm/cameras/index.json").read_text())["cameras"]
-        cb = json.loads((kill_runs / "sfm/cameras/index.json").read_text())["cameras"]
-        diff = max(np.abs(np.array(a["cam_from_world"]) - np.array(b["cam_from_world"])).max() for a, b in zip(ca, cb))
-        print("sfm not bit-equal; max |cam_from_world| difference:", diff)
-        assert diff < 1e-3
+    if "sfm" not in same:  # multi-threaded SfM is not bit-equal run to run: judge both against the GT cameras
+        gt = [Camera(c["id"], c["width"], c["height"], np.array(c["K"]), np.array(c["cam_from_world"]))
+              for c in json.loads((ref_runs / "ingest/gt/cameras.json").read_text())["cameras"]]
+        errs = {}
+        for tag, runs in (("reference", ref_runs), ("resumed", kill_runs)):
+            cams, _, _ = read_camera_set(runs / "sfm/cameras")
+            pairs = match_cameras(cams, gt)
+            errs[tag] = pose_errors(pairs, camera_alignment(pairs)[0], radius=1.0)
+            errs[tag]["registered"] = len(cams)
+        ca, _, _ = read_camera_set(ref_runs / "sfm/cameras")
+        cb, _, _ = read_camera_set(kill_runs / "sfm/cameras")
+        pairs = match_cameras(cb, ca)
+        d = pose_errors(pairs, camera_alignment(pairs, keep=1.0)[0], radius=1.0)
+        print("sfm not bit-equal; vs GT (reference / resumed): registered "
+              f"{errs['reference']['registered']} / {errs['resumed']['registered']}, median rotation error "
+              f"{errs['reference']['rot_deg_median']:.3f} / {errs['resumed']['rot_deg_median']:.3f} deg, median centre "
+              f"error {100 * errs['reference']['center_err_spread_median']:.3f} / "
+              f"{100 * errs['resumed']['center_err_spread_median']:.3f}% of the spread; resumed vs reference after "
+              f"Sim(3): max rotation {d['rot_deg_max']:.3f} deg, median centre {100 * d['center_err_spread_median']:.3f}%")
+        r, k = errs["reference"], errs["resumed"]
+        assert k["registered"] >= r["registered"] - 1
+        assert k["rot_deg_median"] <= max(2 * r["rot_deg_median"], r["rot_deg_median"] + 0.1)
+        assert k["center_err_spread_median"] <= max(2 * r["center_err_spread_median"], 0.005)
     else:
         assert {"masks", "depth"} <= set(same), f"deterministic stages differ after resume: {differ}"
     ma = json.loads((ref_runs / "evaluate/metrics/metrics.json").read_text())
@@ -140,8 +163,16 @@ def test_kill_soak(tmp_path):
     print("chamfer_rel ref / resumed:", ma.get("chamfer_rel"), mb.get("chamfer_rel"))
     if ma.get("chamfer_rel") and mb.get("chamfer_rel"):
         assert abs(ma["chamfer_rel"] - mb["chamfer_rel"]) <= 0.1 * ma["chamfer_rel"] + 1e-4
-    redone = []
-    for s in TRAINING:
+    resumed = []
+    for s in sorted(TRAINING):
         txt = (kill_runs / s / "log.txt").read_text() if (kill_runs / s / "log.txt").exists() else ""
-        redone += [l for l in txt.splitlines() if "resum" in l.lower()]
-    print("resume lines in the final training logs:", redone[-4:])
+        resumed += [f"{s}: {l.split('] ')[-1]}" for l in txt.splitlines() if "resumed" in l.lower()]
+    print("resume lines in the final training logs:", resumed)
+    for s in sorted(TRAINING):
+        rec = json.loads((ref_runs / s / "_stage.json").read_text())
+        rate = rec["params"].get("iterations", rec["params"].get("steps")) / max(rec["duration_s"], 1e-9)
+        ages = [a for x, a in lost if x == s and a is not None]
+        every = rec["params"]["checkpoint_every"]
+        est = sum(min(a * rate, every) for a in ages)
+        print(f"{s}: {len(ages)} kill(s) mid-training with a checkpoint on disk; steps redone ~{est:.0f} "
+              f"(<= {every} per kill; {rate:.1f} steps/s in the reference run incl. setup)")
