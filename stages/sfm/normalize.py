@@ -1,9 +1,12 @@
 """Normalisation into the unit sphere: world_from_unit from sparse points, the cameras' look-at, or the user.
 
 ``points``: keep points seen by >= ``min_track`` views, trim each axis to the [p, 100 - p] percentile
-box, centre = median of the kept points, radius = their largest distance to that centre, times
-``margin`` (on the synthetic demo, p = 2 and margin 1.25 put 99.6% of the GT mesh inside, where a
-98th-percentile radius x 1.1 held only 79%: sparse points sit on textured parts only).
+box (far outliers go), then take back every point inside the kept points' extent grown by ``GROW``
+(25%) per side: sparse points sit on textured parts only, and a sparsely seen end of the object (the
+vase's dark base: 1% of 920 points below z = -0.58 of [-0.9, 0.9]) would otherwise be trimmed away
+and left outside the sphere (95.5% of the GT mesh inside in one SfM run of the demo; with the
+take-back 100%). Centre = median of the kept points, radius = their largest distance to it, times
+``margin`` (a 98th-percentile radius x 1.1 held only 79%).
 ``cameras``: the least-squares point closest to every optical axis, radius = ``margin`` x the largest
 distance of the trimmed points from it (or half the median camera distance without points).
 ``world_from_unit`` maps x_unit -> centre + radius * x_unit (no rotation).
@@ -51,9 +54,18 @@ def look_at_point(cams: Sequence[Camera]) -> np.ndarray:
     return np.linalg.solve(A, b)
 
 
+GROW = 0.25   # share of the trimmed extent, per side, within which trimmed points are taken back
+
+
 def _trimmed(points: np.ndarray, percentile: float) -> np.ndarray:
+    """Points inside the per-axis percentile box, plus those near it (see the module docstring)."""
     lo, hi = np.percentile(points, [percentile, 100 - percentile], axis=0)
-    return points[np.all((points >= lo) & (points <= hi), axis=1)]
+    core = points[np.all((points >= lo) & (points <= hi), axis=1)]
+    if len(core) == 0:
+        return points
+    lo, hi = core.min(0), core.max(0)
+    pad = GROW * (hi - lo)
+    return points[np.all((points >= lo - pad) & (points <= hi + pad), axis=1)]
 
 
 def _share_inside(points: np.ndarray, center: np.ndarray, radius: float) -> float:

@@ -99,6 +99,24 @@ def test_bounds_are_robust_to_outliers():
     np.testing.assert_allclose(u.world_from_unit @ [0, 0, 1, 1], [0, 0, 2, 1])
 
 
+def test_bounds_enclose_an_unevenly_textured_object():
+    """Sparse points crowd on the textured top of a column z in [-1, 1] (90% above z = 0.3): the
+    percentile trim cuts the sparsely seen base, the take-back returns it, and the sphere holds both ends."""
+    rng = np.random.default_rng(1)
+    z = np.concatenate([rng.uniform(0.3, 1.0, 9000), rng.uniform(-1.0, 0.3, 1000)])
+    a = rng.uniform(0, 2 * np.pi, len(z))
+    pts = np.stack([0.3 * np.cos(a), 0.3 * np.sin(a), z], 1)
+    cams = [Camera(str(i), 100, 100, np.eye(3), look_at(4 * v, np.zeros(3))) for i, v in enumerate(np.eye(3))]
+    b = compute_bounds(cams, pts, None)
+    ends = np.array([[0.3, 0, -1.0], [0.3, 0, 1.0]])
+    assert np.all(np.linalg.norm(ends - b.center, axis=1) <= b.radius), (b.center, b.radius)
+    assert b.radius < 2.0 * 1.25                                   # not blown up either
+    lo = np.percentile(pts[:, 2], 2)                                # what the plain trim would keep
+    assert lo > -0.8                                                # ... which would lose the base's last 0.2
+    from stages.sfm.normalize import _trimmed
+    assert _trimmed(pts, 2.0)[:, 2].min() < -0.99                   # the take-back keeps it
+
+
 @pytest.mark.slow  # ~10-20 s: SIFT + matching + pycolmap triangulation with the known poses
 def test_import_transforms_fox_subset(tmp_path, shared_data):
     root = shared_data("fox_instant_ngp")
@@ -201,6 +219,8 @@ def test_synthetic_demo_poses_and_resume(tmp_path):
     ce = np.array([c.center for c in cams])
     sa, Ra, ta, _ = robust_umeyama(ce, np.array([gt[c.id].center for c in cams]))
     centre, radius = sa * Ra @ W[:3, 3] + ta, sa * s
+    print(f"demo: {100 * np.mean(np.linalg.norm(sc.vertices - centre, axis=1) <= radius):.2f}% of the GT mesh "
+          f"vertices inside the bounds, radius {radius / sc.radius:.2f} x the object's")
     assert np.mean(np.linalg.norm(sc.vertices - centre, axis=1) <= radius) > 0.98 and radius < 2 * sc.radius
     # resume: the database and model in the checkpoint folder are reused, nothing is re-extracted
     ck = tmp_path / "checkpoints" / "colmap"
