@@ -63,6 +63,14 @@ def _check_published(runs: Path) -> list[str]:
     return problems
 
 
+def _collect_resumes(runs: Path, into: set[str]) -> None:
+    """Add the 'resumed ... from checkpoint' lines in the training stages' logs (running or published)."""
+    for s in TRAINING:
+        for f in (runs / s / "log.txt", runs / ".scratch" / s / "log.txt"):
+            if f.is_file():
+                into.update(f"{s}: {l.strip()}" for l in f.read_text().splitlines() if "resumed" in l)
+
+
 @pytest.mark.slow
 def test_kill_soak(tmp_path):
     (tmp_path / "scenes/soak").mkdir(parents=True)
@@ -83,6 +91,7 @@ def test_kill_soak(tmp_path):
     plan = plan[: N_KILLS - 4] + [("sdf", "checkpoint"), ("wavelet_ae", "checkpoint"), ("depth", "publish"),
                                   ("sdf", "publish")]
     log, lost = [], []   # lost: (training stage, seconds since its last checkpoint) per kill
+    resumed: set[str] = set()  # 'resumed from checkpoint' lines of every attempt
     for stage, mode in plan:
         status = json.loads(subprocess.run([sys.executable, "-m", "runner", "status", "soak", "--json"], cwd=REPO,
                                            env=_env(tmp_path, "kill"), capture_output=True, text=True).stdout)
@@ -110,7 +119,7 @@ def test_kill_soak(tmp_path):
             time.sleep(0.005)
         if p.poll() is None:
             if stage in TRAINING:  # steps since the last checkpoint are lost: estimate them from its age
-                ck = [c for c in (kill_runs / ".checkpoints" / stage).glob("*.pt")] if kill_runs.exists() else []
+                ck = list((kill_runs / ".checkpoints" / stage).rglob("*.pt")) if kill_runs.exists() else []
                 age = time.time() - max(c.stat().st_mtime for c in ck) if ck else None
                 lost.append((stage, age))
             p.send_signal(signal.SIGKILL)
@@ -118,6 +127,7 @@ def test_kill_soak(tmp_path):
         time.sleep(0.2)
         problems = _check_published(kill_runs) if kill_runs.exists() else []
         assert not problems, problems
+        _collect_resumes(kill_runs, resumed)
         log.append((stage, mode, hit))
     final = _run(tmp_path, "kill")
     assert final.returncode == 0, final.stdout + final.stderr
@@ -163,11 +173,11 @@ def test_kill_soak(tmp_path):
     print("chamfer_rel ref / resumed:", ma.get("chamfer_rel"), mb.get("chamfer_rel"))
     if ma.get("chamfer_rel") and mb.get("chamfer_rel"):
         assert abs(ma["chamfer_rel"] - mb["chamfer_rel"]) <= 0.1 * ma["chamfer_rel"] + 1e-4
-    resumed = []
-    for s in sorted(TRAINING):
-        txt = (kill_runs / s / "log.txt").read_text() if (kill_runs / s / "log.txt").exists() else ""
-        resumed += [f"{s}: {l.split('] ')[-1]}" for l in txt.splitlines() if "resumed" in l.lower()]
-    print("resume lines in the final training logs:", resumed)
+    _collect_resumes(kill_runs, resumed)
+    print(f"training attempts that resumed from a checkpoint: {len(resumed)}")
+    for line in sorted(resumed):
+        print("  ", line)
+    assert any(l.startswith("sdf") for l in resumed), "no sdf attempt resumed from its checkpoint"
     for s in sorted(TRAINING):
         rec = json.loads((ref_runs / s / "_stage.json").read_text())
         rate = rec["params"].get("iterations", rec["params"].get("steps")) / max(rec["duration_s"], 1e-9)
