@@ -436,17 +436,14 @@ def section_masks(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     (``poses: import``) so SfM registration does not confound it: the same object and sky without
     distractors (clean), with distractors and the masks stage's default (masks), and with distractors
     but distractor detection and the multi-view check off (no distractor masks)."""
-    import json as _json
-
     from stages.common.camera_formats import write_transforms_json
-    from stages.common.cameras import Camera
+    from stages.common.cameras import read_camera_set
     rows = []
     for base in scenes or cfg["scenes"]:
         run_pipeline(ctx, base, until="ingest")
-        gt = _json.loads((ctx.scene_run(base).runs / "ingest" / "gt" / "cameras.json").read_text())
-        cams = [Camera(c["id"], int(c["width"]), int(c["height"]), np.array(c["K"]), np.array(c["cam_from_world"]))
-                for c in gt["cameras"]]
-        base_cfg = dict(ctx.scene_run(base).scene.config)
+        base_sr = ctx.scene_run(base)
+        cams = read_camera_set(base_sr.runs / "ingest" / "gt", "cameras.json")[0]
+        base_cfg = dict(base_sr.scene.config)
         variants = [("clean", {"distractors": False}, None), ("masks", {}, None),
                     ("no_distractor_masks", {}, {"masks": {"detect": "off", "multiview": "off"}})]
         for tag, over, params in variants:
@@ -596,16 +593,22 @@ QUAL_COLS = [("scene", "scene"), ("chamfer", "chamfer"), ("chamfer_rel", "chamfe
              ("depth AbsRel", "depth_absrel_median"), ("PSNR", "psnr")]
 
 
+def _stage_table(rows: list[dict]) -> str:
+    """Markdown table of each row's per-stage 'time / peak memory' (rows without stages skipped)."""
+    rows = [r for r in rows if r.get("stages")]
+    seen = {s for r in rows for s in r["stages"]}
+    stages = [s for s in STAGE_ORDER if s in seen] + sorted(seen - set(STAGE_ORDER))
+    cells = [{"scene": r["scene"], **{s: f"{_fmt((r['stages'].get(s) or {}).get('duration_s'))} s / "
+                                        f"{_fmt((r['stages'].get(s) or {}).get('peak_mem_mb'))} MB" for s in stages}}
+             for r in rows]
+    return md_table(cells, [("scene", "scene")] + [(s, s) for s in stages])
+
+
 def render(res: dict) -> str:
     out = [f"# bench {res.get('suite')} {res.get('date')}  ({res['machine']['cores']} cores, {res['machine']['cpu_model']})"]
     if "quality" in res:
         out += ["", "## Quality (quick profile)", md_table(res["quality"]["rows"], QUAL_COLS)]
-        seen = {s for r in res["quality"]["rows"] for s in r.get("stages", {})}
-        stages = [s for s in STAGE_ORDER if s in seen] + sorted(seen - set(STAGE_ORDER))
-        rows = [{"scene": r["scene"], **{s: f"{_fmt((r['stages'].get(s) or {}).get('duration_s'))} s / "
-                                          f"{_fmt((r['stages'].get(s) or {}).get('peak_mem_mb'))} MB"
-                                      for s in stages}} for r in res["quality"]["rows"]]
-        out += ["", "time / peak memory per stage", md_table(rows, [("scene", "scene")] + [(s, s) for s in stages])]
+        out += ["", "time / peak memory per stage", _stage_table(res["quality"]["rows"])]
     if "ablation" in res:
         a = res["ablation"]
         out += ["", f"## Table 3 ablations (sdf iterations: {a.get('sdf_iterations') or 'profile default'})",
@@ -652,12 +655,7 @@ def render(res: dict) -> str:
             ("reproj px", "sfm.mean_reprojection_error_px"), ("rot err deg", "rot_deg_mean"),
             ("held-out PSNR", "psnr"), ("faces", "mesh_stats.faces"), ("stages s", "total_stage_s"),
             ("error", "error")])]
-        seen = {s for r in res["real"]["rows"] for s in r.get("stages", {})}
-        stg = [s for s in STAGE_ORDER if s in seen]
-        out += ["", "time / peak memory per stage", md_table(
-            [{"scene": r["scene"], **{s: f"{_fmt((r['stages'].get(s) or {}).get('duration_s'))} s / "
-                                         f"{_fmt((r['stages'].get(s) or {}).get('peak_mem_mb'))} MB" for s in stg}}
-             for r in res["real"]["rows"] if r.get("stages")], [("scene", "scene")] + [(s, s) for s in stg])]
+        out += ["", "time / peak memory per stage", _stage_table(res["real"]["rows"])]
     if "scale" in res:
         s = res["scale"]
         seen = {k for p in s["points"] for k in p["stages"]}

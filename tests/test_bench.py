@@ -108,7 +108,8 @@ def test_masks_section_variants(tmp_path, monkeypatch):
     gt.mkdir(parents=True)
     cams = [{"id": f"v{i}", "width": 8, "height": 6, "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]],
              "cam_from_world": np.eye(4).tolist()} for i in range(3)]
-    (gt / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    (gt / "cameras.json").write_text(json.dumps({"schema": "camera_set", "world_from_unit": np.eye(4).tolist(),
+                                                 "cameras": cams}))
     ran = []
     monkeypatch.setattr(br, "run_pipeline", lambda c, name, bench=False, until=None: ran.append((name, until)) or {})
     chamfer = {"base__clean__gtposes": 0.01, "base__masks__gtposes": 0.011, "base__no_distractor_masks__gtposes": 0.03}

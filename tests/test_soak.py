@@ -12,11 +12,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from data_schemas.payload import check_artifact
-from stages.common.cameras import Camera, read_camera_set
+from stages.common.cameras import read_camera_set
 from stages.evaluate.poses import camera_alignment, match_cameras, pose_errors
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,8 +143,7 @@ def test_kill_soak(tmp_path):
     print("bit-equal:", same, "differ:", differ)
     assert "ingest" in same, f"ingest is deterministic but differs after resume: {differ}"
     if "sfm" not in same:  # multi-threaded SfM is not bit-equal run to run: judge both against the GT cameras
-        gt = [Camera(c["id"], c["width"], c["height"], np.array(c["K"]), np.array(c["cam_from_world"]))
-              for c in json.loads((ref_runs / "ingest/gt/cameras.json").read_text())["cameras"]]
+        gt = read_camera_set(ref_runs / "ingest/gt", "cameras.json")[0]
         errs = {}
         for tag, runs in (("reference", ref_runs), ("resumed", kill_runs)):
             cams, _, _ = read_camera_set(runs / "sfm/cameras")

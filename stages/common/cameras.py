@@ -43,9 +43,10 @@ def cam_from_unit(cam_from_world: np.ndarray, world_from_unit: np.ndarray) -> np
     return out
 
 
-def read_camera_set(folder: Path) -> tuple[list[Camera], np.ndarray, dict]:
-    """(cameras, world_from_unit [4, 4], raw index) of a camera_set artifact."""
-    idx = read_index(folder)
+def read_camera_set(folder: Path, name: str = "index.json") -> tuple[list[Camera], np.ndarray, dict]:
+    """(cameras, world_from_unit [4, 4], raw index) of a camera_set artifact, or of a file ``name`` in
+    camera_set layout inside ``folder`` (the gt artifact's cameras.json)."""
+    idx = read_index(folder, name)
     cams = [Camera(c["id"], int(c["width"]), int(c["height"]), np.array(c["K"], dtype=np.float64),
                    np.array(c["cam_from_world"], dtype=np.float64)) for c in idx["cameras"]]
     return cams, np.array(idx["world_from_unit"], dtype=np.float64), idx

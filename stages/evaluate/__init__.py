@@ -18,7 +18,7 @@ import numpy as np
 
 from runner.context import StageContext, StageInputError
 from stages.common.cameras import Camera, read_camera_set, similarity_scale
-from stages.common.io import read_index, read_json, read_mask, read_mask_set, read_ply, write_json
+from stages.common.io import read_index, read_mask, read_mask_set, read_ply, write_json
 
 from .align import icp_refine, transform
 from .depth import depth_metrics
@@ -68,9 +68,7 @@ def run(ctx: StageContext, params: Params) -> None:
 def _gt_cameras(gt_dir: Path, name: str | None) -> list[Camera] | None:
     if not name:
         return None
-    idx = read_json(Path(gt_dir) / name)
-    return [Camera(c["id"], int(c["width"]), int(c["height"]), np.array(c["K"], float),
-                   np.array(c["cam_from_world"], float)) for c in idx["cameras"]]
+    return read_camera_set(gt_dir, name)[0]
 
 
 def _read_mesh(folder: Path, what: str, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
