@@ -510,6 +510,21 @@ def fit_exponent(x: list[float], y: list[float]) -> float | None:
     return float(np.polyfit(X, Y, 1)[0])
 
 
+def _gt_poses_variant(ctx: Ctx, vname: str, params: dict) -> str:
+    """``vname`` with the renderer's cameras (its ingest/gt) imported instead of SfM; returns the new name."""
+    from stages.common.camera_formats import write_transforms_json
+    from stages.common.cameras import read_camera_set
+    sr = ctx.scene_run(vname, bench=True)
+    cams = read_camera_set(sr.runs / "ingest" / "gt", "cameras.json")[0]
+    gname = f"{vname}__gtposes"
+    (ctx.bench_scenes / gname).mkdir(parents=True, exist_ok=True)
+    write_transforms_json(ctx.bench_scenes / gname / "transforms.json", cams)
+    cfg = {k: v for k, v in sr.scene.config.items() if k != "params"}
+    make_variant(ctx, vname, gname, params, cfg_over={**cfg, "poses": "import", "cameras": "transforms.json"},
+                 base_bench=True)
+    return gname
+
+
 def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     base = (scenes or [cfg["object_scene"]])[0]
     iters = cfg.get("sdf_iterations")
@@ -520,22 +535,38 @@ def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
             over = {"views": cfg.get("fixed_views") or bcfg.get("views", 40),
                     "resolution": cfg.get("fixed_resolution") or bcfg.get("resolution", 256), axis: val}
             vname = f"{base}__v{over['views']}_r{over['resolution']}" + (f"__it{iters}" if iters else "")
-            v = make_variant(ctx, base, vname, _iters_params(iters), cfg_over=over)
-            ctx.echo(f"== scale {vname}")
-            r = run_pipeline(ctx, vname, bench=True)
-            points.append({"axis": axis, "views": over["views"], "resolution": over["resolution"], "run": r,
-                           **collect(ctx, vname, bench=True)})
+            pt = {"axis": axis, "views": over["views"], "resolution": over["resolution"], "poses": "sfm"}
+            try:
+                make_variant(ctx, base, vname, _iters_params(iters), cfg_over=over)
+                ctx.echo(f"== scale {vname}")
+                r = run_pipeline(ctx, vname, bench=True)
+                if "sfm" in r.get("failed", {}):
+                    # too few views for SfM (10 views of the vase): keep the point for the cost of the
+                    # other stages, with the renderer's cameras imported, and say so in the row
+                    sfm_msg = r["failed"]["sfm"]
+                    ctx.echo(f"== scale {vname}: sfm failed ({sfm_msg}); again with the GT cameras imported")
+                    vname = _gt_poses_variant(ctx, vname, _iters_params(iters))
+                    r = run_pipeline(ctx, vname, bench=True)
+                    pt["poses"] = f"gt cameras imported (sfm failed: {sfm_msg})"
+                pt.update({"variant": vname, "run": r, **collect(ctx, vname, bench=True)})
+                if r.get("failed"):
+                    pt["error"] = "; ".join(f"{k}: {m}" for k, m in r["failed"].items())
+            except Exception as e:  # noqa: BLE001 - keep the other points
+                traceback.print_exc()
+                pt.update({"variant": vname, "stages": {}, "error": f"{type(e).__name__}: {e}"})
+            points.append(pt)
     fits = {}
     for axis, key in (("views", "views"), ("resolution", "resolution")):
-        pts = [p for p in points if p["axis"] == axis]
+        pts = [p for p in points if p["axis"] == axis and not p.get("error")]
         for s in sorted({s for p in pts for s in p["stages"]}):
             xs = [p[key] ** (2 if axis == "resolution" else 1) for p in pts if s in p["stages"]]
             ys = [p["stages"][s]["duration_s"] for p in pts if s in p["stages"]]
             fits.setdefault(s, {})[f"time_vs_{'pixels' if axis == 'resolution' else 'views'}"] = fit_exponent(xs, ys)
+    ok = [p for p in points if not p.get("error")]
     out = {"points": points, "sdf_iterations": iters, "exponents": fits,
            "note": f"sdf iterations reduced to {iters} at every scale point" if iters else ""}
-    if cfg.get("cached_rerun") and points:       # rerun the last point, which has just completed
-        last = f"{base}__v{points[-1]['views']}_r{points[-1]['resolution']}" + (f"__it{iters}" if iters else "")
+    if cfg.get("cached_rerun") and ok:           # rerun the last point that completed
+        last = ok[-1]["variant"]
         t0 = time.monotonic()
         r = run_pipeline(ctx, last, bench=True)
         out["cached_rerun"] = {"scene": last, "wall_s": round(time.monotonic() - t0, 2), "states": r["states"],
@@ -662,9 +693,11 @@ def render(res: dict) -> str:
         stg = [k for k in STAGE_ORDER if k in seen]
         rows = [{"views": p["views"], "px": p["resolution"],
                  **{k: f"{_fmt(p['stages'][k]['duration_s'])} s / {_fmt(p['stages'][k]['peak_mem_mb'])} MB"
-                    for k in stg if k in p["stages"]}, "sps": p.get("sdf_samples_per_s")} for p in s["points"]]
+                    for k in stg if k in p["stages"]}, "sps": p.get("sdf_samples_per_s"),
+                 "poses": (p.get("poses") or "sfm").split(" (")[0], "error": p.get("error")} for p in s["points"]]
         out += ["", f"## Speed and scale ({s.get('note') or 'profile sdf iterations'})",
-                md_table(rows, [("views", "views"), ("px", "px")] + [(k, k) for k in stg] + [("sdf samples/s", "sps")]),
+                md_table(rows, [("views", "views"), ("px", "px"), ("poses", "poses")] + [(k, k) for k in stg] +
+                         [("sdf samples/s", "sps"), ("error", "error")]),
                 "", "growth exponents (time ~ x^k)",
                 md_table([{"stage": k, **v} for k, v in s["exponents"].items()],
                          [("stage", "stage"), ("k vs views", "time_vs_views"), ("k vs pixels", "time_vs_pixels")])]

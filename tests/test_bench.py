@@ -127,3 +127,44 @@ def test_masks_section_variants(tmp_path, monkeypatch):
     nm = yaml.safe_load((tmp_path / "runs/_bench/scenes/base__no_distractor_masks__gtposes/scene.yaml").read_text())
     assert nm["params"]["masks"] == {"detect": "off", "multiview": "off"}
     assert ("base", "ingest") in ran
+
+
+def test_scale_point_falls_back_to_gt_cameras_when_sfm_fails(tmp_path, monkeypatch):
+    """A scale point whose SfM fails (10 views) is rerun with the renderer's cameras imported and
+    marked so; a point that fails otherwise keeps its error and stays out of the exponent fit."""
+    import json
+
+    import numpy as np
+    import yaml
+
+    import bench.run as br
+    ctx = _ctx(tmp_path)
+    cams = [{"id": f"v{i}", "width": 8, "height": 6, "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]],
+             "cam_from_world": np.eye(4).tolist()} for i in range(3)]
+    gt = tmp_path / "runs/_bench/runs/base__v10_r64/ingest/gt"
+    gt.mkdir(parents=True)
+    (gt / "cameras.json").write_text(json.dumps({"schema": "camera_set", "world_from_unit": np.eye(4).tolist(),
+                                                 "cameras": cams}))
+
+    def fake_run(c, name, bench=False, until=None):
+        if name == "base__v10_r64":
+            return {"states": {"sfm": "failed"}, "failed": {"sfm": "only 0 of 10 images registered"}}
+        if name == "base__v40_r128":
+            return {"states": {"c": "failed"}, "failed": {"c": "boom"}}
+        return {"states": {"c": "ran"}, "failed": {}}
+    monkeypatch.setattr(br, "run_pipeline", fake_run)
+    monkeypatch.setattr(br, "collect", lambda c, name, bench=False: {
+        "stages": {"c": {"duration_s": {"base__v10_r64__gtposes": 1.0, "base__v20_r64": 2.0}.get(name, 4.0),
+                         "peak_mem_mb": 1}}})
+    cfg = {"views": [10, 20], "resolution": [128], "fixed_views": 40, "fixed_resolution": 64, "cached_rerun": True}
+    res = br.section_scale(ctx, {**cfg, "object_scene": "base"}, None)
+    p10, p20, p128 = res["points"]
+    assert p10["variant"] == "base__v10_r64__gtposes" and p10["poses"].startswith("gt cameras imported (sfm failed")
+    assert "error" not in p10 and p20["poses"] == "sfm" and p128["error"] == "c: boom"
+    g = yaml.safe_load((tmp_path / "runs/_bench/scenes/base__v10_r64__gtposes/scene.yaml").read_text())
+    assert g["poses"] == "import" and g["views"] == 10 and g["object"] == "vase"
+    assert res["exponents"]["c"]["time_vs_views"] == pytest.approx(1.0)      # 1 s at 10, 2 s at 20 views
+    assert res["exponents"]["c"].get("time_vs_pixels") is None                  # the only pixel point failed
+    assert res["cached_rerun"]["scene"] == "base__v20_r64"
+    table = br.render({"scale": res, "machine": {"cores": 2, "cpu_model": "x"}})
+    assert "gt cameras imported" in table and "c: boom" in table
