@@ -65,4 +65,5 @@ real:
     scene: {gt_cameras: cameras.json}   # SfM from the photos; the Strecha cameras give pose errors
   dtu_scan24_monosdf:
     copy: {"*_rgb.png": images, cameras.npz: cameras.npz}
-    scene: {poses: import, cameras: cameras.npz}
+    # DTU recipe: mesh faces that project outside a view's (dilated) mask are culled, as IDR/NeuS do
+    scene: {poses: import, cameras: cameras.npz, params: {mesh: {cull_masks: true}}}
