@@ -3,7 +3,10 @@
 Design note. The sdf stage exports a self-contained TorchScript SDF (``sdf_function`` in the sdf_model
 index, fused planes baked in), so this stage never imports stages.sdf. Extraction runs in the unit
 frame inside the bounding cube [-bound, bound]^3 with f limited to the bounding sphere
-(max(f, |x| - bound)), coarse pass + exact values only near the surface, chunk by chunk
+(max(f, |x| - bound)), and the faces of that clip's own spherical cap (where a table top or the
+ground runs out of the sphere, the inside region under it is closed by the sphere) are dropped
+again, so such a mesh ends open at the sphere as sdfstudio's or Neuralangelo's do; an object that
+lies inside the sphere is unchanged (``open_at_bound``). Coarse pass + exact values only near the surface, chunk by chunk
 (extract.py). Cleanup (cleanup.py): remove small components by diameter or keep the largest,
 optional hole closing, quadric decimation to a face budget and Taubin smoothing, and optional
 DTU/IDR-style culling of faces outside the (dilated) masks. Vertices go to the world frame with
@@ -22,7 +25,7 @@ from runner.context import StageContext, StageInputError
 from stages.common.cameras import cam_from_unit, read_camera_set
 from stages.common.io import read_index, read_mask_set, write_json, write_ply
 
-from .cleanup import cleanup, cull_by_masks, mesh_stats, normal_figures
+from .cleanup import cleanup, cull_by_masks, drop_bound_cap, mesh_stats, normal_figures
 from .extract import bounded, sparse_marching_cubes
 
 __all__ = ["Params", "run", "make_mesh", "load_sdf"]
@@ -40,6 +43,8 @@ class Params:
     """Half-size of the cube and radius of the bounding sphere, unit frame."""
     clip_sphere: bool = True
     """Limit f to the bounding sphere: max(f, |x| - bound)."""
+    open_at_bound: bool = True
+    """Drop the cap the sphere clip adds where the scene leaves the sphere (a table, the ground): faces with every vertex within a cell of |x| = bound. False keeps the mesh closed."""
     keep_largest: bool = False
     """Keep only the largest connected component."""
     min_component_diameter: float = 0.05
@@ -107,6 +112,11 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
                                       params.chunk, log=log)
     t_mc = time.perf_counter() - t0
     raw = {"vertices": int(len(v)), "faces": int(len(f))}
+    cap = 0
+    if params.clip_sphere and params.open_at_bound and len(f):
+        v, f, cap = drop_bound_cap(v, f, params.bound, 2.0 * params.bound / params.resolution)
+        if cap:
+            log(f"mesh: dropped {cap} faces of the bounding sphere's cap (the scene leaves the sphere)")
     culled = 0
     if params.cull_masks and masks is not None and len(f):
         _, mk = read_mask_set(masks)
@@ -122,7 +132,7 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     figs = normal_figures(vw, fw, [(c.id, c.K, c.cam_from_world, c.width, c.height) for c in cams], out_figures)
     write_json(out_figures / "index.json", {"schema": "figures", "figures": figs})
     idx = {"schema": "mesh", "file": "mesh.ply", "frame": "world", **st,
-           "extraction": {**ext, "raw": raw, "culled_faces": culled, "seconds": round(t_mc, 2)},
+           "extraction": {**ext, "raw": raw, "bound_cap_faces": cap, "culled_faces": culled, "seconds": round(t_mc, 2)},
            "seconds": round(time.perf_counter() - t0, 2)}
     write_json(out_mesh / "index.json", idx)
     log(f"mesh: {st['vertices']} vertices, {st['faces']} faces, {st['components']} components, "

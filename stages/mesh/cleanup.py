@@ -66,6 +66,18 @@ def compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v[used], remap[f]
 
 
+def drop_bound_cap(v: np.ndarray, f: np.ndarray, bound: float, cell: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Remove the faces max(f, |x| - bound) creates on the sphere: every vertex within one cell
+    of |x| = bound (the cap a clipped open surface gets). v [N, 3] unit frame; cell: MC cell edge."""
+    on = np.linalg.norm(v, axis=1) >= bound - cell
+    cap = on[f].all(1)
+    n = int(cap.sum())
+    if not n:
+        return v, f, 0
+    v2, f2 = compact(v, f[~cap]) if (~cap).any() else (v[:0], f[:0])
+    return v2, f2, n
+
+
 def cull_by_masks(v: np.ndarray, f: np.ndarray, cams: list, masks: dict, dilate: int = 12) -> tuple[np.ndarray, np.ndarray, int]:
     """DTU/IDR-style culling: drop faces with a vertex that projects inside some view's image but
     outside its (dilated) foreground mask. cams: [(id, K [3,3], cam_from_unit [4,4], W, H)]; v unit frame."""

@@ -86,3 +86,37 @@ def test_mask_culling_removes_faces_outside_masks():
     m = np.zeros((32, 32), np.uint8); m[12:20, 12:20] = 255
     v2, f2, n = cull_by_masks(v, f, [("a", K, M, 32, 32)], {"a": m}, dilate=0)
     assert n == 1 and len(f2) == 1 and np.allclose(v2[f2[0]].mean(0), v[f[0]].mean(0))
+
+
+def test_open_at_bound_drops_the_sphere_cap_under_a_plane(tmp_path):
+    """A table top (f = z, inside below) clipped by the sphere gets a hemispherical cap; open_at_bound
+    removes exactly that cap (an open disc of radius ~bound stays) and leaves an object inside the
+    sphere untouched."""
+    from stages.mesh import make_mesh
+    import stages.mesh as M
+    model = _model(tmp_path)
+    orig = M.load_sdf
+
+    def mesh(fn, name, **kw):
+        M.load_sdf = lambda *a, **k: fn
+        try:
+            make_mesh(model, tmp_path / "cameras", None, tmp_path / name, tmp_path / f"{name}_fig",
+                      Params(resolution=64, coarse_resolution=16, **kw))
+        finally:
+            M.load_sdf = orig
+        v, f, _ = read_ply(tmp_path / name / "mesh.ply")
+        vu = (v - A[:3, 3]) @ np.linalg.inv(A[:3, :3]).T          # back to the unit frame
+        return vu, f, read_index(tmp_path / name)
+
+    plane = lambda x: x[:, 2] - 0.1
+    vc, fc, ic = mesh(plane, "closed", open_at_bound=False)
+    vo, fo, io = mesh(plane, "open")
+    assert ic["watertight"] and ic["extraction"]["bound_cap_faces"] == 0
+    assert not io["watertight"] and io["boundary_edges"] > 0
+    assert io["extraction"]["bound_cap_faces"] > 0.5 * io["faces"]           # the cap is bigger than the disc
+    assert np.abs(vo[:, 2] - 0.1).max() < 0.05                               # what is left is the table top
+    rim = np.linalg.norm(vo[:, :2], axis=1).max()
+    assert 0.9 < rim <= 1.0                                                  # ... out to the sphere
+    ball = lambda x: np.linalg.norm(x, axis=1) - 0.7
+    vb, fb, ib = mesh(ball, "ball")
+    assert ib["extraction"]["bound_cap_faces"] == 0 and ib["watertight"]
