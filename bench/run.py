@@ -436,25 +436,15 @@ def section_masks(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     (``poses: import``) so SfM registration does not confound it: the same object and sky without
     distractors (clean), with distractors and the masks stage's default (masks), and with distractors
     but distractor detection and the multi-view check off (no distractor masks)."""
-    from stages.common.camera_formats import write_transforms_json
-    from stages.common.cameras import read_camera_set
     rows = []
     for base in scenes or cfg["scenes"]:
         run_pipeline(ctx, base, until="ingest")
-        base_sr = ctx.scene_run(base)
-        cams = read_camera_set(base_sr.runs / "ingest" / "gt", "cameras.json")[0]
-        base_cfg = dict(base_sr.scene.config)
         variants = [("clean", {"distractors": False}, None), ("masks", {}, None),
                     ("no_distractor_masks", {}, {"masks": {"detect": "off", "multiview": "off"}})]
         for tag, over, params in variants:
             vname = f"{base}__{tag}__gtposes"
-            vdir = ctx.bench_scenes / vname
-            vdir.mkdir(parents=True, exist_ok=True)
-            write_transforms_json(vdir / "transforms.json", cams)
-            cfg_over = {**{k: v for k, v in base_cfg.items() if k != "params"}, **over,
-                        "poses": "import", "cameras": "transforms.json"}
             try:
-                make_variant(ctx, base, vname, params, cfg_over=cfg_over)
+                gt_poses_variant(ctx, base, vname, params, over)
                 r = run_pipeline(ctx, vname, bench=True)
                 rows.append({"base": base, "variant": tag, "scene": vname, "run": r, **collect(ctx, vname, bench=True)})
             except Exception as e:  # noqa: BLE001 - keep the other rows
@@ -510,19 +500,20 @@ def fit_exponent(x: list[float], y: list[float]) -> float | None:
     return float(np.polyfit(X, Y, 1)[0])
 
 
-def _gt_poses_variant(ctx: Ctx, vname: str, params: dict) -> str:
-    """``vname`` with the renderer's cameras (its ingest/gt) imported instead of SfM; returns the new name."""
+def gt_poses_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, over: dict | None = None,
+                     base_bench: bool = False) -> str:
+    """Variant ``vname`` of ``base`` (+ scene keys ``over``) with the renderer's cameras (the base's
+    ingest/gt, so its ingest must have run) imported as a transforms.json instead of SfM."""
     from stages.common.camera_formats import write_transforms_json
     from stages.common.cameras import read_camera_set
-    sr = ctx.scene_run(vname, bench=True)
+    sr = ctx.scene_run(base, bench=base_bench)
     cams = read_camera_set(sr.runs / "ingest" / "gt", "cameras.json")[0]
-    gname = f"{vname}__gtposes"
-    (ctx.bench_scenes / gname).mkdir(parents=True, exist_ok=True)
-    write_transforms_json(ctx.bench_scenes / gname / "transforms.json", cams)
+    (ctx.bench_scenes / vname).mkdir(parents=True, exist_ok=True)
+    write_transforms_json(ctx.bench_scenes / vname / "transforms.json", cams)
     cfg = {k: v for k, v in sr.scene.config.items() if k != "params"}
-    make_variant(ctx, vname, gname, params, cfg_over={**cfg, "poses": "import", "cameras": "transforms.json"},
-                 base_bench=True)
-    return gname
+    make_variant(ctx, base, vname, params, cfg_over={**cfg, **(over or {}), "poses": "import",
+                                                     "cameras": "transforms.json"}, base_bench=base_bench)
+    return vname
 
 
 def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
@@ -545,7 +536,7 @@ def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                     # other stages, with the renderer's cameras imported, and say so in the row
                     sfm_msg = r["failed"]["sfm"]
                     ctx.echo(f"== scale {vname}: sfm failed ({sfm_msg}); again with the GT cameras imported")
-                    vname = _gt_poses_variant(ctx, vname, _iters_params(iters))
+                    vname = gt_poses_variant(ctx, vname, f"{vname}__gtposes", _iters_params(iters), base_bench=True)
                     r = run_pipeline(ctx, vname, bench=True)
                     pt["poses"] = f"gt cameras imported (sfm failed: {sfm_msg})"
                 pt.update({"variant": vname, "run": r, **collect(ctx, vname, bench=True)})
@@ -555,14 +546,14 @@ def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                 traceback.print_exc()
                 pt.update({"variant": vname, "stages": {}, "error": f"{type(e).__name__}: {e}"})
             points.append(pt)
+    ok = [p for p in points if not p.get("error")]
     fits = {}
     for axis, key in (("views", "views"), ("resolution", "resolution")):
-        pts = [p for p in points if p["axis"] == axis and not p.get("error")]
+        pts = [p for p in ok if p["axis"] == axis]
         for s in sorted({s for p in pts for s in p["stages"]}):
             xs = [p[key] ** (2 if axis == "resolution" else 1) for p in pts if s in p["stages"]]
             ys = [p["stages"][s]["duration_s"] for p in pts if s in p["stages"]]
             fits.setdefault(s, {})[f"time_vs_{'pixels' if axis == 'resolution' else 'views'}"] = fit_exponent(xs, ys)
-    ok = [p for p in points if not p.get("error")]
     out = {"points": points, "sdf_iterations": iters, "exponents": fits,
            "note": f"sdf iterations reduced to {iters} at every scale point" if iters else ""}
     if cfg.get("cached_rerun") and ok:           # rerun the last point that completed
