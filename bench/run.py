@@ -531,14 +531,6 @@ def section_scale(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                 make_variant(ctx, base, vname, _iters_params(iters), cfg_over=over)
                 ctx.echo(f"== scale {vname}")
                 r = run_pipeline(ctx, vname, bench=True)
-                if "sfm" in r.get("failed", {}):
-                    # too few views for SfM (10 views of the vase): keep the point for the cost of the
-                    # other stages, with the renderer's cameras imported, and say so in the row
-                    sfm_msg = r["failed"]["sfm"]
-                    ctx.echo(f"== scale {vname}: sfm failed ({sfm_msg}); again with the GT cameras imported")
-                    vname = gt_poses_variant(ctx, vname, f"{vname}__gtposes", _iters_params(iters), base_bench=True)
-                    r = run_pipeline(ctx, vname, bench=True)
-                    pt["poses"] = f"gt cameras imported (sfm failed: {sfm_msg})"
                 pt.update({"variant": vname, "run": r, **collect(ctx, vname, bench=True)})
                 if r.get("failed"):
                     pt["error"] = "; ".join(f"{k}: {m}" for k, m in r["failed"].items())

@@ -16,7 +16,7 @@ quick:                             # ~20-25 min on 2 idle cores
   real: []
   scale:
     object_scene: demo
-    views: [20, 40]                # at fixed_resolution (10 views: SfM registers 0 of 10 on the vase)
+    views: [20, 40]                # at fixed_resolution (the full suite adds 10 views)
     resolution: [128, 256]         # at fixed_views
     fixed_views: 40
     fixed_resolution: 256

@@ -129,22 +129,11 @@ def test_masks_section_variants(tmp_path, monkeypatch):
     assert ("base", "ingest") in ran
 
 
-def test_scale_point_falls_back_to_gt_cameras_when_sfm_fails(tmp_path, monkeypatch):
-    """A scale point whose SfM fails (10 views) is rerun with the renderer's cameras imported and
-    marked so; a point that fails otherwise keeps its error and stays out of the exponent fit."""
-    import json
-
-    import numpy as np
-    import yaml
-
+def test_scale_point_whose_sfm_fails_keeps_its_error(tmp_path, monkeypatch):
+    """The scale section runs every point on SfM poses (no GT-camera fallback): a point whose sfm (or
+    any stage) fails keeps its error and stays out of the exponent fit."""
     import bench.run as br
     ctx = _ctx(tmp_path)
-    cams = [{"id": f"v{i}", "width": 8, "height": 6, "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]],
-             "cam_from_world": np.eye(4).tolist()} for i in range(3)]
-    gt = tmp_path / "runs/_bench/runs/base__v10_r64/ingest/gt"
-    gt.mkdir(parents=True)
-    (gt / "cameras.json").write_text(json.dumps({"schema": "camera_set", "world_from_unit": np.eye(4).tolist(),
-                                                 "cameras": cams}))
 
     def fake_run(c, name, bench=False, until=None):
         if name == "base__v10_r64":
@@ -154,17 +143,15 @@ def test_scale_point_falls_back_to_gt_cameras_when_sfm_fails(tmp_path, monkeypat
         return {"states": {"c": "ran"}, "failed": {}}
     monkeypatch.setattr(br, "run_pipeline", fake_run)
     monkeypatch.setattr(br, "collect", lambda c, name, bench=False: {
-        "stages": {"c": {"duration_s": {"base__v10_r64__gtposes": 1.0, "base__v20_r64": 2.0}.get(name, 4.0),
-                         "peak_mem_mb": 1}}})
-    cfg = {"views": [10, 20], "resolution": [128], "fixed_views": 40, "fixed_resolution": 64, "cached_rerun": True}
+        "stages": {"c": {"duration_s": {"base__v20_r64": 2.0}.get(name, 4.0), "peak_mem_mb": 1}}})
+    cfg = {"views": [10, 20, 40], "resolution": [128], "fixed_views": 40, "fixed_resolution": 64, "cached_rerun": True}
     res = br.section_scale(ctx, {**cfg, "object_scene": "base"}, None)
-    p10, p20, p128 = res["points"]
-    assert p10["variant"] == "base__v10_r64__gtposes" and p10["poses"].startswith("gt cameras imported (sfm failed")
-    assert "error" not in p10 and p20["poses"] == "sfm" and p128["error"] == "c: boom"
-    g = yaml.safe_load((tmp_path / "runs/_bench/scenes/base__v10_r64__gtposes/scene.yaml").read_text())
-    assert g["poses"] == "import" and g["views"] == 10 and g["object"] == "vase"
-    assert res["exponents"]["c"]["time_vs_views"] == pytest.approx(1.0)      # 1 s at 10, 2 s at 20 views
+    p10, p20, p40, p128 = res["points"]
+    assert p10["variant"] == "base__v10_r64" and p10["poses"] == "sfm" and p10["error"].startswith("sfm: only 0 of 10")
+    assert not (tmp_path / "runs/_bench/scenes/base__v10_r64__gtposes").exists()
+    assert "error" not in p20 and p128["error"] == "c: boom"
+    assert res["exponents"]["c"]["time_vs_views"] == pytest.approx(1.0)      # 2 s at 20, 4 s at 40 views
     assert res["exponents"]["c"].get("time_vs_pixels") is None                  # the only pixel point failed
-    assert res["cached_rerun"]["scene"] == "base__v20_r64"
+    assert res["cached_rerun"]["scene"] == "base__v40_r64"
     table = br.render({"scale": res, "machine": {"cores": 2, "cpu_model": "x"}})
-    assert "gt cameras imported" in table and "c: boom" in table
+    assert "sfm: only 0 of 10" in table and "c: boom" in table

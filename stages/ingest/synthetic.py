@@ -15,8 +15,9 @@ Usage (other stages' tests may import this; it needs only numpy/torch/cv2/scipy/
     sc.vertices, sc.faces  # GT mesh (world), watertight; sc.center [3], sc.radius (bounding, world)
     sc.implicit(pts)     # [M] f(x): 0 on the surface, > 0 outside, |f| <= lipschitz * distance
     sc.sdf(pts)          # [M] first-order signed distance f / |grad f| (exact to ~1e-4 near the surface)
-    render_synthetic(obj, views, resolution, seed, distractors=False, background="black")
+    render_synthetic(obj, views, resolution, seed, distractors=False, background="black", sphere=False)
     background: "black" (DTU-like) | "white" | "sky" (a sky/ground backdrop at infinity).
+    sphere: views spread evenly over the whole sphere (a Fibonacci spiral) instead of the orbit band.
 
 Choices: the surface is an analytic star-shaped implicit (objects.py); rays are sphere-traced with
 the map's Lipschitz bound, a minimum step and 24 bisection steps, so depth is exact to float32
@@ -72,14 +73,21 @@ class SyntheticScene:
         return self.field.sdf_np(pts)
 
 
-def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = (-5.0, 55.0)) -> np.ndarray:
-    """[n, 4, 4] cam_from_world on a golden-angle orbit with rising elevation, looking at ~origin."""
+def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = (-5.0, 55.0),
+                  even_area: bool = False) -> np.ndarray:
+    """[n, 4, 4] cam_from_world on a golden-angle orbit with rising elevation, looking at ~origin;
+    ``even_area``: elevations evenly spaced in sin(elevation), i.e. by area (a Fibonacci spiral)."""
     rng = np.random.default_rng([seed, 1])
     golden = np.pi * (3 - np.sqrt(5))
     az0 = rng.uniform(0, 2 * np.pi)
     out = np.zeros((n, 4, 4))
     for i in range(n):
-        el = np.deg2rad(elev_deg[0] + (elev_deg[1] - elev_deg[0]) * (i + 0.5 + rng.uniform(-0.3, 0.3)) / n)
+        step = i + 0.5 + rng.uniform(-0.3, 0.3)
+        if even_area:
+            lo, hi = np.sin(np.deg2rad(elev_deg))
+            el = np.arcsin(lo + (hi - lo) * step / n)
+        else:
+            el = np.deg2rad(elev_deg[0] + (elev_deg[1] - elev_deg[0]) * step / n)
         az = az0 + i * golden
         d = dist * (1 + rng.uniform(-0.07, 0.07))
         c = d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -138,7 +146,7 @@ def object_mesh(obj: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, distractors: bool = False,
-                     background: str = "black", threads: int | None = None) -> SyntheticScene:
+                     background: str = "black", threads: int | None = None, sphere: bool = False) -> SyntheticScene:
     """Render ``views`` images of ``object`` (one of OBJECTS) at ``resolution`` px square, with GT."""
     if background not in ("black", "white", "sky"):
         raise ValueError(f"background {background!r}: choose black, white or sky")
@@ -152,7 +160,7 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
         fld = Field(maps)
         tex = torch.from_numpy(albedo_map(object, int(np.clip(2.5 * resolution, 256, 2048)) // 2 * 2))
         K = _intrinsics(resolution)
-        Ms = orbit_cameras(views, seed)
+        Ms = orbit_cameras(views, seed, elev_deg=(-90.0, 90.0), even_area=True) if sphere else orbit_cameras(views, seed)
         batch = int(np.clip(1_200_000 // (5 * resolution * resolution), 1, max(1, -(-views // workers))))
         starts = list(range(0, views, batch))
         job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed)  # noqa: E731

@@ -2,9 +2,12 @@
 
 Choices: SIFT on images downscaled to ``max_image_size``; a fixed PINHOLE camera when every image
 carries a known K (synthetic scenes, scene.yaml ``intrinsics``), else ``SIMPLE_RADIAL`` with one camera
-per size/EXIF group; exhaustive matching up to ``exhaustive_max_images`` images, sequential (with
-quadratic overlap) above; incremental mapping; the largest model is kept and failed images are listed
-(``unregistered`` in the camera_set, and a figure); then points with reprojection error above 2x the
+per size/EXIF group; exhaustive matching up to ``exhaustive_max_images`` images, above that retrieval
+(a vocabulary tree of the scene's own SIFT descriptors, no order assumed; ``sequential`` is for video);
+incremental mapping inside a cascade of logged tries (cascade.py: wider matching, relaxed thresholds,
+small-image SIFT with guided matching, the global mapper, merging of partial models) that stops at the
+first try registering ``target_registered_fraction`` of the images; the best model is kept and failed
+images are listed (``unregistered`` in the camera_set, and a figure); then points with reprojection error above 2x the
 median are dropped and the model bundle-adjusted again (COLMAP keeps up to 4 px). Principal-point refinement is off by default
 (it needs strong geometry; on Strecha-like sets it cuts rotation error ~5x). ``poses: import`` reads
 scene.yaml ``cameras:`` instead. The feature/match database and the model live in ctx.checkpoint_dir,
@@ -20,6 +23,7 @@ import numpy as np
 
 from runner.context import StageContext, StageInputError
 
+from .cascade import DEFAULT_CASCADE, STEPS, Plan, check_steps
 from .colmap import SfmOptions
 from .core import BoundsOptions, Outputs, check_images, import_poses, sfm_poses, write_outputs
 from .normalize import check_user_bounds
@@ -33,12 +37,18 @@ class Params:
     """SIFT features kept per image."""
     camera_model: Literal["auto", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"] = "auto"
     """auto: fixed PINHOLE when every image has a known K, else SIMPLE_RADIAL."""
-    matching: Literal["auto", "exhaustive", "sequential"] = "auto"
-    """auto: exhaustive up to exhaustive_max_images images, sequential above (video frames)."""
+    matching: Literal["auto", "exhaustive", "retrieval", "sequential"] = "auto"
+    """auto: exhaustive up to exhaustive_max_images images, retrieval above (unordered); sequential: video frames."""
     exhaustive_max_images: int = 150
     """Largest image count matched exhaustively when matching is auto."""
+    retrieval_neighbors: int = 30
+    """Retrieval matching: nearest images (by a vocabulary tree of the scene's SIFT) matched per image."""
     sequential_overlap: int = 10
     """Neighbours matched per frame in sequential matching (plus 2^k-apart frames)."""
+    cascade: tuple[str, ...] = DEFAULT_CASCADE
+    """SfM tries in order until one registers target_registered_fraction (first, wider, relaxed, tuned, tuned_relaxed, global, merge)."""
+    target_registered_fraction: float = 0.95
+    """A try that registers this share of the images ends the cascade."""
     mapper: Literal["incremental", "global"] = "incremental"
     """pycolmap incremental mapping, or its built-in global (GLOMAP) mapper."""
     refine_principal_point: bool = False
@@ -79,7 +89,25 @@ def _intrinsics(cfg) -> np.ndarray | None:
     return K
 
 
+def _options(params: Params, index: dict, model: str) -> tuple[SfmOptions, Plan]:
+    """The first try's pycolmap options and the cascade plan, resolved for these images."""
+    n = len(index["images"])
+    matching = params.matching if params.matching != "auto" else (
+        "exhaustive" if n <= params.exhaustive_max_images else "retrieval")
+    small = min(max(max(e["width"], e["height"]) for e in index["images"]), params.max_image_size) <= 640
+    opts = SfmOptions(params.max_image_size, params.max_num_features, model, matching, params.sequential_overlap,
+                      params.mapper, params.refine_principal_point, params.num_threads, params.seed,
+                      peak_threshold=params.peak_threshold or (0.002 if small else 0.02 / 3),
+                      retrieval_neighbors=params.retrieval_neighbors,
+                      refine_outlier_factor=params.refine_outlier_factor, refine_rounds=params.refine_rounds)
+    return opts, Plan(params.cascade, params.target_registered_fraction, small)
+
+
 def run(ctx: StageContext, params: Params) -> None:
+    try:
+        check_steps(params.cascade)
+    except ValueError as err:
+        raise StageInputError(f"sfm.cascade: {err}; use steps from {', '.join(STEPS)}") from None
     cfg = ctx.scene.config
     images = ctx.input("images")
     mode = cfg.get("poses", "sfm")
@@ -99,13 +127,7 @@ def run(ctx: StageContext, params: Params) -> None:
     crop = {True: "monosdf_dtu", False: "none", None: params.npz_crop}.get(cfg.get("dtu_crop"), cfg.get("dtu_crop"))
     if crop not in ("auto", "none", "monosdf_dtu"):
         raise StageInputError(f"scene.yaml: dtu_crop: {crop!r} unknown; use true, false, auto or monosdf_dtu")
-    matching = params.matching if params.matching != "auto" else (
-        "exhaustive" if len(index["images"]) <= params.exhaustive_max_images else "sequential")
-    small = min(max(max(e["width"], e["height"]) for e in index["images"]), params.max_image_size) <= 640
-    opts = SfmOptions(params.max_image_size, params.max_num_features, model, matching, params.sequential_overlap,
-                      params.mapper, params.refine_principal_point, params.num_threads, params.seed,
-                      peak_threshold=params.peak_threshold or (0.002 if small else 0.02 / 3),
-                      refine_outlier_factor=params.refine_outlier_factor, refine_rounds=params.refine_rounds)
+    opts, plan = _options(params, index, model)
     work = ctx.checkpoint_dir / "colmap"
     if mode == "import":
         if not cfg.get("cameras"):
@@ -115,7 +137,7 @@ def run(ctx: StageContext, params: Params) -> None:
             raise StageInputError(f"scene.yaml: cameras: {cfg['cameras']} does not exist in {ctx.scene.dir}")
         posed = import_poses(images, index, path, work, opts, crop, params.import_points, ctx.log)
     else:
-        posed = sfm_poses(images, index, work, opts, params.min_registered_fraction, _intrinsics(cfg), ctx.log)
+        posed = sfm_poses(images, index, work, opts, params.min_registered_fraction, _intrinsics(cfg), plan, ctx.log)
     out = Outputs(ctx.output("images"), ctx.output("cameras"), ctx.output("points"), ctx.output("figures"))
     write_outputs(images, index, posed, out,
                   BoundsOptions(params.bounds_from, params.bounds_margin, params.bounds_percentile, user), ctx.log)

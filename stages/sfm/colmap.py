@@ -1,16 +1,19 @@
-"""pycolmap SfM: SIFT extraction, matching, incremental/global mapping, undistortion to pinhole.
+"""pycolmap SfM: SIFT extraction, matching, incremental/global mapping, model merging, undistortion.
 
-The feature/match database and the mapped model live in a work folder (the stage's checkpoint
-folder): pycolmap skips images whose features are in the database and pairs already matched, and a
-finished model is reloaded, so a killed run resumes without re-extracting. Camera groups: one
-pycolmap camera per group (images of one EXIF camera/size); a group with known K is a fixed PINHOLE
-camera (held constant in bundle adjustment), others use ``camera_model`` with a focal prior.
+The feature/match database and the mapped models live in a work folder (the stage's checkpoint
+folder): pycolmap skips images whose features are in the database and pairs already matched, so a
+killed run resumes without re-extracting. Camera groups: one pycolmap camera per group (images of
+one EXIF camera/size); a group with known K is a fixed PINHOLE camera (held constant in bundle
+adjustment), others use ``camera_model`` with a focal prior. Matching: exhaustive, sequential
+(video), or retrieval: a vocabulary tree built from the scene's own SIFT descriptors by pycolmap's
+``VisualIndex`` (nothing downloaded), then pycolmap's vocab-tree matcher over each image's nearest
+images; a pair graph that falls apart into groups is mended by matching across the groups.
 """
 from __future__ import annotations
 
 import logging
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -28,11 +31,25 @@ class CameraGroup:
 
 
 @dataclass(frozen=True)
+class MapperThresholds:
+    """Incremental mapper thresholds, named as in pycolmap's IncrementalMapperOptions (defaults: COLMAP's)."""
+    init_min_num_inliers: int = 100
+    init_min_tri_angle: float = 16.0
+    abs_pose_min_num_inliers: int = 30
+    abs_pose_min_inlier_ratio: float = 0.25
+    min_model_size: int = 10
+
+
+RELAXED = MapperThresholds(init_min_num_inliers=30, init_min_tri_angle=8.0, abs_pose_min_num_inliers=12,
+                           abs_pose_min_inlier_ratio=0.1, min_model_size=3)
+
+
+@dataclass(frozen=True)
 class SfmOptions:
     max_image_size: int = 1200
     max_num_features: int = 4096
     camera_model: str = "SIMPLE_RADIAL"
-    matching: str = "exhaustive"      # exhaustive | sequential
+    matching: str = "exhaustive"      # exhaustive | sequential | retrieval
     sequential_overlap: int = 10
     mapper: str = "incremental"       # incremental | global
     refine_principal_point: bool = False
@@ -41,8 +58,13 @@ class SfmOptions:
     peak_threshold: float = 0.02 / 3   # SIFT DoG threshold (COLMAP's default); lower: more features
     guided_matching: bool = False
     domain_size_pooling: bool = False
+    estimate_affine_shape: bool = False
+    first_octave: int = -1            # -1: SIFT upsamples the image 2x first (COLMAP's default); -2: 4x
+    verify_max_error: float = 4.0     # RANSAC threshold of the two-view verification, pixels
+    retrieval_neighbors: int = 30     # retrieval: images matched per image
     refine_outlier_factor: float = 2.0  # after mapping: drop points with error > this x median, re-run BA; 0: off
     refine_rounds: int = 3
+    thresholds: MapperThresholds = field(default_factory=MapperThresholds)
 
 
 @dataclass
@@ -50,8 +72,11 @@ class SfmResult:
     reconstruction: pycolmap.Reconstruction
     registered: list[str]             # image names
     unregistered: list[str]
-    model_sizes: list[int]            # registered images per model pycolmap found, largest first
+    model_sizes: list[int]            # registered images per model of the chosen try, largest first
     timings: dict[str, float]
+    attempts: list = field(default_factory=list)   # cascade.Attempt per try, in order
+    graph: list[int] = field(default_factory=list)  # image counts of the verified pair graph's groups
+    chosen: int = 0                   # index of the try whose model this is
 
 
 def _done(work: Path, step: str) -> bool:
@@ -68,7 +93,9 @@ def extract(db: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmO
     eo.max_image_size = opts.max_image_size
     eo.sift.max_num_features = opts.max_num_features
     eo.sift.peak_threshold = opts.peak_threshold
+    eo.sift.first_octave = opts.first_octave
     eo.sift.domain_size_pooling = opts.domain_size_pooling
+    eo.sift.estimate_affine_shape = opts.estimate_affine_shape
     eo.num_threads = opts.num_threads
     for g in groups:
         ro = pycolmap.ImageReaderOptions()
@@ -91,17 +118,101 @@ def _params_with_focal(model: str, f: float, sample: Path) -> str:
     return ",".join(repr(float(v)) for v in cam.params)
 
 
-def match(db: Path, opts: SfmOptions) -> None:
+def _matching_options(opts: SfmOptions) -> tuple[pycolmap.FeatureMatchingOptions, pycolmap.TwoViewGeometryOptions]:
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opts.num_threads
     mo.guided_matching = opts.guided_matching
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.max_error = opts.verify_max_error
+    return mo, vo
+
+
+def match(db: Path, opts: SfmOptions, work: Path | None = None) -> None:
+    """Match and verify image pairs into ``db`` (``work``: where retrieval keeps its vocabulary tree)."""
+    mo, vo = _matching_options(opts)
+    dev = pycolmap.Device.auto
     if opts.matching == "sequential":
         po = pycolmap.SequentialPairingOptions()
         po.overlap = opts.sequential_overlap
         po.quadratic_overlap = True  # links frames 2^k apart too: loop-ish overlap without a vocabulary tree
-        pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.auto)
+        pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, verification_options=vo, device=dev)
+    elif opts.matching == "retrieval":
+        po = pycolmap.VocabTreePairingOptions()
+        po.vocab_tree_path = str(build_vocab_tree(db, Path(work or Path(db).parent) / "vocab_tree.bin", opts.num_threads))
+        po.num_images = opts.retrieval_neighbors
+        po.num_threads = opts.num_threads
+        pycolmap.match_vocabtree(db, matching_options=mo, pairing_options=po, verification_options=vo, device=dev)
+        link_groups(db, opts)
     else:
-        pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.auto)
+        pycolmap.match_exhaustive(db, matching_options=mo, verification_options=vo, device=dev)
+
+
+def build_vocab_tree(db: Path, path: Path, num_threads: int = -1, words_per_image: int = 4,
+                     train_per_word: int = 32) -> Path:
+    """A vocabulary tree of the scene's own SIFT descriptors (pycolmap ``VisualIndex``), written to ``path``:
+    ~``words_per_image`` words per image (256..4096), 10 k-means rounds on ``train_per_word`` samples per word
+    (200 images: 1024 words from 33k descriptors)."""
+    if path.exists():
+        return path
+    d = pycolmap.Database.open(db)
+    try:
+        per = [d.read_descriptors(im.image_id).data for im in d.read_all_images()]
+    finally:
+        d.close()
+    words = int(np.clip(2 ** round(np.log2(max(1, words_per_image * len(per)))), 256, 4096))
+    rng = np.random.default_rng(0)
+    take = max(1, words * train_per_word // max(1, len(per)))
+    sample = np.concatenate([x[rng.permutation(len(x))[:take]] for x in per if len(x)]).astype(np.float32)
+    index = pycolmap.VisualIndex.create(sample.shape[1], 64)
+    bo = pycolmap.VisualIndex.BuildOptions()
+    bo.num_visual_words, bo.num_iterations, bo.num_rounds, bo.num_threads = words, 10, 1, num_threads
+    index.build(bo, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, sample))
+    tmp = path.with_suffix(".part")
+    index.write(str(tmp))
+    tmp.replace(path)
+    return path
+
+
+def verified_pairs(db: Path, min_inliers: int = 15) -> tuple[list[str], list[tuple[int, int]]]:
+    """(image names by index, verified pairs as index pairs with >= ``min_inliers`` inlier matches)."""
+    d = pycolmap.Database.open(db)
+    try:
+        ims = sorted(d.read_all_images(), key=lambda im: im.image_id)
+        pos = {im.image_id: k for k, im in enumerate(ims)}
+        pair_ids, counts = d.read_two_view_geometry_num_inliers()
+    finally:
+        d.close()
+    edges = [tuple(pos[i] for i in pycolmap.pair_id_to_image_pair(p)) for p, c in zip(pair_ids, counts) if c >= min_inliers]
+    return [im.name for im in ims], edges
+
+
+def graph_groups(n: int, edges: Sequence[tuple[int, int]]) -> list[list[int]]:
+    """Connected groups of ``n`` nodes under ``edges`` (largest first)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    _, lab = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+    return sorted((np.flatnonzero(lab == k).tolist() for k in np.unique(lab)), key=len, reverse=True)
+
+
+def link_groups(db: Path, opts: SfmOptions, per_group: int = 8, rounds: int = 3) -> None:
+    """Where retrieval left the verified pair graph in several groups, match ``per_group`` images of each
+    smaller group against as many of every other group (pycolmap's matcher on imported pairs)."""
+    mo, vo = _matching_options(opts)
+    for _ in range(rounds):
+        names, edges = verified_pairs(db)
+        groups = graph_groups(len(names), edges)
+        if len(groups) < 2:
+            return
+        rng = np.random.default_rng(len(edges))
+        picks = [[names[i] for i in rng.permutation(g)[:per_group]] for g in groups]
+        pairs = {(a, b) for k, ga in enumerate(picks) for gb in picks[k + 1:] for a in ga for b in gb}
+        path = Path(db).with_name("link_pairs.txt")
+        path.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = str(path)
+        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=vo,
+                                   device=pycolmap.Device.auto)
 
 
 def known_camera_ids(db: Path) -> set[int]:
@@ -113,7 +224,8 @@ def known_camera_ids(db: Path) -> set[int]:
         d.close()
 
 
-def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> dict[int, pycolmap.Reconstruction]:
+def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> list[pycolmap.Reconstruction]:
+    """pycolmap's incremental (with ``opts.thresholds``) or global mapper; models largest first."""
     out.mkdir(parents=True, exist_ok=True)
     fixed = known_camera_ids(db)
     if opts.mapper == "global":
@@ -124,14 +236,32 @@ def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> dict[i
         if fixed:
             go.mapper.bundle_adjustment.refine_focal_length = False
             go.mapper.bundle_adjustment.refine_extra_params = False
-        return pycolmap.global_mapping(db, image_dir, out, go)
-    io = pycolmap.IncrementalPipelineOptions()
-    io.random_seed = opts.seed
-    io.num_threads = opts.num_threads
-    io.ba_refine_principal_point = opts.refine_principal_point
-    io.constant_cameras = fixed
-    io.mapper.constant_cameras = fixed
-    return pycolmap.incremental_mapping(db, image_dir, out, io)
+        models = pycolmap.global_mapping(db, image_dir, out, go)
+        for m in models.values():
+            drop_weak_images(m)
+    else:
+        th = opts.thresholds
+        io = pycolmap.IncrementalPipelineOptions()
+        io.random_seed = opts.seed
+        io.num_threads = opts.num_threads
+        io.ba_refine_principal_point = opts.refine_principal_point
+        io.constant_cameras = fixed
+        io.mapper.constant_cameras = fixed
+        io.min_model_size = th.min_model_size
+        io.mapper.init_min_num_inliers = th.init_min_num_inliers
+        io.mapper.init_min_tri_angle = th.init_min_tri_angle
+        io.mapper.abs_pose_min_num_inliers = th.abs_pose_min_num_inliers
+        io.mapper.abs_pose_min_inlier_ratio = th.abs_pose_min_inlier_ratio
+        models = pycolmap.incremental_mapping(db, image_dir, out, io)
+    return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def _bundle_adjust(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> None:
+    bo = pycolmap.BundleAdjustmentOptions()
+    bo.print_summary = False
+    bo.refine_focal_length = bo.refine_extra_params = not fixed
+    bo.refine_principal_point = opts.refine_principal_point and not fixed
+    pycolmap.bundle_adjustment(rec, bo)
 
 
 def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
@@ -149,60 +279,92 @@ def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
         for pid in [pid for pid, p in rec.points3D.items() if p.error > thr]:
             rec.delete_point3D(pid)
             removed += 1
-        bo = pycolmap.BundleAdjustmentOptions()
-        bo.refine_focal_length = bo.refine_extra_params = not fixed
-        bo.refine_principal_point = opts.refine_principal_point and not fixed
-        pycolmap.bundle_adjustment(rec, bo)
+        _bundle_adjust(rec, opts, fixed)
     rec.update_point_3d_errors()
     return {"refine_removed_points": removed, "refine_error_before_px": float(before),
             "refine_error_after_px": float(rec.compute_mean_reprojection_error())}
 
 
-def run_sfm(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: SfmOptions,
-            log: logging.Logger = log_) -> SfmResult:
-    """Extract, match and map (each step resumable from ``work``); the largest model wins."""
-    import time
-    work.mkdir(parents=True, exist_ok=True)
-    db = work / "database.db"
-    names = [n for g in groups for n in g.names]
-    timings: dict[str, float] = {}
-    if not _done(work, "extract"):
-        t = time.perf_counter()
-        extract(db, image_dir, groups, opts)
-        _mark(work, "extract")
-        timings["extract_s"] = time.perf_counter() - t
-        log.info("features of %d images in %.1fs", len(names), timings["extract_s"])
-    if not _done(work, "match"):
-        t = time.perf_counter()
-        match(db, opts)
-        _mark(work, "match")
-        timings["match_s"] = time.perf_counter() - t
-        log.info("%s matching in %.1fs", opts.matching, timings["match_s"])
-    model_dir = work / "model"
-    if _done(work, "map") and (model_dir / "images.bin").exists():
-        rec = pycolmap.Reconstruction(str(model_dir))
-        sizes = [int(s) for s in (work / "map.done").read_text().split()[1:]] or [rec.num_reg_images()]
-    else:
-        t = time.perf_counter()
-        scratch = work / "mapping"
-        shutil.rmtree(scratch, ignore_errors=True)
-        models = map_images(db, image_dir, scratch, opts)
-        timings["map_s"] = time.perf_counter() - t
-        recs = sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
-        sizes = [r.num_reg_images() for r in recs]
-        rec = recs[0] if recs else pycolmap.Reconstruction()
-        if recs:
-            t = time.perf_counter()
-            timings.update(refine(rec, opts, bool(known_camera_ids(db))))
-            timings["refine_s"] = time.perf_counter() - t
-            shutil.rmtree(model_dir, ignore_errors=True)
-            model_dir.mkdir()
-            rec.write_binary(str(model_dir))
-        (work / "map.done").write_text("ok " + " ".join(map(str, sizes)) + "\n")
-        shutil.rmtree(scratch, ignore_errors=True)
-        log.info("%s mapping in %.1fs: models with %s images", opts.mapper, timings["map_s"], sizes or [0])
-    reg = sorted(rec.images[i].name for i in rec.reg_image_ids()) if sizes else []
-    return SfmResult(rec, reg, sorted(set(names) - set(reg)), sizes, timings)
+def drop_weak_images(rec: pycolmap.Reconstruction, min_points: int = 12) -> int:
+    """De-register images that observe fewer than ``min_points`` 3D points (the global mapper can pose an
+    image on a handful of matches; the relaxed incremental mapper needs 12 inliers); returns how many."""
+    weak = [rec.images[i].frame_id for i in rec.reg_image_ids() if rec.images[i].num_points3D < min_points]
+    for f in set(weak):
+        rec.deregister_frame(f)
+    return len(weak)
+
+
+def median_error(rec: pycolmap.Reconstruction) -> float | None:
+    """Median reprojection error of the model's points, pixels (None without points)."""
+    rec.update_point_3d_errors()
+    errs = [p.error for p in rec.points3D.values()]
+    return float(np.median(errs)) if errs else None
+
+
+def _centres(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    return {rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()}
+
+
+def merge_models(models: Sequence[pycolmap.Reconstruction], db: Path, image_dir: Path, work: Path,
+                 opts: SfmOptions, min_shared: int = 3) -> pycolmap.Reconstruction | None:
+    """Join partial models that share >= ``min_shared`` registered images into the largest: each is
+    aligned by a robust Sim(3) of the shared images' centres (pycolmap.estimate_sim3d_robust), its own
+    images are added with the aligned poses, then every point is re-triangulated (pycolmap's
+    triangulator) and the whole model bundle-adjusted. None when no model shares enough images."""
+    if len(models) < 2:
+        return None
+    poses = {im.name: im.cam_from_world() for im in (models[0].images[i] for i in models[0].reg_image_ids())}
+    cams = {im.name: models[0].cameras[im.camera_id] for im in (models[0].images[i] for i in models[0].reg_image_ids())}
+    merged, left = 0, list(models[1:])
+    while left:
+        base = {n: -(p.rotation.matrix().T @ p.translation) for n, p in poses.items()}
+        best = max(left, key=lambda r: len(set(_centres(r)) & set(base)))
+        src = _centres(best)
+        shared = sorted(set(src) & set(base))
+        left.remove(best)
+        if len(shared) < min_shared:
+            continue
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = 0.05 * float(np.ptp(np.array([base[n] for n in shared]), 0).max() or 1.0)
+        sim = pycolmap.estimate_sim3d_robust(np.array([src[n] for n in shared]), np.array([base[n] for n in shared]), ro)
+        if sim is None or sim["num_inliers"] < min_shared:
+            continue
+        best.transform(sim["tgt_from_src"])
+        for i in best.reg_image_ids():
+            im = best.images[i]
+            if im.name not in poses:
+                poses[im.name], cams[im.name] = im.cam_from_world(), best.cameras[im.camera_id]
+        merged += 1
+    if not merged:
+        return None
+    rec = posed_reconstruction(db, {n: np.vstack([p.matrix(), [0, 0, 0, 1]]) for n, p in poses.items()}, cams)
+    rec = triangulate(rec, db, image_dir, work, opts)
+    _bundle_adjust(rec, opts, bool(known_camera_ids(db)))
+    drop_weak_images(rec)
+    return rec
+
+
+def posed_reconstruction(db: Path, poses: dict[str, np.ndarray],
+                         cams: dict[str, pycolmap.Camera] | None = None) -> pycolmap.Reconstruction:
+    """A reconstruction of the database's images named in ``poses`` (cam_from_world 4x4) without points;
+    ``cams``: intrinsics per image name (else the database's camera)."""
+    d = pycolmap.Database.open(db)
+    rec = pycolmap.Reconstruction()
+    try:
+        for img in d.read_all_images():
+            if img.name not in poses:
+                continue
+            if not rec.exists_camera(img.camera_id):
+                cam = d.read_camera(img.camera_id)
+                if cams and img.name in cams:
+                    cam.params = cams[img.name].params
+                rec.add_camera_with_trivial_rig(cam)
+            kp = np.asarray(d.read_keypoints(img.image_id), dtype=np.float64)[:, :2]
+            im = pycolmap.Image(name=img.name, camera_id=img.camera_id, image_id=img.image_id, keypoints=kp)
+            rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(np.asarray(poses[img.name], dtype=np.float64)[:3, :4]))
+    finally:
+        d.close()
+    return rec
 
 
 # -- undistortion -------------------------------------------------------------------------------
@@ -252,22 +414,16 @@ def triangulate_known(image_dir: Path, names: Sequence[str], cams: Sequence[pyco
                                       reader_options=ro, extraction_options=eo, device=pycolmap.Device.auto)
         _mark(work, "extract")
     if not _done(work, "match"):
-        match(db, opts)
+        match(db, opts, work)
         _mark(work, "match")
-    d = pycolmap.Database.open(db)
-    rec = pycolmap.Reconstruction()
-    try:
-        pose = dict(zip(names, cam_from_world))
-        for img in d.read_all_images():
-            cam = d.read_camera(img.camera_id)
-            rec.add_camera_with_trivial_rig(cam)
-            kp = np.asarray(d.read_keypoints(img.image_id), dtype=np.float64)[:, :2]
-            im = pycolmap.Image(name=img.name, camera_id=img.camera_id, image_id=img.image_id, keypoints=kp)
-            rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(np.asarray(pose[img.name], dtype=np.float64)[:3, :4]))
-    finally:
-        d.close()
+    return triangulate(posed_reconstruction(db, dict(zip(names, cam_from_world))), db, image_dir, work, opts)
+
+
+def triangulate(rec: pycolmap.Reconstruction, db: Path, image_dir: Path, work: Path,
+                opts: SfmOptions) -> pycolmap.Reconstruction:
+    """Points for the posed images of ``rec`` by pycolmap's triangulator (poses held fixed)."""
     out = work / "triangulated"
-    out.mkdir(exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     io = pycolmap.IncrementalPipelineOptions()
     io.num_threads = opts.num_threads
     return pycolmap.triangulate_points(rec, db, image_dir, out, options=io)

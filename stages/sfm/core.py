@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ from stages.common import camera_formats as cf
 from stages.common.cameras import Camera, write_camera_set
 from stages.common.io import read_index, write_image_set, write_json, write_ply
 
-from . import colmap
+from . import cascade, colmap
 from .figures import write_figures
 from .normalize import compute_bounds
 
@@ -91,26 +91,23 @@ def check_images(images: Path, min_images: int = 3) -> dict:
 
 
 def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, min_fraction: float,
-              intrinsics: np.ndarray | None = None, log: logging.Logger = log_) -> Posed:
-    """pycolmap SfM; raises StageInputError (one line) when too few images register."""
-    groups = camera_groups(index, intrinsics)
-    res = colmap.run_sfm(Path(images), groups, work, opts, log)
+              intrinsics: np.ndarray | None = None, plan: cascade.Plan = cascade.Plan(),
+              log: logging.Logger = log_) -> Posed:
+    """pycolmap SfM through the cascade; raises StageInputError (one line) when too few images register."""
+    res = cascade.run_cascade(Path(images), camera_groups(index, intrinsics), work, opts, plan, log)
     n, k = len(index["images"]), len(res.registered)
+    tried = f"after {len(res.attempts)} tries ({cascade.tries_summary(res)})"
     if k < 3 or k < min_fraction * n:
-        others = f" (pycolmap found {len(res.model_sizes)} separate models of {res.model_sizes} images: the photos " \
-                 "may show unrelated scenes)" if len(res.model_sizes) > 1 else ""
         raise StageInputError(
-            f"sfm: only {k} of {n} images registered{others}, need at least 3 and {min_fraction:.0%}; "
-            "take more overlapping photos of one textured scene from varied viewpoints (not identical shots), "
-            "or lower sfm.min_registered_fraction, or try matching: exhaustive / a larger max_image_size")
+            f"sfm: only {k} of {n} images registered {tried}, need at least 3 and {min_fraction:.0%}: "
+            f"{cascade.failure_reason(res, opts.matching, opts.retrieval_neighbors)}; or lower sfm.min_registered_fraction")
     sizes = sorted(res.model_sizes, reverse=True)
-    if len(sizes) > 1 and sizes[1] >= 3 and sizes[1] >= 0.5 * sizes[0] and min_fraction >= 0.5:
+    if len(sizes) > 1 and sizes[1] >= 3 and sizes[1] >= 0.5 * sizes[0] and min_fraction >= 0.5 and k < 0.9 * n:
         # e.g. [3, 3]: two unrelated photo sets; keeping one model would silently drop half the photos
         raise StageInputError(
-            f"sfm: only {k} of {n} images registered in one model: the photos form {len(sizes)} separate models of "
-            f"{sizes} images that share no matches (unrelated scenes, or groups without overlap); put one scene per "
-            "scenes/NAME/images/ folder, add photos that link the groups, or set sfm.min_registered_fraction "
-            "below 0.5 to keep the largest model")
+            f"sfm: only {k} of {n} images registered in one model {tried}: the best try left {len(sizes)} models of "
+            f"{sizes} images; {cascade.failure_reason(res, opts.matching, opts.retrieval_neighbors)}; or set "
+            "sfm.min_registered_fraction below 0.5 to keep the largest model")
     rec = res.reconstruction
     by_name = {e["file"]: e["id"] for e in index["images"]}
     entries = {}
@@ -123,7 +120,8 @@ def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, mi
     stats = {"registered": k, "images": n, "model_sizes": res.model_sizes, "points": len(pts),
              "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
              "mean_track_length": float(rec.compute_mean_track_length()) if pts else 0.0,
-             "options": opts.__dict__, **res.timings}
+             "options": asdict(opts), "attempts": [asdict(a) for a in res.attempts],
+             "chosen_try": res.attempts[res.chosen].step, "pair_graph_groups": res.graph, **res.timings}
     return Posed(entries, sorted(by_name[nm] for nm in res.unregistered),
                  np.array([p.xyz for p in pts]).reshape(-1, 3), np.array([p.color for p in pts], np.uint8).reshape(-1, 3),
                  np.array([p.track.length() for p in pts], np.int32), stats, "sfm")

@@ -1,0 +1,181 @@
+"""Benchmark of the sfm stage against reference cameras, and its wall time against bare pycolmap.
+
+``python -m bench.sfm SET [--max-side N] [--bare] [--repeat R] [--param key=value ...]``, SET one of
+``fox_instant_ngp``, ``strecha_fountain_p11`` (real photos from $BENCH_DATA, default ../shared/data)
+or ``demo`` (the built-in vase, 40 views at 256 px, rendered with its exact cameras). It builds an
+ingest-like image_set, runs the stage, aligns its cameras to the reference (Sim(3) on centres) and
+prints one JSON line: registered count, the cascade's tries, mean reprojection error, median
+rotation / centre error, stage wall time, and with ``--bare`` the wall time of plain pycolmap
+(extract + match + incremental map + undistort) on the same images and options. ``--repeat R`` runs
+stage and bare R times each, alternating, and reports the ratio of the median times (the machine is
+shared, so single times are noisy).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from bench.run import DATA
+
+REFERENCE = {"fox_instant_ngp": "transforms.json", "strecha_fountain_p11": "cameras.json", "demo": None}
+
+
+def make_image_set(folder: Path, files: list[Path], max_side: int | None = None) -> dict:
+    """An ingest-like image_set (8-bit RGB PNG, ids = file stems), longest side <= max_side."""
+    import cv2
+    from stages.common.camera_formats import id_from_name
+    from stages.common.io import write_image_set
+    ims = []
+    for f in files:
+        im = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
+        if max_side and max(im.shape[:2]) > max_side:
+            s = max_side / max(im.shape[:2])
+            im = cv2.resize(im, (round(im.shape[1] * s), round(im.shape[0] * s)), interpolation=cv2.INTER_AREA)
+        ims.append(im)
+    return write_image_set(folder, [id_from_name(f.name) for f in files], ims)
+
+
+def synthetic_image_set(folder: Path, obj: str = "vase", views: int = 40, resolution: int = 256, seed: int = 0,
+                        **kw) -> tuple[dict, dict]:
+    """(image_set index with the renderer's K per image, GT cameras by id) of a built-in object."""
+    from stages.common.cameras import Camera
+    from stages.common.io import write_image_set, write_json
+    from stages.ingest.synthetic import render_synthetic
+    sc = render_synthetic(obj, views=views, resolution=resolution, seed=seed, **kw)
+    idx = write_image_set(folder, sc.ids, list(sc.images))
+    idx["images"] = [dict(e, K=sc.K.tolist()) for e in idx["images"]]
+    write_json(folder / "index.json", idx)
+    return idx, {i: Camera(i, resolution, resolution, sc.K, M) for i, M in zip(sc.ids, sc.cam_from_world)}
+
+
+def pose_errors(cams, gt: dict) -> dict:
+    """Median rotation (deg) and centre error (absolute and / camera spread) after Sim(3) alignment."""
+    from stages.common.align import robust_umeyama, rotation_error_deg
+    ce = np.array([c.center for c in cams])
+    cg = np.array([np.linalg.inv(gt[c.id].cam_from_world)[:3, 3] for c in cams])
+    s, R, t, _ = robust_umeyama(ce, cg)
+    rot = [rotation_error_deg(c.cam_from_world[:3, :3] @ R.T, gt[c.id].cam_from_world[:3, :3]) for c in cams]
+    cen = np.linalg.norm(s * ce @ R.T + t - cg, axis=1)
+    spread = float(np.linalg.norm(cg - cg.mean(0), axis=1).max())
+    return {"median_rot_deg": float(np.median(rot)), "max_rot_deg": float(np.max(rot)),
+            "median_centre_err": float(np.median(cen)), "median_centre_err_of_spread": float(np.median(cen) / spread)}
+
+
+def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p, K: np.ndarray | None = None) -> float:
+    """Wall seconds of plain pycolmap with the stage's SIFT options (size, features, DoG threshold; one
+    shared camera: PINHOLE fixed to ``K`` when given, as the stage does for known intrinsics; no stage
+    code): extract, exhaustive matching, incremental mapping, undistortion."""
+    import cv2
+    import pycolmap
+    work.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    db = work / "bare.db"
+    small = min(max(cv2.imread(str(image_dir / names[0])).shape[:2]), p.max_image_size) <= 640
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.max_image_size, eo.sift.max_num_features, eo.num_threads = p.max_image_size, p.max_num_features, p.num_threads
+    eo.sift.peak_threshold = p.peak_threshold or (0.002 if small else 0.02 / 3)
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = "SIMPLE_RADIAL" if p.camera_model == "auto" else p.camera_model
+    if K is not None:
+        ro.camera_model, ro.camera_params = "PINHOLE", ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=ro, extraction_options=eo)
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = p.num_threads
+    pycolmap.match_exhaustive(db, matching_options=mo)
+    io = pycolmap.IncrementalPipelineOptions()
+    io.random_seed, io.num_threads, io.ba_refine_principal_point = p.seed, p.num_threads, p.refine_principal_point
+    if K is not None:
+        io.constant_cameras = io.mapper.constant_cameras = {1}
+    (work / "bare_sparse").mkdir()
+    models = pycolmap.incremental_mapping(db, image_dir, work / "bare_sparse", io)
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    (work / "bare_model").mkdir()
+    best.write_binary(str(work / "bare_model"))
+    pycolmap.undistort_images(work / "bare_undistorted", work / "bare_model", image_dir)
+    return time.perf_counter() - t
+
+
+def _params(overrides: dict):
+    import stages.sfm as sfm
+    types = {f.name: f.type for f in fields(sfm.Params)}
+    kw = {}
+    for k, v in overrides.items():
+        d = getattr(sfm.Params(), k)
+        kw[k] = (v.lower() == "true" if types[k] in (bool, "bool") else tuple(v.split(",")) if isinstance(d, tuple)
+                 else type(d)(v))
+    return sfm.Params(**kw), kw
+
+
+def run_stage(tmp: Path, images: Path, params) -> tuple[float, list, dict]:
+    """(wall seconds, cameras, camera_set index) of the sfm stage on an image_set folder."""
+    import stages.sfm as sfm
+    from runner.context import StageContext
+    from stages.common.cameras import read_camera_set
+    ctx = StageContext.for_test(tmp, inputs={"images": images, "scene": tmp}, outputs=["images", "cameras", "points", "figures"])
+    t = time.perf_counter()
+    sfm.run(ctx, params)
+    wall = time.perf_counter() - t
+    cams, _, cidx = read_camera_set(tmp / "out" / "cameras")
+    return wall, cams, cidx
+
+
+def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_root: Path = DATA,
+          bare_only: bool = False, repeat: int = 1) -> dict:
+    from stages.common.camera_formats import load_cameras
+    params, kw = _params(overrides)
+    with tempfile.TemporaryDirectory(prefix="sfm_bench_") as tmp:
+        tmp = Path(tmp)
+        if REFERENCE[name] is None:
+            idx, gt = synthetic_image_set(tmp / "in")
+            K = np.asarray(idx["images"][0]["K"])
+        else:
+            root = data_root / name
+            files = sorted(p for p in (root / "images").iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+            idx, K = make_image_set(tmp / "in", files, max_side), None
+            gt = {c.id: c for c in load_cameras(root / REFERENCE[name])}
+        names = [e["file"] for e in idx["images"]]
+        if bare_only:
+            return {"set": name, "params": kw, "bare_pycolmap_wall_s": bare_pycolmap(tmp / "in", names, tmp / "b0", params, K)}
+        walls, bares = [], []
+        for r in range(repeat):
+            wall, cams, cidx = run_stage(tmp / f"s{r}", tmp / "in", params)
+            walls.append(wall)
+            if bare:
+                bares.append(bare_pycolmap(tmp / "in", names, tmp / f"b{r}", params, K))
+        st = cidx["stats"]
+        out = {"set": name, "images": len(names), "image_size": [idx["images"][0]["width"], idx["images"][0]["height"]],
+               "params": kw, "registered": len(cams), "unregistered": cidx["unregistered"],
+               "tries": [(a["step"], a["registered"], a["seconds"]) for a in st["attempts"]],
+               "mean_reprojection_error_px": st["mean_reprojection_error_px"], "points": st["points"],
+               "bounds": cidx["bounds"], "stage_wall_s": walls, "step_s": {k: v for k, v in st.items() if k.endswith("_s")},
+               **pose_errors(cams, gt)}
+        if bare:
+            out["bare_pycolmap_wall_s"] = bares
+            out["time_vs_bare"] = statistics.median(walls) / statistics.median(bares)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("set", choices=sorted(REFERENCE))
+    ap.add_argument("--max-side", type=int, default=None, help="downscale the photos first (ingest's max_size)")
+    ap.add_argument("--bare", action="store_true", help="also time bare pycolmap on the same images/options")
+    ap.add_argument("--bare-only", action="store_true", help="time only bare pycolmap")
+    ap.add_argument("--repeat", type=int, default=1, help="stage and bare runs each, alternating")
+    ap.add_argument("--param", action="append", default=[], help="sfm Params override key=value")
+    ap.add_argument("--data", type=Path, default=DATA)
+    a = ap.parse_args(argv)
+    res = bench(a.set, a.max_side, a.bare, dict(kv.split("=", 1) for kv in a.param), a.data, a.bare_only, a.repeat)
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

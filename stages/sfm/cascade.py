@@ -1,0 +1,281 @@
+"""The SfM cascade: try harder before failing, one logged try per step, stop at the first good model.
+
+Steps (``Params.cascade`` picks and orders them; each reuses what an earlier one built):
+- ``first``: the stage's own options (what bare pycolmap would do, plus the stage's SIFT threshold);
+- ``wider``: with retrieval or sequential matching only, twice the neighbours per image (pycolmap
+  matches only the new pairs), so a pair graph cut by the matching scheme is mended before blaming photos;
+- ``relaxed``: the incremental mapper with relaxed initial-pair and absolute-pose thresholds
+  (``colmap.RELAXED``);
+- ``tuned``: SIFT tuned for small images (first octave upsampled 4x on images <= 640 px,
+  domain-size pooling, affine shape, >= 8192 features) with guided matching and a 1.5 px
+  verification threshold on small images, in a second database; ``tuned_relaxed``: the same with
+  the relaxed thresholds;
+- ``global``: pycolmap's global mapper (GLOMAP) on the latest database;
+- ``merge``: partial models of one try that share >= 3 images, joined into one (``colmap.merge_models``).
+
+A try that registers ``ceil(target_fraction x images)`` images ends the cascade; otherwise the try
+with the most registered images wins. The chosen model is then outlier-filtered and bundle-adjusted
+(``colmap.refine``), and images left observing fewer than 12 points are de-registered (a global-mapper
+or merged model can pose an image on a handful of matches). Every try is an ``Attempt`` record (registered count, model sizes, median
+reprojection error, seconds), logged as it finishes, stored in the camera_set's stats and named in
+the failure message. Tries and their models are checkpointed in the work folder, so a killed run
+resumes after the last finished try.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+import pycolmap
+
+from . import colmap
+from .colmap import RELAXED, CameraGroup, SfmOptions, SfmResult
+
+log_ = logging.getLogger("stage.sfm")
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str
+    what: str                          # one phrase for the log and the error message
+    database: str = "base"             # base | tuned: which feature/match database it maps
+    mapper: str | None = None          # None: the stage's mapper; incremental | global
+    relaxed: bool = False              # relaxed incremental-mapper thresholds
+    widen: bool = False                # twice the retrieval/sequential neighbours first
+    merge: bool = False                # merge the partial models of an earlier try
+
+
+STEPS: dict[str, Step] = {s.name: s for s in (
+    Step("first", "the stage's options"),
+    Step("wider", "twice the matching neighbours", widen=True),
+    Step("relaxed", "relaxed init/abs-pose thresholds", mapper="incremental", relaxed=True),
+    Step("tuned", "small-image SIFT + guided matching", database="tuned", mapper="incremental"),
+    Step("tuned_relaxed", "small-image SIFT, relaxed thresholds", database="tuned", mapper="incremental", relaxed=True),
+    Step("global", "global mapper (GLOMAP)", database="latest", mapper="global"),
+    Step("merge", "partial models merged where they share images", merge=True),
+)}
+DEFAULT_CASCADE = ("first", "wider", "relaxed", "tuned", "tuned_relaxed", "global", "merge")
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One try of the cascade and what it gave."""
+    step: str
+    what: str
+    registered: int                    # images in the try's largest (or merged) model
+    images: int
+    model_sizes: tuple[int, ...]       # registered images per model, largest first
+    median_error_px: float | None      # median reprojection error of that model's points
+    seconds: float
+    skipped: str = ""                  # why the step did not run ("" when it ran)
+
+    def line(self) -> str:
+        if self.skipped:
+            return f"sfm try {self.step}: skipped ({self.skipped})"
+        parts = f" in models of {list(self.model_sizes)}" if len(self.model_sizes) > 1 else ""
+        err = "" if self.median_error_px is None else f", median reprojection error {self.median_error_px:.2f} px"
+        return f"sfm try {self.step} ({self.what}): {self.registered} of {self.images} registered{parts}{err}, " \
+               f"{self.seconds:.1f} s"
+
+    def short(self) -> str:
+        return f"{self.step} skipped" if self.skipped else f"{self.step} {self.registered}"
+
+
+@dataclass(frozen=True)
+class Plan:
+    steps: tuple[str, ...] = DEFAULT_CASCADE
+    target_fraction: float = 0.95      # a try registering this share of the images ends the cascade
+    small_images: bool = False         # images <= 640 px: the tuned SIFT upsamples 4x and verifies at 1.5 px
+
+
+def check_steps(steps: Sequence[str]) -> tuple[str, ...]:
+    """The cascade's step names, checked; raises ValueError naming the unknown one."""
+    bad = [s for s in steps if s not in STEPS]
+    if bad or not steps:
+        raise ValueError(f"unknown step {bad[0]!r}" if bad else "no steps")
+    return tuple(steps)
+
+
+def step_options(step: Step, opts: SfmOptions, small: bool, latest: SfmOptions | None = None) -> SfmOptions:
+    """The options one step runs with: the stage's (or, for ``database: latest``, those the latest
+    database was built with), changed where the step says."""
+    if step.database == "latest" and latest is not None:
+        opts = latest
+    if step.database == "tuned":
+        opts = replace(opts, first_octave=-2 if small else opts.first_octave, domain_size_pooling=True,
+                       estimate_affine_shape=True, max_num_features=max(8192, opts.max_num_features),
+                       guided_matching=True, verify_max_error=1.5 if small else opts.verify_max_error)
+    if step.widen or step.database == "tuned":
+        opts = replace(opts, retrieval_neighbors=2 * opts.retrieval_neighbors,
+                       sequential_overlap=2 * opts.sequential_overlap)
+    if step.relaxed:
+        opts = replace(opts, thresholds=RELAXED)
+    return replace(opts, mapper=step.mapper or opts.mapper)
+
+
+def _database(folder: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmOptions, marker: str,
+              timings: dict, log: logging.Logger) -> Path:
+    """Features and matches in ``folder/database.db`` (resumable: ``*.done`` markers)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    db = folder / "database.db"
+    if not colmap._done(folder, "extract"):
+        t = time.perf_counter()
+        colmap.extract(db, image_dir, groups, opts)
+        colmap._mark(folder, "extract")
+        timings[f"{marker}extract_s"] = time.perf_counter() - t
+        log.info("features of %d images in %.1fs", sum(len(g.names) for g in groups), timings[f"{marker}extract_s"])
+    done = f"match_{opts.matching}_{opts.retrieval_neighbors}_{opts.sequential_overlap}"
+    if not colmap._done(folder, "match") or (opts.matching != "exhaustive" and not colmap._done(folder, done)):
+        t = time.perf_counter()
+        colmap.match(db, opts, folder)
+        colmap._mark(folder, "match")
+        colmap._mark(folder, done)
+        timings[f"{marker}match_s"] = timings.get(f"{marker}match_s", 0.0) + time.perf_counter() - t
+        log.info("%s matching in %.1fs", opts.matching, time.perf_counter() - t)
+    return db
+
+
+def _save(folder: Path, att: Attempt, models: Sequence[pycolmap.Reconstruction], db: Path) -> None:
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    for k, m in enumerate(models):
+        (folder / "models" / str(k)).mkdir(parents=True)
+        m.write_binary(str(folder / "models" / str(k)))
+    (folder / "attempt.json").write_text(json.dumps({**asdict(att), "database": str(db)}) + "\n")
+
+
+def _load(folder: Path) -> tuple[Attempt, list[pycolmap.Reconstruction], Path] | None:
+    f = folder / "attempt.json"
+    if not f.exists():
+        return None
+    d = json.loads(f.read_text())
+    db = Path(d.pop("database"))
+    att = Attempt(**{**d, "model_sizes": tuple(d["model_sizes"])})
+    n = len(list((folder / "models").glob("*"))) if (folder / "models").exists() else 0
+    return att, [pycolmap.Reconstruction(str(folder / "models" / str(k))) for k in range(n)], db
+
+
+def _run_step(step: Step, opts: SfmOptions, db: Path, image_dir: Path, work: Path,
+              earlier: list[tuple[Attempt, list, Path]]) -> tuple[list[pycolmap.Reconstruction], str]:
+    """(models largest first, why skipped or "")."""
+    if step.merge:
+        multi = [(a, ms, d) for a, ms, d in earlier if len(ms) > 1]
+        if not multi:
+            return [], "no try left several partial models"
+        a, ms, d = max(multi, key=lambda x: len({ms_.images[i].name for ms_ in x[1] for i in ms_.reg_image_ids()}))
+        merged = colmap.merge_models([pycolmap.Reconstruction(m) for m in ms], d, image_dir, work / "merge", opts)
+        return ([merged], "") if merged is not None else ([], f"the models of try {a.step} share < 3 images")
+    if step.widen and opts.matching == "exhaustive":
+        return [], "matching is exhaustive already"
+    scratch = work / "mapping"
+    shutil.rmtree(scratch, ignore_errors=True)
+    models = colmap.map_images(db, image_dir, scratch, opts)
+    shutil.rmtree(scratch, ignore_errors=True)
+    return models, ""
+
+
+def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: SfmOptions,
+                plan: Plan = Plan(), log: logging.Logger = log_) -> SfmResult:
+    """Run the plan's steps until one registers the target share; refine and return the best model."""
+    work.mkdir(parents=True, exist_ok=True)
+    names = [n for g in groups for n in g.names]
+    need = max(3, math.ceil(plan.target_fraction * len(names)))
+    if (work / "cascade.json").exists() and (work / "model" / "images.bin").exists():
+        return _resume(work, names)
+    timings: dict[str, float] = {}
+    tries: list[tuple[Attempt, list, Path]] = []
+    db, latest = work / "database.db", None
+    for k, name in enumerate(plan.steps):
+        step = STEPS[name]
+        folder = work / "tries" / f"{k:02d}_{name}"
+        o = step_options(step, opts, plan.small_images, latest)
+        maps = not step.merge and not (step.widen and o.matching == "exhaustive")
+        if maps:
+            where = work / "tuned" if step.database == "tuned" else (db.parent if step.database == "latest" else work)
+            latest = replace(o, mapper=opts.mapper, thresholds=opts.thresholds)
+        done = _load(folder)
+        if done is None:
+            t = time.perf_counter()
+            if maps:
+                db = _database(where, image_dir, groups, o, "tuned_" if where.name == "tuned" else "", timings, log)
+            models, skipped = _run_step(step, o, db, image_dir, work, tries)
+            top = models[0] if models else None
+            att = Attempt(name, step.what, top.num_reg_images() if top else 0, len(names),
+                          tuple(m.num_reg_images() for m in models), colmap.median_error(top) if top else None,
+                          round(time.perf_counter() - t, 2), skipped)
+            _save(folder, att, models, db)
+            done = (att, models, db)
+        db = done[2]
+        tries.append(done)
+        log.info(done[0].line())
+        if done[0].registered >= need:
+            break
+    return _finish(work, names, tries, opts, timings)
+
+
+def _finish(work: Path, names: list[str], tries: list[tuple[Attempt, list, Path]], opts: SfmOptions,
+            timings: dict) -> SfmResult:
+    """Refine the best try's model, checkpoint it as ``work/model`` and return the result."""
+    best = max(range(len(tries)), key=lambda k: (tries[k][0].registered, -k))
+    att, models, db = tries[best]
+    rec = models[0] if models else pycolmap.Reconstruction()
+    if models:
+        t = time.perf_counter()
+        timings.update(colmap.refine(rec, opts, bool(colmap.known_camera_ids(db))))
+        timings["refine_dropped_images"] = colmap.drop_weak_images(rec)
+        timings["refine_s"] = time.perf_counter() - t
+    timings["cascade_s"] = sum(a.seconds for a, _, _ in tries)
+    shutil.rmtree(work / "model", ignore_errors=True)
+    (work / "model").mkdir()
+    rec.write_binary(str(work / "model"))
+    graph = []  # the verified pair graph's groups, for the failure message; not needed when all registered
+    if att.registered < len(names) and db.exists():
+        names_db, edges = colmap.verified_pairs(db)
+        graph = [len(g) for g in colmap.graph_groups(len(names_db), edges)]
+    (work / "cascade.json").write_text(json.dumps({"attempts": [asdict(a) for a, _, _ in tries], "chosen": best,
+                                                   "graph": graph, "timings": timings}) + "\n")
+    return _result(rec, names, [a for a, _, _ in tries], best, graph, timings)
+
+
+def _resume(work: Path, names: list[str]) -> SfmResult:
+    d = json.loads((work / "cascade.json").read_text())
+    atts = [Attempt(**{**a, "model_sizes": tuple(a["model_sizes"])}) for a in d["attempts"]]
+    keep = {k: v for k, v in d["timings"].items() if not k.endswith(("extract_s", "match_s"))}
+    return _result(pycolmap.Reconstruction(str(work / "model")), names, atts, d["chosen"], d["graph"], keep)
+
+
+def _result(rec: pycolmap.Reconstruction, names: list[str], atts: list[Attempt], chosen: int, graph: list[int],
+            timings: dict) -> SfmResult:
+    reg = sorted(rec.images[i].name for i in rec.reg_image_ids())
+    return SfmResult(rec, reg, sorted(set(names) - set(reg)), list(atts[chosen].model_sizes), timings, atts, graph,
+                     chosen)
+
+
+def failure_reason(res: SfmResult, matching: str, neighbors: int) -> str:
+    """Why the images did not come together, from the verified pair graph: the photos (exhaustive
+    matching found no link between the groups), the matching scheme (it never compared them), or the mapper."""
+    groups = [g for g in res.graph if g > 0]
+    if groups and max(groups) == 1:
+        return ("no image pair has 15 verified matches: take more overlapping photos of one textured scene from "
+                "varied viewpoints (not identical shots), or give a larger max_image_size")
+    if len(groups) > 1 and matching == "exhaustive":
+        return (f"the matched pairs form {len(groups)} groups of {groups} images with no matches between them "
+                "(unrelated scenes, or groups without overlap); put one scene per scenes/NAME/images/ folder or add "
+                "photos that link the groups")
+    if len(groups) > 1:
+        how = f"{neighbors} nearest images each" if matching == "retrieval" else "neighbouring frames"
+        return (f"{matching} matching ({how}) left the pair graph in {len(groups)} groups of {groups} images; "
+                "set sfm.matching: exhaustive or raise sfm.retrieval_neighbors")
+    return ("the images are linked by matches but the mapper could not chain them (wide baselines, little texture "
+            "or small images); take more overlapping photos from closer viewpoints or give a larger max_image_size")
+
+
+def tries_summary(res: SfmResult) -> str:
+    """``first 2, relaxed 4, ...``: what each try registered."""
+    return ", ".join(a.short() for a in res.attempts)
