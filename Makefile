@@ -11,7 +11,7 @@ EXECUTOR ?= local
 PROFILE ?=
 PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE),)
 
-.PHONY: scene stage status explain batch test test-all bench bench-quick soak clean list venv check-name
+.PHONY: scene stage status explain batch compare test test-all bench bench-quick soak clean list venv check-name
 
 venv: $(VENV)
 $(VENV): requirements.txt
@@ -43,6 +43,10 @@ batch: $(VENV)                     ## make batch SCENES="a b c" EXECUTOR=dask
 	@[[ -n "$(SCENES)" ]] || { echo "error: give SCENES=\"a b c\""; exit 2; }
 	@for s in $(SCENES); do [[ "$$s" =~ ^[A-Za-z0-9_-]+$$ ]] || { echo "error: scene name '$$s' must be letters, digits, '-' or '_'"; exit 2; }; done
 	$(PY) -m runner run $(SCENES) $(PROFILE_ARG) --executor $(EXECUTOR)
+
+compare: $(VENV)                   ## make compare NAME=a,b: two runs' 3D views side by side (same camera, same error scale)
+	@[[ "$(NAME)" =~ ^[A-Za-z0-9_-]+(,[A-Za-z0-9_-]+)+$$ ]] || { echo "error: give NAME=a,b (two or more run names, comma-separated)"; exit 2; }
+	$(PY) -m stages.report.compare $(NAME)
 
 test: $(VENV)                      ## the fast test suite (CPU only)
 	$(PY) -m pytest -q -x --durations=15

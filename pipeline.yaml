@@ -75,8 +75,9 @@ stages:
 
   report:
     run: stages.report
-    description: one self-contained HTML page with inputs, figures, mesh renders, metrics and stage table
+    description: one self-contained HTML page with inputs, an interactive 3D view, figures, mesh renders, metrics and stage table
     inputs: {images: ingest.images, gt: ingest.gt, metrics: "evaluate.metrics?", mesh: "mesh.mesh?", cameras: "sfm.cameras?",
+             points: "sfm.points?", sdf: "sdf.model?",
              fig_ingest: "ingest.figures?", fig_sfm: "sfm.figures?", fig_masks: "masks.figures?",
              fig_depth: "depth.figures?", fig_wavelet_ae: "wavelet_ae.figures?", fig_sdf: "sdf.figures?",
              fig_mesh: "mesh.figures?", fig_evaluate: "evaluate.figures?"}

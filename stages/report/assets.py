@@ -11,6 +11,8 @@ import numpy as np
 from stages.common.io import read_index, read_json, read_ply, read_rgb, write_rgb
 from stages.common.render import orbit_views, render_normals, up_from_cameras
 
+from .view3d import read_mesh
+
 
 def thumbnails(images_dir: Path, assets: Path, max_count: int, size: int) -> list[dict]:
     """Downscaled copies of up to ``max_count`` input images (evenly picked) -> [{file, id}]."""
@@ -49,23 +51,12 @@ def copy_figures(stage: str, fig_dir: Path, assets: Path) -> list[dict]:
     return out
 
 
-def _mesh(folder: Path, name: str | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    if name is None:
-        idx = read_index(folder)
-        name = idx.get("file", "mesh.ply")
-    p = Path(folder) / name
-    if not p.is_file():
-        return None
-    v, f, _ = read_ply(p)
-    return (v, f) if f is not None and len(f) else None
-
-
 def mesh_renders(assets: Path, mesh_dir: Path | None, gt_dir: Path | None, gt_from_rec: np.ndarray | None,
                  n_views: int, size: int, mode: str, cameras_dir: Path | None = None) -> list[dict]:
     """Render the reconstruction (mapped into the GT frame when ``gt_from_rec`` is known) and the
     GT mesh from the same ``n_views`` orbit views -> [{"file", "gt_file"|None, "view"}]. 'Up' comes
     from the GT cameras, else from a camera_set (``cameras_dir``), else +z."""
-    rec = _mesh(mesh_dir) if mesh_dir is not None else None
+    rec = read_mesh(mesh_dir) if mesh_dir is not None else None
     gt = None
     up = None
     if cameras_dir is not None:
@@ -73,7 +64,7 @@ def mesh_renders(assets: Path, mesh_dir: Path | None, gt_dir: Path | None, gt_fr
     if gt_dir is not None:
         gi = read_index(gt_dir)
         if gi.get("available") and gi.get("mesh"):
-            gt = _mesh(gt_dir, gi["mesh"])
+            gt = read_mesh(gt_dir, gi["mesh"])
         if gi.get("available") and gi.get("cameras"):
             cams = read_json(Path(gt_dir) / gi["cameras"])["cameras"]
             up = up_from_cameras([np.array(c["cam_from_world"]) for c in cams])

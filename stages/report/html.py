@@ -1,8 +1,11 @@
-"""The report page: plain HTML + inline CSS, relative asset paths, no scripts, everything escaped."""
+"""The report page: plain HTML + inline CSS, relative asset paths, everything escaped; the one script
+is the 3D view's fragment (plotly.js embedded, see plot3d.py)."""
 from __future__ import annotations
 
 import datetime as _dt
 from html import escape
+
+from .view3d import ViewData
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:24px;color:#222;max-width:1400px}
@@ -13,6 +16,7 @@ figure img{display:block;max-width:100%;height:auto}figcaption{font-size:.85em;c
 .thumb img{height:110px;width:auto}.pair{display:flex;gap:4px}.pair img{width:300px}
 table{border-collapse:collapse;font-size:.9em}td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
 th{background:#f3f3f3}td.num{text-align:right;font-variant-numeric:tabular-nums}
+.view3d{border:1px solid #e5e5e5;border-radius:4px;margin-bottom:6px}
 .state-done{color:#187a2f}.state-failed{color:#b00020}.state-stale{color:#a66a00}.muted{color:#888}
 """
 
@@ -89,16 +93,62 @@ def stage_table(receipts: dict) -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
+def view3d_caption(v: ViewData) -> str:
+    """What the 3D view shows, in a sentence or three."""
+    bits = []
+    if v.mesh is not None:
+        bits.append(f"reconstruction: {len(v.mesh.faces):,} of {v.mesh.source_faces:,} faces (quadric decimation)")
+    if v.gt is not None:
+        bits.append(f"ground truth: {len(v.gt.faces):,} of {v.gt.source_faces:,} faces, hidden until its legend "
+                    "entry is clicked")
+    if v.cameras is not None:
+        bits.append(f"{int((~v.cameras.heldout).sum())} training and {int(v.cameras.heldout.sum())} held-out camera "
+                    "frusta")
+    if v.points is not None:
+        bits.append(f"{len(v.points.xyz):,} of {v.points.source_count:,} SfM points")
+    frame = ("in the GT frame after the evaluator's alignment" if v.frame == "gt" else
+             "in the reconstruction's frame (no alignment to GT, so no GT layer)")
+    err = ("" if v.error_rel is None else
+           f" Colour: distance of each shown vertex to the GT surface in GT radii, fixed scale 0 to "
+           f"{v.error_scale_rel:.2%} (brighter is worse; farther saturates); 'shaded' turns it off.")
+    return (f"<p class=sub>Drag to turn, scroll to zoom; click a legend entry to show or hide a layer. "
+            f"{escape('; '.join(bits))}; {frame}.{escape(err)}</p>")
+
+
+def _head(title: str) -> str:
+    return (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>{escape(title)}</title>"
+            f"<style>{CSS}</style></head><body>")
+
+
+def _written() -> str:
+    return f"written {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}"
+
+
+def compare_page(names: list[str], fragment: str, metrics: list[dict | None]) -> str:
+    """Runs side by side: the shared 3D view, then their metrics in one table."""
+    rows = "".join(f"<tr><th>{escape(lab)}</th>" + "".join(f"<td class=num>{fmt((m or {}).get(k))}</td>" for m in metrics)
+                   + "</tr>" for k, lab in METRIC_ROWS if any(k in (m or {}) for m in metrics))
+    head = "<tr><th></th>" + "".join(f"<th>{escape(n)}</th>" for n in names) + "</tr>"
+    return "\n".join([_head(f"Compare: {' vs '.join(names)}"),
+                      f"<h1>Compare: {escape(' vs '.join(names))}</h1><p class=sub>{_written()} · same camera "
+                      "(turning one panel turns all) and the same error scale in every panel</p>",
+                      f"<div class=view3d>{fragment}</div>",
+                      "<h2>Metrics</h2>" + (f"<table>{head}{rows}</table>" if rows else
+                                            "<p class=muted>No metrics in these reports.</p>"),
+                      "</body></html>\n"])
+
+
 def page(scene: str, profile: str, thumbs: list[dict], renders: list[dict], figures: list[tuple[str, list[dict]]],
-         metrics: dict | None, receipts: dict) -> str:
-    parts = [f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>Report: {escape(scene)}</title>"
-             f"<style>{CSS}</style></head><body>",
+         metrics: dict | None, receipts: dict, view3d: str = "") -> str:
+    parts = [_head(f"Report: {scene}"),
              f"<h1>Reconstruction report: {escape(scene)}</h1><p class=sub>profile {escape(profile)} · "
-             f"written {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}</p>"]
+             f"{_written()}</p>"]
     parts.append("<h2>Inputs</h2><div class=grid>" + "".join(
         f"<figure class=thumb>{_img(t['file'], t['id'])}<figcaption>{escape(t['id'])}</figcaption></figure>"
         for t in thumbs) + "</div>" if thumbs else "<h2>Inputs</h2><p class=muted>No input images.</p>")
     parts.append("<h2>Mesh</h2>")
+    if view3d:
+        parts.append(f"<div class=view3d>{view3d}</div>")
     if renders:
         both = any(r["gt_file"] for r in renders) and any(r["file"] for r in renders)
         parts.append(f"<p class=sub>{'reconstruction (left) and ground truth (right), same views' if both else ''}</p>")
