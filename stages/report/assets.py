@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.common.io import read_index, read_json, read_ply, read_rgb, write_rgb
+from stages.common.io import read_index, read_json, read_rgb, write_rgb
 from stages.common.render import orbit_views, render_normals, up_from_cameras
 
 from .view3d import read_mesh

@@ -63,7 +63,10 @@ def compare_runs(runs: list[RunReport], out: Path, error_scale_rel: float | None
                for r in runs]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    html = compare_page([r.name for r in runs], view_html(side_by_side(figs, titles, scale), height=760), metrics)
+    note = "" if frames[0] == "gt" else ("no run is aligned to GT: each panel is in its own run's frame, so the "
+                                         "shared camera need not show the same side of the object")
+    html = compare_page([r.name for r in runs], view_html(side_by_side(figs, titles, scale), height=760), metrics,
+                        note)
     (out / "index.html").write_text(html, encoding="utf-8")
     return out / "index.html"
 

@@ -124,15 +124,15 @@ def _written() -> str:
     return f"written {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}"
 
 
-def compare_page(names: list[str], fragment: str, metrics: list[dict | None]) -> str:
-    """Runs side by side: the shared 3D view, then their metrics in one table."""
+def compare_page(names: list[str], fragment: str, metrics: list[dict | None], note: str = "") -> str:
+    """Runs side by side: the shared 3D view (and a note on it), then their metrics in one table."""
     rows = "".join(f"<tr><th>{escape(lab)}</th>" + "".join(f"<td class=num>{fmt((m or {}).get(k))}</td>" for m in metrics)
                    + "</tr>" for k, lab in METRIC_ROWS if any(k in (m or {}) for m in metrics))
     head = "<tr><th></th>" + "".join(f"<th>{escape(n)}</th>" for n in names) + "</tr>"
     return "\n".join([_head(f"Compare: {' vs '.join(names)}"),
                       f"<h1>Compare: {escape(' vs '.join(names))}</h1><p class=sub>{_written()} · same camera "
                       "(turning one panel turns all) and the same error scale in every panel</p>",
-                      f"<div class=view3d>{fragment}</div>",
+                      f"<div class=view3d>{fragment}</div>" + (f"<p class=muted>{escape(note)}</p>" if note else ""),
                       "<h2>Metrics</h2>" + (f"<table>{head}{rows}</table>" if rows else
                                             "<p class=muted>No metrics in these reports.</p>"),
                       "</body></html>\n"])

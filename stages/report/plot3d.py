@@ -179,10 +179,10 @@ def side_by_side(figs: list[dict], titles: list[str], error_scale_rel: float) ->
 
 def view_html(fig: dict, height: int = 720) -> str:
     """An HTML fragment: plotly.js (embedded once), the figure's div, its JSON and the loader."""
-    div_id = "view3d"
     import plotly.graph_objects as go
     import plotly.io as pio
     from plotly.offline import get_plotlyjs
+    div_id = "view3d"
     text = pio.to_json(go.Figure(fig), validate=True).replace("</", "<\\/")   # safe inside <script>
     return (f"<script>{get_plotlyjs()}</script><div id=\"{div_id}\" style=\"height:{height}px;width:100%\"></div>"
             f'<script type="application/json" id="{div_id}-figure">{text}</script>'

@@ -10,7 +10,7 @@ import select
 import shutil
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from stages.common.cameras import Camera, look_at, similarity_scale, write_camer
 from stages.common.io import write_image_set, write_json, write_ply, write_rgb
 from stages.common.render import icosphere, intrinsics
 from stages.report import Params, ReportInputs, build_report, run
-from stages.report.compare import main as compare_main
+from stages.report.compare import RunReport, compare_runs, main as compare_main
 from stages.report.html import compare_page
 from stages.report.plot3d import figure_dict, read_figure, side_by_side, view_html
 from stages.report.view3d import ViewInputs, alignment, build_view, decimate
@@ -131,6 +131,7 @@ ONLY_MESH_JS = """(async () => {
   const vis = gd.data.map(t => t.legendgroup === 'mesh');
   await Plotly.update(gd, {visible: vis}, {showlegend: false, 'coloraxis.showscale': false, updatemenus: []});
   await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
+  await new Promise(r => setTimeout(r, 500));          // a loaded machine may draw a frame late
   return true;
 })()"""
 
@@ -445,10 +446,23 @@ def test_compare_two_runs_same_camera_and_scale(tmp_path, monkeypatch, capsys):
     assert res.probe == {"x": 0.5, "y": -1.5, "z": 0.7}
 
 
+def test_compare_without_gt_alignment_says_so(tmp_path):
+    runs = []
+    for n in ("a", "b"):
+        (tmp_path / n).mkdir()
+        a = _artifacts(tmp_path / n)
+        build_report(tmp_path / n / "report", replace(_inputs(a), metrics=None), {}, n, "quick",
+                     Params(render_views=1, render_size=64, thumbnails=1))
+        runs.append(RunReport(n, tmp_path / n / "report"))
+    html = compare_runs(runs, tmp_path / "cmp").read_text()
+    assert "no run is aligned to GT" in html and "No metrics in these reports" in html
+    assert "ground truth" not in html.split('id="view3d-figure">')[1].split("</script>")[0]
+
+
 SYNC_JS = """(async () => {
   const gd = document.getElementById('view3d');
   await Plotly.relayout(gd, {'scene.camera.eye': {x: 0.5, y: -1.5, z: 0.7}});
-  await new Promise(r => setTimeout(r, 300));
+  for (let t = 0; t < 100 && gd._fullLayout.scene2.camera.eye.x !== 0.5; t++) await new Promise(r => setTimeout(r, 100));
   return gd._fullLayout.scene2.camera.eye;
 })()"""
 
