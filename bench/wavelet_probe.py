@@ -17,23 +17,25 @@ import torch
 
 
 def probe(run_dir: Path) -> dict:
-    from stages.sdf.model import ModelConfig, SDFNetwork
+    from stages.sdf.model import SDFNetwork
+    from stages.sdf.params import Params
     ck = torch.load(Path(run_dir) / "sdf" / "model" / "model.pt", map_location="cpu", weights_only=False)
-    cfg, sd = ck["config"], ck["state_dict"]
-    c, cw, pe = cfg["plane_channels"], cfg["wavelet_channels"], cfg["pe_freqs"]
-    if not cfg["use_triplane"] or cw == 0:
+    p, sd = Params(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["params"].items()}), ck["state_dict"]
+    c, cw, pe = p.plane_channels, ck["wavelet_channels"], p.pe_freqs
+    if p.no_triplane or cw == 0:
         raise SystemExit(f"{run_dir}: this model has no wavelet planes (no_triplane or no_wavelet)")
-    W = sd["sdf.lins.0.weight"]                                   # [hidden, 3 + 6 pe + 3 (c + cw)]
+    W = sd["sdf.lins.0.weight"]                                   # [hidden, 3 + 6 pe + 3 (c + cw) + fine]
     off = 3 + 6 * pe
-    feat = W[:, off:].reshape(W.shape[0], 3, c + cw)
+    feat = W[:, off:off + 3 * (c + cw)].reshape(W.shape[0], 3, c + cw)
     z, planes = sd["wavelet_planes"], sd["planes"]                # [3, cw, R, R], [3, c, R, R]
-    net = SDFNetwork(ModelConfig(**cfg), z)
+    net = SDFNetwork(p, cw, z)
     net.load_state_dict(sd)
     with torch.no_grad():
         res = net.unet(torch.cat([planes, z], 1)) if net.unet is not None else None
     return {"z_cells_reached": float((z.abs().sum(1) > 0).float().mean()),
             "first_layer_norm": {"xyz": float(W[:, :3].norm()), "pe": float(W[:, 3:off].norm()),
-                                 "F": float(feat[:, :, :c].norm()), "Z": float(feat[:, :, c:].norm())},
+                                 "F": float(feat[:, :, :c].norm()), "Z": float(feat[:, :, c:].norm()),
+                                 "fine": float(W[:, off + 3 * (c + cw):].norm())},
             "unet_residual_std": None if res is None else {"F": float(res[:, :c].std()), "Z": float(res[:, c:].std())},
             "F_std": float(planes.std()), "Z_std": float(z.std()), "z": z.numpy(), "planes": planes.numpy()}
 

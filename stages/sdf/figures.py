@@ -7,18 +7,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .render import SamplingConfig, render_image
+from .params import Params
+from .rays import RayData, camera_rays, view_pixels
+from .render import OccupancyGrid, render_image
 
 
 def loss_figure(curve: list[dict], path: Path) -> dict:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    keys = [k for k in ("loss", "color", "mask", "eikonal", "depth", "patch") if curve and k in curve[0]]
+    keys = [k for k in ("loss", "tsdf", "color", "mask", "eikonal", "depth", "patch") if any(k in c for c in curve)]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     steps = [c["step"] for c in curve]
     for k in keys:
-        ax[0].semilogy(steps, [max(c[k], 1e-8) for c in curve], label=k)
+        ax[0].semilogy([c["step"] for c in curve if k in c], [max(c[k], 1e-8) for c in curve if k in c], label=k)
     ax[0].legend(); ax[0].set_xlabel("step"); ax[0].set_title("losses")
     ax[1].plot(steps, [c["psnr"] for c in curve], label="train PSNR (dB)")
     ax2 = ax[1].twinx()
@@ -29,7 +31,7 @@ def loss_figure(curve: list[dict], path: Path) -> dict:
             "caption": "Loss terms (log) and training-batch PSNR; NeuS sharpness s."}
 
 
-def render_view(net, data, v: int, samp: SamplingConfig, scale: float) -> dict:
+def render_view(net, data: RayData, v: int, p: Params, scale: float, occ: OccupancyGrid | None = None) -> dict:
     """Render view v at ``scale``: rgb [h, w, 3], normal (camera frame) [h, w, 3], z-depth [h, w], opacity."""
     h, w = data.sizes[v]
     hs, ws = max(1, int(round(h * scale))), max(1, int(round(w * scale)))
@@ -37,17 +39,12 @@ def render_view(net, data, v: int, samp: SamplingConfig, scale: float) -> dict:
     K[0] *= ws / w
     K[1] *= hs / h
     u, vv = np.meshgrid(np.arange(ws) + 0.5, np.arange(hs) + 0.5)
-    x = (torch.tensor(u.ravel(), dtype=torch.float32) - K[0, 2]) / K[0, 0]
-    y = (torch.tensor(vv.ravel(), dtype=torch.float32) - K[1, 2]) / K[1, 1]
-    dc = torch.stack([x, y, torch.ones_like(x)], -1)
-    dc = dc / dc.norm(dim=-1, keepdim=True)
-    R, t = data.cam[v, :3, :3], data.cam[v, :3, 3]
-    d = dc @ R
-    o = (-R.T @ t).expand_as(d).contiguous()
-    r = render_image(net, o, d, samp)
-    n_cam = r["normal"] @ R.T
+    uv = torch.tensor(np.stack([u.ravel(), vv.ravel()], 1), dtype=torch.float32)
+    o, d, zc = camera_rays(K, data.cam[v], uv)
+    r = render_image(net, o, d, p, occ)
+    n_cam = r["normal"] @ data.cam[v, :3, :3].T
     return {"rgb": r["color"].reshape(hs, ws, 3).numpy(), "normal": n_cam.reshape(hs, ws, 3).numpy(),
-            "depth": (r["depth_t"] * dc[:, 2]).reshape(hs, ws).numpy(),
+            "depth": (r["depth_t"] * zc).reshape(hs, ws).numpy(),
             "opacity": r["opacity"].reshape(hs, ws).numpy(), "size": (hs, ws)}
 
 
@@ -57,12 +54,13 @@ def psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray | None = None) -> float:
     return -10 * math.log10(max(mse, 1e-10))
 
 
-def heldout_figures(net, data, samp: SamplingConfig, scale: float, out: Path) -> tuple[dict, list[dict]]:
+def heldout_figures(net, data: RayData, p: Params, occ: OccupancyGrid | None, out: Path) -> tuple[dict, list[dict]]:
     """Render the held-out views; PSNR over the mask when masks exist (else the whole image)."""
     import cv2
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    scale = p.heldout_scale
     ids = [data.ids[v] for v in data.heldout_views]
     res = {"ids": ids, "psnr": {}, "mean_psnr": None, "scale": scale,
            "region": "mask" if data.mask is not None else "image"}
@@ -70,24 +68,24 @@ def heldout_figures(net, data, samp: SamplingConfig, scale: float, out: Path) ->
         return res, []
     rows = []
     for v in data.heldout_views:
-        r = render_view(net, data, v, samp, scale)
+        r = render_view(net, data, v, p, scale, occ)
         h, w = data.sizes[v]
         hs, ws = r["size"]
-        sel = data.view == v
+        sel = view_pixels(data, v)
         photo = cv2.resize(data.rgb[sel].reshape(h, w, 3).numpy(), (ws, hs), interpolation=cv2.INTER_AREA)
         m = None
         if data.mask is not None:
             m = cv2.resize(data.mask[sel].reshape(h, w).numpy(), (ws, hs), interpolation=cv2.INTER_NEAREST) > 0.5
-        p = psnr(np.clip(r["rgb"], 0, 1), photo, m)
-        res["psnr"][data.ids[v]] = round(p, 3)
-        rows.append((data.ids[v], photo, r, p, m))
+        val = psnr(np.clip(r["rgb"], 0, 1), photo, m)
+        res["psnr"][data.ids[v]] = round(val, 3)
+        rows.append((data.ids[v], photo, r, val, m))
     res["mean_psnr"] = round(float(np.mean(list(res["psnr"].values()))), 3)
     fig, axes = plt.subplots(len(rows), 4, figsize=(12, 3 * len(rows)), squeeze=False)
-    for i, (vid, photo, r, p, m) in enumerate(rows):
+    for i, (vid, photo, r, val, m) in enumerate(rows):
         dep = np.where(r["opacity"] > 0.5, r["depth"], np.nan)
         nrm = np.clip(0.5 - 0.5 * r["normal"] / (np.linalg.norm(r["normal"], axis=-1, keepdims=True) + 1e-8), 0, 1)
         nrm = nrm * (r["opacity"][..., None] > 0.5)
-        for j, (im, title) in enumerate([(photo, f"{vid} photo"), (np.clip(r["rgb"], 0, 1), f"render PSNR {p:.2f} dB"),
+        for j, (im, title) in enumerate([(photo, f"{vid} photo"), (np.clip(r["rgb"], 0, 1), f"render PSNR {val:.2f} dB"),
                                          (nrm, "normals (camera frame)"), (dep, "z-depth (unit frame)")]):
             axes[i, j].imshow(im, cmap="viridis" if j == 3 else None)
             axes[i, j].set_title(title, fontsize=9)

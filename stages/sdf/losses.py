@@ -5,6 +5,8 @@ for L1 (the NeuS colour loss) so the row measures the loss form, not the absence
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 
@@ -48,6 +50,48 @@ def mask_l1(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 # -- SparseNeuS patch loss ------------------------------------------------------------------------
+@dataclass
+class PatchViews:
+    """What the patch loss reads: gray images [H, W] per view and each training view's sources."""
+    grays: list[torch.Tensor]
+    sources: dict[int, list[int]]
+
+    @staticmethod
+    def build(data, n_sources: int = 4) -> "PatchViews":
+        """Gray images of every view; per training view the ``n_sources`` nearest other training views
+        by camera-centre distance."""
+        gray = data.rgb @ torch.tensor([0.299, 0.587, 0.114])
+        grays = [gray[data.offsets[v]:data.offsets[v + 1]].reshape(data.sizes[v]) for v in range(len(data.ids))]
+        c = -(data.cam[:, :3, :3].transpose(1, 2) @ data.cam[:, :3, 3:])[..., 0]
+        tv = data.train_views
+        src = {v: sorted((u for u in tv if u != v), key=lambda u: float((c[v] - c[u]).norm()))[:n_sources]
+               for v in tv}
+        return PatchViews(grays, src)
+
+
+def patch_term(depth_t: torch.Tensor, normal: torch.Tensor, idx: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
+               data, views: PatchViews, k: int, max_rays: int = 64) -> torch.Tensor:
+    """SparseNeuS patch NCC on the first ``max_rays`` rays, grouped by reference view.
+
+    depth_t [B] rendered ray distances, normal [B, 3], idx [B] pixel indices, o, d [B, 3] rays."""
+    b = min(max_rays, idx.shape[0])
+    q = o[:b] + d[:b] * depth_t[:b, None]
+    n = normal[:b]
+    ref_views = data.view[idx[:b]].to(q.device)
+    total, count = q.new_zeros(()), 0
+    for v in torch.unique(ref_views).tolist():
+        m = ref_views == v
+        srcs = views.sources.get(v) or []
+        if not srcs or any(data.sizes[s] != data.sizes[v] for s in srcs):
+            continue
+        vs = [v] + srcs
+        gs = torch.stack([views.grays[s] for s in vs], 0).to(q.device)
+        total = total + patch_ncc_loss(data.uv[idx[:b]].to(q.device)[m], q[m], n[m], 0, list(range(1, len(vs))), gs,
+                                       data.K[vs].to(q.device), data.cam[vs].to(q.device), k) * int(m.sum())
+        count += int(m.sum())
+    return total / max(count, 1)
+
+
 def plane_homography(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor, cam_src: torch.Tensor,
                      q: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     """Homography ref pixels -> src pixels induced by the plane through q with normal n.

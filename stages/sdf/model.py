@@ -1,45 +1,28 @@
-"""The wavelet-conditioned triplane SDF network (seed Sec. 3.3, Eq. 4-8) on one code path.
+"""The wavelet-conditioned triplane SDF network (the wavelet-SDF paper's Sec. 3.3, Eq. 4-8) with fine
+plane levels, on one code path. Built from the stage's frozen ``Params``.
 
-Pieces, all in the unit frame (the scene inside the unit sphere, triplanes over the cube [-1, 1]^3):
-- ``sample_planes``: bilinear lookups of three planes xy, xz, yz (``grid_sample``, align_corners=False:
-  cell i of R covers [-1 + 2i/R, -1 + 2(i+1)/R]; width axis = first named coordinate).
-- ``project_wavelet`` (Eq. 6): splat per-point wavelet features, weighted by |cos| between the pixel ray
-  and each plane's normal, as a weighted bilinear average onto the planes. Done once (features frozen).
-- ``FusionUNet`` (Eq. 7): shared 2D U-Net psi over the three planes, 4 down / 4 up, then a 1x1 conv.
-  The fused plane is ``[F; Z] + conv1x1(psi([F; Z]))`` with the 1x1 conv zero-initialised, so at step 0
-  every variant is the same geometric-init sphere and ``no_unet`` is the same path without the residual.
-- ``SDFDecoder`` g (Eq. 8): MLP on [PE_6(x); plane features] -> (sdf, feature), geometric sphere init.
+Pieces, all in the unit frame (the scene inside the unit sphere, planes over the cube [-1, 1]^3):
+- the paper's triplane F [3, C, R, R] and the projected wavelet planes Z [3, Cw, R, R] (Eq. 6, frozen),
+  fused by ``FusionUNet`` psi (Eq. 7): ``[F; Z] + conv1x1(psi([F; Z]))`` with the 1x1 conv
+  zero-initialised, so every ablation starts as the same geometric-init sphere and ``no_unet`` is the
+  same path without the residual;
+- ``FineLevels`` (planes.py): multi-resolution planes (e.g. 128^2, 256^2, 512^2) opened coarse to fine;
+  they hold the detail the 64^2 triplane cannot;
+- ``SDFDecoder`` g (Eq. 8): MLP on [PE_6(x); triplane features; fine features] -> (sdf, feature),
+  exact sphere init;
 - ``ColorHead``: MLP on (x, PE_4(view dir), normal, feature) -> RGB in (0, 1).
-Ablations switch channels off (Cw = 0 for no_wavelet, no planes for no_triplane); no copies per variant.
+Ablations switch channels off (Cw = 0 for no_wavelet, no planes of any level for no_triplane).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Network sizes and switches (what ``SDFNetwork`` needs to be rebuilt from its config)."""
-    plane_res: int = 64
-    plane_channels: int = 16
-    wavelet_channels: int = 4           # 0 disables the wavelet branch (no_wavelet)
-    use_triplane: bool = True           # False: MLP only (no_triplane)
-    use_unet: bool = True               # False: plain concat (no_unet)
-    unet_base: int = 12
-    pe_freqs: int = 6
-    dir_freqs: int = 4
-    hidden: int = 64
-    sdf_layers: int = 2
-    color_hidden: int = 64
-    color_layers: int = 2
-    feature_dim: int = 32
-    init_radius: float = 0.5
-    init_variance: float = 0.3
+from .params import Params
+from .planes import FineLevels, lookup, sample_planes
 
 
 def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -52,54 +35,12 @@ def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
 
 
 def softplus100(x: torch.Tensor) -> torch.Tensor:
-    """softplus(100 x) / 100 with 100 x clamped at -30: no denormal tail (DESIGN: 2x step time)."""
+    """softplus(100 x) / 100 with 100 x clamped at -30: no denormal tail (it made steps 2x slower here)."""
     return F.softplus(torch.clamp(x, min=-0.3), beta=100.0)
 
 
-_PLANE_AXES = ((0, 1), (0, 2), (1, 2))   # xy, xz, yz: (width coord, height coord)
-_PLANE_NORMAL = (2, 1, 0)                # axis normal to each plane: z, y, x
-
-
-def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Bilinear lookups. planes [3, C, R, R]; x [N, 3] unit frame in [-1, 1] -> [N, 3C] (xy, xz, yz)."""
-    grid = torch.stack([x[:, [a, b]] for a, b in _PLANE_AXES], 0)          # [3, N, 2]
-    f = F.grid_sample(planes, grid[:, None], mode="bilinear", padding_mode="border",
-                      align_corners=False)                                   # [3, C, 1, N]
-    return f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], -1)
-
-
-def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, res: int,
-                    eps: float = 1e-8) -> torch.Tensor:
-    """Eq. 6 splat. points [N, 3] unit frame; feats [N, Cw]; dirs [N, 3] unit ray directions.
-
-    Each point adds ``|cos(ray, plane normal)| * bilinear weight * feature`` to the four cells around
-    its projection on each plane; cells hold the weighted average (0 where nothing landed).
-    Returns Z [3, Cw, R, R], same cell layout as ``sample_planes``.
-    """
-    n, c = feats.shape
-    out = torch.zeros(3, c, res * res, dtype=feats.dtype)
-    for p, ((a, b), nrm) in enumerate(zip(_PLANE_AXES, _PLANE_NORMAL)):
-        w_cos = dirs[:, nrm].abs()                                          # [N]
-        u = (points[:, a] + 1) * 0.5 * res - 0.5                            # continuous cell coords
-        v = (points[:, b] + 1) * 0.5 * res - 0.5
-        u0, v0 = torch.floor(u), torch.floor(v)
-        num = torch.zeros(res * res, c, dtype=feats.dtype)
-        den = torch.zeros(res * res, dtype=feats.dtype)
-        for du in (0, 1):
-            for dv in (0, 1):
-                ui, vi = u0 + du, v0 + dv
-                wb = (1 - (u - ui).abs()) * (1 - (v - vi).abs())
-                ok = (ui >= 0) & (ui < res) & (vi >= 0) & (vi < res) & (wb > 0)
-                idx = (vi[ok] * res + ui[ok]).long()
-                w = (w_cos * wb)[ok]
-                num.index_add_(0, idx, feats[ok] * w[:, None])
-                den.index_add_(0, idx, w)
-        out[p] = (num / den.clamp_min(eps)[:, None]).T * (den > eps)
-    return out.reshape(3, c, res, res)
-
-
 class _Block(nn.Module):
-    """3x3 conv + SiLU (one conv per block: the U-Net runs every step, 2 convs cost 40% of a CPU step)."""
+    """3x3 conv + SiLU (one conv per block: the U-Net runs every step)."""
 
     def __init__(self, cin: int, cout: int):
         super().__init__()
@@ -138,8 +79,7 @@ class FusionUNet(nn.Module):
 
 class SDFDecoder(nn.Module):
     """g: [PE(x); features] -> [sdf, feature]. Sphere init made exact: sdf = (|x| - radius) + MLP, the
-    MLP with IDR's hidden-layer init (PE weights 0) and its sdf output row ~0 at step 0. (IDR's pure
-    random-feature sphere is only a noisy star shape at width 64: mean |error| 0.12 measured.)"""
+    MLP with IDR's hidden-layer init (PE weights 0, wavelet weights 0) and its sdf output row ~0."""
 
     def __init__(self, feat_in: int, feat_init_mask: torch.Tensor | None, pe_freqs: int, hidden: int,
                  layers: int, feature_dim: int, radius: float):
@@ -190,30 +130,37 @@ class ColorHead(nn.Module):
 
 
 class SDFNetwork(nn.Module):
-    """Triplane F + projected wavelet planes Z -> U-Net fusion -> g; colour head; NeuS sharpness s."""
+    """Triplane F + projected wavelet planes Z -> U-Net fusion, fine levels -> g; colour head; NeuS s.
 
-    def __init__(self, cfg: ModelConfig, wavelet_planes: torch.Tensor | None = None):
+    ``wavelet_channels`` is the channel count of Z (0 when the branch is off); ``wavelet_planes``
+    [3, Cw, R, R] the frozen splat (zeros when None)."""
+
+    def __init__(self, p: Params, wavelet_channels: int, wavelet_planes: torch.Tensor | None = None):
         super().__init__()
-        self.cfg = cfg
-        c, cw, r = cfg.plane_channels, cfg.wavelet_channels, cfg.plane_res
-        self.use_planes = cfg.use_triplane
-        if self.use_planes:
+        self.params = p
+        c, r = p.plane_channels, p.plane_res
+        cw = wavelet_channels if p.use_wavelet else 0
+        self.wavelet_channels = cw
+        if not p.no_triplane:
             self.planes = nn.Parameter(torch.empty(3, c, r, r).uniform_(-1e-4, 1e-4))
             z = wavelet_planes if (cw and wavelet_planes is not None) else torch.zeros(3, cw, r, r)
             assert z.shape == (3, cw, r, r), (z.shape, (3, cw, r, r))
             self.register_buffer("wavelet_planes", z.float().clone())        # [3, Cw, R, R], frozen
-            self.unet = FusionUNet(c + cw, cfg.unet_base) if cfg.use_unet else None
+            self.unet = FusionUNet(c + cw, p.unet_base) if not p.no_unet else None
             mask = torch.cat([torch.ones(3, c), torch.zeros(3, cw)], 1).reshape(-1)  # Z weights start 0
-            feat_in = 3 * (c + cw)
         else:
             self.planes = None
             self.unet = None
             self.register_buffer("wavelet_planes", torch.zeros(3, 0, 1, 1))
-            mask, feat_in = None, 0
-        self.sdf = SDFDecoder(feat_in, mask, cfg.pe_freqs, cfg.hidden, cfg.sdf_layers, cfg.feature_dim,
-                              cfg.init_radius)
-        self.color = ColorHead(cfg.feature_dim, cfg.dir_freqs, cfg.color_hidden, cfg.color_layers)
-        self.variance = nn.Parameter(torch.tensor(cfg.init_variance))
+            mask = torch.zeros(0)
+        self.fine = FineLevels(p.fine, p.fine_channels)
+        self.register_buffer("level_weights", torch.ones(len(p.fine)))      # coarse-to-fine, set by the loop
+        mask = torch.cat([mask, torch.ones(self.fine.out_dim)])
+        feat_in = int(mask.numel())
+        self.sdf = SDFDecoder(feat_in, mask if feat_in else None, p.pe_freqs, p.hidden, p.sdf_layers,
+                              p.feature_dim, p.init_radius)
+        self.color = ColorHead(p.feature_dim, p.dir_freqs, p.color_hidden, p.color_layers)
+        self.variance = nn.Parameter(torch.tensor(0.3))
         self.bg_color = nn.Parameter(torch.zeros(3))
 
     # -- planes ----------------------------------------------------------------------------------
@@ -227,9 +174,14 @@ class SDFNetwork(nn.Module):
         return fz
 
     def features(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
-        if fused is None:
-            return x.new_zeros(x.shape[0], 0)
-        return sample_planes(fused, x)
+        """x [N, 3] -> [N, 3 (C + Cw) + 3 C_fine L] (the coarse lookup by gathers, as the fine ones)."""
+        parts = []
+        if fused is not None:
+            r = fused.shape[-1]
+            parts.append(lookup(fused.permute(0, 2, 3, 1).reshape(3 * r * r, -1), r, x))
+        if self.fine.levels:
+            parts.append(self.fine(x, self.level_weights))
+        return torch.cat(parts, -1) if parts else x.new_zeros(x.shape[0], 0)
 
     def sdf_and_feature(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
         """x [N, 3] unit frame -> [N, 1 + feature_dim]."""
@@ -243,19 +195,33 @@ class SDFNetwork(nn.Module):
         """NeuS sharpness s = exp(10 * variance), clamped to [1, 1e4]."""
         return torch.exp(self.variance * 10.0).clamp(1.0, 1e4)
 
-    def param_groups(self, lr_mlp: float, lr_planes: float) -> list[dict]:
-        planes = [self.planes] if self.planes is not None else []
-        other = [p for n, p in self.named_parameters() if n != "planes"]
-        groups = [{"params": other, "lr": lr_mlp, "base_lr": lr_mlp}]
-        if planes:
-            groups.append({"params": planes, "lr": lr_planes, "base_lr": lr_planes})
+    def param_groups(self, p: Params) -> list[dict]:
+        """Adam groups: MLPs/U-Net/s at lr_mlp, the triplane at lr_planes, the fine levels at lr_fine."""
+        coarse = [self.planes] if self.planes is not None else []
+        fine = list(self.fine.parameters())
+        ids = {id(t) for t in coarse + fine}
+        other = [t for t in self.parameters() if id(t) not in ids]
+        groups = [{"params": other, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "mlp"}]
+        if coarse:
+            groups.append({"params": coarse, "lr": p.lr_planes, "base_lr": p.lr_planes, "name": "planes"})
+        if fine:
+            groups.append({"params": fine, "lr": p.lr_fine, "base_lr": p.lr_fine, "name": "fine"})
         return groups
 
 
-class ExportedSDF(nn.Module):
-    """Self-contained SDF field for the mesh stage (TorchScript): fused planes baked in as a buffer.
+class _FrozenPlanes(nn.Module):
+    """One fine level of the export: planes [3, C, R, R] as a buffer."""
 
-    forward(x [N, 3] unit frame) -> sdf [N] in unit-frame distance.
+    def __init__(self, planes: torch.Tensor):
+        super().__init__()
+        self.register_buffer("planes", planes.detach().clone())
+
+
+class ExportedSDF(nn.Module):
+    """Self-contained SDF field for the mesh stage (TorchScript): fused and fine planes baked in.
+
+    forward(x [N, 3] unit frame) -> sdf [N] in unit-frame distance. Lookups by ``grid_sample``, the
+    same bilinear rule as the training gathers.
     """
 
     def __init__(self, net: SDFNetwork):
@@ -264,14 +230,15 @@ class ExportedSDF(nn.Module):
             fused = net.fused_planes()
         self.has_planes = fused is not None
         self.register_buffer("fused", fused.detach().clone() if fused is not None else torch.zeros(3, 1, 1, 1))
+        w = net.level_weights.detach()
+        self.fine = nn.ModuleList([_FrozenPlanes(pl * w[i]) for i, pl in enumerate(net.fine.planes())])
         self.decoder = net.sdf
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        feats = []
         if self.has_planes:
-            grid = torch.stack([x[:, [0, 1]], x[:, [0, 2]], x[:, [1, 2]]], 0)
-            f = F.grid_sample(self.fused, grid[:, None], mode="bilinear", padding_mode="border",
-                              align_corners=False)
-            feat = f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], -1)
-        else:
-            feat = x.new_zeros(x.shape[0], 0)
+            feats.append(sample_planes(self.fused, x))
+        for lvl in self.fine:
+            feats.append(sample_planes(lvl.planes, x))
+        feat = torch.cat(feats, -1) if len(feats) > 0 else x.new_zeros(x.shape[0], 0)
         return self.decoder(x, feat)[:, 0]

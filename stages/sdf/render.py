@@ -1,10 +1,13 @@
-"""NeuS volume rendering (seed Eq. 2-3) with hierarchical sampling, in the unit frame.
+"""NeuS volume rendering (the wavelet-SDF paper's Eq. 2-3) with surface-focused sampling, unit frame.
 
-Per ray: near/far from the bounding sphere; a gradient-free coarse pass of ``n_coarse`` stratified
-points whose NeuS weights drive ``n_importance`` inverse-CDF samples, plus ``n_extra`` stratified samples
-(with gradients) so free space keeps being seen (DESIGN: 2.6x faster per iteration than all-with-grad).
-Rendering uses the NeuS discrete opacity alpha_i = max((Phi_s(f_prev) - Phi_s(f_next)) / Phi_s(f_prev), 0)
-with section end-point SDFs estimated from f(mid) and the ray-normal cosine (cos annealing).
+Per ray: near/far from the bounding sphere. ``n_coarse`` gradient-free samples are drawn by
+inverse CDF over the ray's passage through the occupied cells of an ``OccupancyGrid`` (cells whose
+|SDF| is small, refreshed from the SDF during training, as Instant-NGP's and nerfacc's grids are),
+plus a little uniform mass, so they land in the surface band instead of empty space. Their NeuS
+weights drive ``n_importance`` inverse-CDF samples, and ``n_extra`` stratified samples keep free
+space seen; those two sets carry gradients. Rendering uses the NeuS discrete opacity
+alpha_i = max((Phi_s(f_prev) - Phi_s(f_next)) / Phi_s(f_prev), 0) with section end-point SDFs from
+f(mid) and the ray-normal cosine (cos annealing).
 """
 from __future__ import annotations
 
@@ -13,34 +16,59 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .params import Params
+from .rays import near_far_sphere
 
-@dataclass(frozen=True)
-class SamplingConfig:
-    n_coarse: int = 32
-    n_importance: int = 16
-    n_extra: int = 8
-    radius: float = 1.0
-    coarse_inv_s_min: float = 64.0
+RADIUS = 1.0                     # the bounding sphere of the unit frame
+COARSE_INV_S_MIN = 64.0          # the coarse pass never sees a sharper density than this
 
 
-def near_far_sphere(o: torch.Tensor, d: torch.Tensor, radius: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Ray-sphere intersection. o, d [N, 3] (d unit) -> near [N], far [N], hit [N] bool."""
-    b = (o * d).sum(-1)
-    c = (o * o).sum(-1) - radius ** 2
-    disc = b * b - c
-    hit = disc > 0
-    sq = torch.sqrt(disc.clamp_min(0))
-    near = (-b - sq).clamp_min(0.0)
-    far = -b + sq
-    far = torch.where(hit, far, near + 1e-3)
-    return near, far, hit & (far > near)
+@dataclass
+class RenderOut:
+    """What ``render_rays`` returns for N rays of S samples each (M = N S + extra points)."""
+    color: torch.Tensor          # [N, 3] in (0, 1), background composited
+    opacity: torch.Tensor        # [N]
+    depth_t: torch.Tensor        # [N] ray distance, opacity-normalised
+    normal: torch.Tensor         # [N, 3] weighted, unit frame (not normalised)
+    grad: torch.Tensor           # [M, 3] SDF gradients at the samples, then at the extra points
+    inside: torch.Tensor         # [M] bool: inside the bounding sphere
+    weights: torch.Tensor        # [N, S]
+    t: torch.Tensor              # [N, S] sample mid-points
+    sdf: torch.Tensor            # [N, S]
+    inv_s: torch.Tensor          # [] NeuS sharpness
+    hit: torch.Tensor            # [N] bool: the ray meets the sphere
 
 
-def neus_alpha_from_points(sdf: torch.Tensor, inv_s: torch.Tensor | float) -> torch.Tensor:
-    """NeuS up-sampling alpha from SDF at sample points (not mid-points). sdf [N, S] -> alpha [N, S-1].
+class OccupancyGrid:
+    """A [G, G, G] bool grid over [-1, 1]^3 ([z, y, x], cell centres at -1 + (i + 0.5) 2/G): cells where
+    the surface may be. ``refresh`` marks cells whose |SDF| at the centre is below ``band`` plus half
+    the cell diagonal (a surface through the cell can be that far from its centre)."""
 
-    Cosines come from consecutive SDF differences (clamped <= 0, the entering side) as in NeuS."""
-    return _section_alpha(sdf[:, :-1], sdf[:, 1:], inv_s)
+    def __init__(self, res: int):
+        self.res = res
+        self.occ = torch.ones(res, res, res, dtype=torch.bool)
+
+    def centres(self) -> torch.Tensor:
+        c = (torch.arange(self.res, dtype=torch.float32) + 0.5) * (2.0 / self.res) - 1.0
+        zz, yy, xx = torch.meshgrid(c, c, c, indexing="ij")
+        return torch.stack([xx, yy, zz], -1).reshape(-1, 3)
+
+    @torch.no_grad()
+    def refresh(self, sdf_fn, band: float, chunk: int = 1 << 17) -> float:
+        """Re-mark from sdf_fn(x [N, 3]) -> [N]; returns the occupied share."""
+        x = self.centres()
+        f = torch.cat([sdf_fn(x[i:i + chunk]).float() for i in range(0, x.shape[0], chunk)])
+        half_diag = 3 ** 0.5 / self.res
+        self.occ = (f.abs() < band + half_diag).reshape(self.res, self.res, self.res) & \
+            (x.norm(dim=-1) < RADIUS + half_diag).reshape(self.res, self.res, self.res)
+        return float(self.occ.float().mean())
+
+    def query(self, x: torch.Tensor) -> torch.Tensor:
+        """x [..., 3] -> bool [...] (outside the cube: False)."""
+        i = torch.floor((x + 1.0) * (0.5 * self.res)).long()
+        ok = ((i >= 0) & (i < self.res)).all(-1)
+        i = i.clamp(0, self.res - 1)
+        return self.occ[i[..., 2], i[..., 1], i[..., 0]] & ok
 
 
 def _section_alpha(prev_sdf: torch.Tensor, next_sdf: torch.Tensor, inv_s) -> torch.Tensor:
@@ -64,20 +92,19 @@ def coarse_weights(t: torch.Tensor, sdf: torch.Tensor, inv_s: float) -> torch.Te
     cos = torch.minimum(prev_cos, cos).clamp(-1e3, 0.0)
     prev = mid - cos * dist * 0.5
     nxt = mid + cos * dist * 0.5
-    alpha = _section_alpha(prev, nxt, inv_s)
-    return weights_from_alpha(alpha)
+    return weights_from_alpha(_section_alpha(prev, nxt, inv_s))
 
 
 def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, n: int, gen: torch.Generator | None,
                deterministic: bool = False) -> torch.Tensor:
-    """Inverse-CDF samples. bins [N, S+1] edges, weights [N, S] -> [N, n] (no gradient)."""
+    """Inverse-CDF samples. bins [N, S+1] edges, weights [N, S] -> [N, n] sorted (no gradient)."""
     w = weights + 1e-5
     pdf = w / w.sum(-1, keepdim=True)
     cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1)
     if deterministic:
         u = torch.linspace(0.5 / n, 1 - 0.5 / n, n, dtype=bins.dtype).expand(bins.shape[0], n)
-    else:
-        u = torch.rand(bins.shape[0], n, generator=gen, dtype=bins.dtype)
+    else:   # stratified: one uniform draw per CDF stratum
+        u = (torch.arange(n, dtype=bins.dtype) + torch.rand(bins.shape[0], n, generator=gen, dtype=bins.dtype)) / n
     u = u.contiguous()
     idx = torch.searchsorted(cdf, u, right=True)
     lo = (idx - 1).clamp(0, cdf.shape[1] - 1)
@@ -97,79 +124,88 @@ def stratified(near: torch.Tensor, far: torch.Tensor, n: int, gen: torch.Generat
     return near[:, None] + (far - near)[:, None] * (k + j) / n
 
 
-def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tensor, cfg: SamplingConfig,
-                gen: torch.Generator | None, cos_anneal: float = 1.0, deterministic: bool = False,
-                need_graph: bool = True, extra_points: torch.Tensor | None = None) -> dict:
-    """Render rays o, d [N, 3] (unit frame, d unit length).
+def coarse_samples(o: torch.Tensor, d: torch.Tensor, near: torch.Tensor, far: torch.Tensor, n: int,
+                   occ: OccupancyGrid | None, gen: torch.Generator | None, deterministic: bool,
+                   march: int = 192) -> torch.Tensor:
+    """[N, n] sorted gradient-free sample distances: inverse CDF over ``march`` equal bins weighted by
+    occupancy (+1% uniform), or stratified over [near, far] without a grid."""
+    if occ is None:
+        return stratified(near, far, n, gen, deterministic)
+    edges = near[:, None] + (far - near)[:, None] * torch.linspace(0, 1, march + 1, dtype=near.dtype)
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    w = occ.query(o[:, None] + d[:, None] * mids[..., None]).float()
+    w = w + 0.01 * w.sum(-1, keepdim=True).clamp_min(1.0) / march
+    return sample_pdf(edges, w, n, gen, deterministic)
 
-    Returns colour [N, 3] in (0, 1), opacity [N], depth_t [N] (ray distance, opacity-normalised),
-    normal [N, 3] (weighted, unit frame), grad [M, 3] (SDF gradients at all sampled points, then at
-    ``extra_points`` [K, 3] if given: for the Eikonal term), inside [M] (points inside the sphere),
-    weights [N, S], t [N, S] (mid-points), inv_s.
-    """
+
+def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tensor, p: Params,
+                gen: torch.Generator | None, cos_anneal: float = 1.0, deterministic: bool = False,
+                need_graph: bool = True, extra_points: torch.Tensor | None = None,
+                occ: OccupancyGrid | None = None, bf16: bool = False) -> RenderOut:
+    """Render rays o, d [N, 3] (unit frame, d unit length); ``extra_points`` [K, 3] get SDF gradients
+    too (for the Eikonal term). ``bf16``: the network runs under CPU/CUDA bfloat16 autocast."""
     n = o.shape[0]
-    near, far, hit = near_far_sphere(o, d, cfg.radius)
+    near, far, hit = near_far_sphere(o, d, RADIUS)
     inv_s = net.inv_s()
-    # 1) coarse, gradient-free
-    with torch.no_grad():
-        tc = stratified(near, far, cfg.n_coarse, gen, deterministic)
+    amp = torch.autocast(o.device.type, dtype=torch.bfloat16, enabled=bf16)
+    with torch.no_grad():   # 1) coarse, gradient-free
+        tc = coarse_samples(o, d, near, far, p.n_coarse, occ, gen, deterministic)
         pc = o[:, None] + d[:, None] * tc[..., None]
-        sdf_c = net.sdf_only(fused.detach() if fused is not None else None, pc.reshape(-1, 3)).float().reshape(n, -1)
-        wc = coarse_weights(tc, sdf_c, max(float(inv_s), cfg.coarse_inv_s_min))
+        with amp:
+            sdf_c = net.sdf_only(fused.detach() if fused is not None else None, pc.reshape(-1, 3))
+        wc = coarse_weights(tc, sdf_c.float().reshape(n, -1), max(float(inv_s), COARSE_INV_S_MIN))
         mids = 0.5 * (tc[:, 1:] + tc[:, :-1])
         bins = torch.cat([near[:, None], mids, far[:, None]], -1)                   # [N, S+1]
         wbins = torch.cat([wc[:, :1] * 0.5, 0.5 * (wc[:, 1:] + wc[:, :-1]), wc[:, -1:] * 0.5], -1)
-        ti = sample_pdf(bins, wbins, cfg.n_importance, gen, deterministic)
-        te = stratified(near, far, cfg.n_extra, gen, deterministic) if cfg.n_extra else ti[:, :0]
+        ti = sample_pdf(bins, wbins, p.n_importance, gen, deterministic)
+        te = stratified(near, far, p.n_extra, gen, deterministic) if p.n_extra else ti[:, :0]
         t, _ = torch.sort(torch.cat([ti, te], -1), -1)
         dists = torch.cat([t[:, 1:] - t[:, :-1], (far - t[:, -1])[:, None].clamp_min(1e-4)], -1)
         tm = t + 0.5 * dists                                                          # mid-points
     # 2) fine, with gradients
     pts = (o[:, None] + d[:, None] * tm[..., None]).reshape(-1, 3)
-    if extra_points is not None:
-        pts_all = torch.cat([pts, extra_points], 0)
-    else:
-        pts_all = pts
+    pts_all = torch.cat([pts, extra_points], 0) if extra_points is not None else pts
     with torch.enable_grad():
         pts_all = pts_all.detach().requires_grad_(True)
-        out = net.sdf_and_feature(fused, pts_all).float()  # fp32 for the sigmoid differences
+        with amp:
+            out = net.sdf_and_feature(fused, pts_all)
+        out = out.float()                                     # fp32 for the sigmoid differences
         sdf_all = out[:, 0]
         grad_all = torch.autograd.grad(sdf_all, pts_all, torch.ones_like(sdf_all), create_graph=need_graph)[0].float()
     m = pts.shape[0]
     sdf = sdf_all[:m].reshape(n, -1)
     grad = grad_all[:m]
-    feat = out[:m, 1:]
     dirs = d[:, None].expand(n, tm.shape[1], 3).reshape(-1, 3)
     normal = F.normalize(grad, dim=-1)
-    rgb = net.color(pts_all[:m], dirs, normal, feat).float().reshape(n, -1, 3)
+    with amp:
+        rgb = net.color(pts_all[:m], dirs, normal, out[:m, 1:])
+    rgb = rgb.float().reshape(n, -1, 3)
     true_cos = (dirs * grad).sum(-1).reshape(n, -1)
     iter_cos = -(F.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal) + F.relu(-true_cos) * cos_anneal)
-    prev = sdf - iter_cos * dists * 0.5
-    nxt = sdf + iter_cos * dists * 0.5
-    alpha = _section_alpha(prev, nxt, inv_s)
-    alpha = alpha * hit[:, None]
+    alpha = _section_alpha(sdf - iter_cos * dists * 0.5, sdf + iter_cos * dists * 0.5, inv_s) * hit[:, None]
     w = weights_from_alpha(alpha)
     opacity = w.sum(-1)
-    bg = torch.sigmoid(net.bg_color)
-    color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * bg
+    color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * torch.sigmoid(net.bg_color)
     depth_t = (w * tm).sum(-1) / opacity.clamp_min(1e-4)
     nrm = (w[..., None] * normal.reshape(n, -1, 3)).sum(1)
-    inside = torch.cat([(pts.norm(dim=-1) < cfg.radius),
-                        torch.ones(grad_all.shape[0] - m, dtype=torch.bool)]) if extra_points is not None \
-        else pts.norm(dim=-1) < cfg.radius
-    return {"color": color, "opacity": opacity, "depth_t": depth_t, "normal": nrm, "grad": grad_all,
-            "inside": inside, "weights": w, "t": tm, "inv_s": inv_s, "hit": hit, "sdf": sdf}
+    inside = pts_all.detach().norm(dim=-1) < RADIUS
+    if extra_points is not None:
+        inside[m:] = True
+    return RenderOut(color=color, opacity=opacity, depth_t=depth_t, normal=nrm, grad=grad_all, inside=inside,
+                     weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit)
 
 
-def render_image(net, o: torch.Tensor, d: torch.Tensor, cfg: SamplingConfig, chunk: int = 4096) -> dict:
-    """Deterministic full render in chunks (no parameter gradients). o, d [N, 3] -> colour, depth_t,
-    opacity, normal as numpy-ready tensors."""
-    outs = {"color": [], "depth_t": [], "opacity": [], "normal": []}
+def render_image(net, o: torch.Tensor, d: torch.Tensor, p: Params, occ: OccupancyGrid | None = None,
+                 chunk: int = 4096) -> dict[str, torch.Tensor]:
+    """Deterministic full render in chunks (no parameter gradients). o, d [N, 3] -> colour [N, 3],
+    depth_t [N], opacity [N], normal [N, 3]."""
+    keys = ("color", "depth_t", "opacity", "normal")
+    outs: dict[str, list] = {k: [] for k in keys}
     with torch.no_grad():
         fused = net.fused_planes()
     for i in range(0, o.shape[0], chunk):
-        r = render_rays(net, fused, o[i:i + chunk], d[i:i + chunk], cfg, None, 1.0, deterministic=True,
-                        need_graph=False)
-        for k in outs:
-            outs[k].append(r[k].detach())
+        r = render_rays(net, fused, o[i:i + chunk], d[i:i + chunk], p, None, 1.0, deterministic=True,
+                        need_graph=False, occ=occ)
+        for k in keys:
+            outs[k].append(getattr(r, k).detach())
     return {k: torch.cat(v, 0) for k, v in outs.items()}

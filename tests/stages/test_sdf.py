@@ -15,8 +15,11 @@ from stages.common.io import read_index, write_exr, write_image_set, write_json,
 
 from stages.sdf import Params, fit_sdf, run
 from stages.sdf.losses import plane_homography
-from stages.sdf.model import ModelConfig, SDFNetwork, project_wavelet, sample_planes
-from stages.sdf.render import SamplingConfig, near_far_sphere, render_rays
+from stages.sdf.model import ExportedSDF, SDFNetwork
+from stages.sdf.planes import lookup, project_wavelet, sample_planes, table_to_planes
+from stages.sdf.rays import near_far_sphere
+from stages.sdf.render import OccupancyGrid, coarse_samples, render_rays
+from stages.sdf.train import level_weights
 
 WORLD_FROM_UNIT = np.array([[2.0, 0, 0, 1.0], [0, 2.0, 0, -0.5], [0, 0, 2.0, 0.25], [0, 0, 0, 1]])
 
@@ -77,7 +80,7 @@ def make_sphere_scene(root: Path, views: int = 8, res: int = 32, radius_unit: fl
 # -- exact-answer units -----------------------------------------------------------------------------
 def test_geometric_init_is_sphere():
     torch.manual_seed(0)
-    net = SDFNetwork(ModelConfig(wavelet_channels=4, init_radius=0.5), torch.randn(3, 4, 64, 64))
+    net = SDFNetwork(Params(init_radius=0.5, fine_levels=(32, 64)), 4, torch.randn(3, 4, 64, 64))
     x = torch.randn(2000, 3)
     x = x / x.norm(dim=-1, keepdim=True) * torch.rand(2000, 1) * 0.95
     with torch.no_grad():
@@ -91,13 +94,12 @@ def test_geometric_init_is_sphere():
 def test_no_triplane_and_no_unet_variants_start_identical():
     x = torch.rand(100, 3) * 2 - 1
     outs = []
-    for kw in ({}, {"use_unet": False}, {"wavelet_channels": 0}):
+    for kw in ({}, {"no_unet": True}, {"no_wavelet": True}, {"no_triplane": True}):
         torch.manual_seed(0)
-        net = SDFNetwork(ModelConfig(**{"wavelet_channels": 4, **kw}), torch.randn(3, 4, 64, 64) if
-                         kw.get("wavelet_channels", 4) else None)
+        net = SDFNetwork(Params(fine_levels=(32,), **kw), 4, torch.randn(3, 4, 64, 64))
         with torch.no_grad():
             outs.append(net.sdf_only(net.fused_planes(), x))
-    assert torch.allclose(outs[0], outs[1], atol=2e-3) and torch.allclose(outs[0], outs[2], atol=2e-3)
+    assert all(torch.allclose(outs[0], o, atol=2e-3) for o in outs[1:])
     assert (outs[0] - (x.norm(dim=-1) - 0.5)).abs().max() < 1e-2
 
 
@@ -146,13 +148,13 @@ def test_neus_weights_of_plane_peak_at_true_depth():
     net = _Plane(400.0)
     o = torch.tensor([[-2.0, 0.0, 0.0], [-2.0, 0.1, -0.1]])
     d = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.1, 0.05]]), dim=-1)
-    cfg = SamplingConfig(n_coarse=64, n_importance=64, n_extra=0, radius=1.0)
+    cfg = Params(n_coarse=64, n_importance=64, n_extra=0)
     r = render_rays(net, None, o, d, cfg, None, 1.0, deterministic=True, need_graph=False)
     true_t = (0.2 - o[:, 0]) / d[:, 0]
-    peak = r["t"][torch.arange(2), r["weights"].argmax(-1)]
+    peak = r.t[torch.arange(2), r.weights.argmax(-1)]
     assert torch.allclose(peak, true_t, atol=0.01), (peak, true_t)
-    assert torch.allclose(r["depth_t"], true_t, atol=0.01)
-    assert (r["opacity"] > 0.98).all()
+    assert torch.allclose(r.depth_t, true_t, atol=0.01)
+    assert (r.opacity > 0.98).all()
     near, far, hit = near_far_sphere(o, d, 1.0)
     assert hit.all() and abs(float(near[0]) - 1.0) < 1e-6 and abs(float(far[0]) - 3.0) < 1e-6
 
@@ -176,7 +178,7 @@ def test_homography_maps_plane_point_between_cameras():
 # -- end to end ---------------------------------------------------------------------------------------
 QUICK = dict(iterations=12, rays=64, n_coarse=16, n_importance=8, n_extra=4, eik_points=32, plane_res=16,
              unet_base=8, hidden=32, color_hidden=32, feature_dim=8, holdout_every=4, heldout_scale=0.5,
-             checkpoint_every=4, threads=1)
+             checkpoint_every=4, threads=1, fine_levels=(32,), warm_steps=6, warm_points=512, tsdf_voxels=32)
 
 
 def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
@@ -213,6 +215,50 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
         assert float(exported(x)) < 0  # the origin is inside
 
 
+def _one_step_terms(data, p, net, vol=None):
+    """Loss terms of the first rendering step of ``net`` under ``p`` (same draws for every p)."""
+    from stages.sdf.render import OccupancyGrid
+    from stages.sdf.train import neus_step
+    gen = torch.Generator().manual_seed(0)
+    terms, _, _ = neus_step(net, data, p, gen, torch.device("cpu"), 1.0, OccupancyGrid(16), False, None)
+    return {k: float(v) for k, v in terms.items()}
+
+
+def test_each_ablation_switch_changes_the_model_or_the_loss(tmp_path):
+    """Table 3 switches on one code path: each one removes what it names, and nothing else."""
+    from stages.sdf import build_wavelet_planes, read_wavelet_features
+    from stages.sdf.rays import build_pools, load_inputs
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    build_pools(data, 1.0)
+    base = Params(**{**QUICK, "plane_res": 16})
+
+    def net_for(p):
+        torch.manual_seed(0)
+        feats, _, note = read_wavelet_features(sc["wavelet"], p.single_scale_wavelet)
+        z = build_wavelet_planes(data, feats, p.plane_res, 1) if p.use_wavelet else None
+        return SDFNetwork(p, 4, z), note
+
+    full, _ = net_for(base)
+    assert full.planes is not None and full.unet is not None and full.wavelet_channels == 4
+    assert float(full.wavelet_planes.abs().sum()) > 0 and full.fine.levels == (32,)
+    nt, _ = net_for(Params(**{**QUICK, "no_triplane": True}))
+    assert nt.planes is None and nt.unet is None and nt.fine.levels == () and nt.wavelet_channels == 0
+    nw, _ = net_for(Params(**{**QUICK, "no_wavelet": True}))
+    assert nw.planes is not None and nw.wavelet_channels == 0 and nw.fine.levels == (32,)
+    nu, _ = net_for(Params(**{**QUICK, "no_unet": True}))
+    assert nu.unet is None and nu.wavelet_channels == 4
+    _, note = net_for(Params(**{**QUICK, "single_scale_wavelet": True}))
+    assert "single_scale_wavelet requested" in note     # these features carry no per-scale maps: said so
+    t_full = _one_step_terms(data, base, net_for(base)[0])
+    assert {"color", "mask", "eikonal", "depth"} <= set(t_full)
+    t_ce = _one_step_terms(data, Params(**{**QUICK, "no_ce": True}), net_for(base)[0])
+    assert t_ce["color"] != pytest.approx(t_full["color"], rel=1e-3)     # L1 instead of BCE
+    assert t_ce["depth"] == pytest.approx(t_full["depth"], rel=1e-6)     # same batch, same draws
+    assert "depth" not in _one_step_terms(data, Params(**{**QUICK, "no_depth": True}), net_for(base)[0])
+    assert "eikonal" not in _one_step_terms(data, Params(**{**QUICK, "no_eikonal": True}), net_for(base)[0])
+
+
 def _ablations(tmp_path, switches):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
     for sw in switches:
@@ -220,7 +266,9 @@ def _ablations(tmp_path, switches):
         idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
                       masks=sc["masks"], inpainted=None, out_model=tmp_path / sw, out_figures=tmp_path / f"{sw}_f",
                       params=p, log=lambda s: None)
-        assert idx["final"]["loss"] == idx["final"]["loss"]  # finite, not NaN
+        assert math.isfinite(idx["final"]["loss"]) and idx["final"]["step"] == p.iterations + (
+            0 if p.no_depth else p.warm_steps)
+        assert ("patch" in idx["final"]) == (sw == "w_patch")
 
 
 def test_structural_switches_run(tmp_path):
@@ -265,8 +313,7 @@ def test_resume_after_sigkill_matches_uninterrupted(tmp_path):
 
 def test_distractor_pixels_are_neither_foreground_nor_background(tmp_path):
     """masks-stage distractor PNGs (255 = distractor) become ignore pixels: no colour, no mask loss."""
-    from stages.sdf import load_inputs
-    from stages.sdf.train import build_pools
+    from stages.sdf.rays import build_pools, load_inputs
     sc = make_sphere_scene(tmp_path, views=3, res=16)
     idx = read_index(sc["masks"])
     ents = []
@@ -282,3 +329,106 @@ def test_distractor_pixels_are_neither_foreground_nor_background(tmp_path):
     assert torch.all(data.mask[top & (data.mask != 1)] == -1)
     build_pools(data, 1.0)
     assert not top[data.bg_pool].any() and not (data.mask[data.fg_pool] < 1).any()
+
+
+# -- representation, warm start, sampling -------------------------------------------------------------
+def test_gather_lookup_equals_grid_sample_with_exact_gradients():
+    torch.manual_seed(0)
+    res, table = 8, torch.randn(3 * 8 * 8, 5, dtype=torch.float64)
+    x = (torch.rand(300, 3, dtype=torch.float64) * 2.4 - 1.2).requires_grad_(True)   # some outside: border
+    a = lookup(table, res, x)
+    b = sample_planes(table_to_planes(table, res), x)
+    assert torch.allclose(a, b, atol=1e-10)
+    # gradient in x against central differences, away from cell edges and the border
+    g = torch.autograd.grad(a.sum(), x, create_graph=True)[0]
+    eps = 1e-6
+    for k in range(3):
+        e = torch.zeros(3, dtype=torch.float64); e[k] = eps
+        fd = (lookup(table, res, x + e).sum(-1) - lookup(table, res, x - e).sum(-1)) / (2 * eps)
+        assert torch.allclose(g[:, k], fd, atol=1e-5)
+    # second derivative reaches the table (the Eikonal path)
+    t2 = table.clone().requires_grad_(True)
+    g2 = torch.autograd.grad(lookup(t2, res, x).sum(), x, create_graph=True)[0]
+    (g2 ** 2).sum().backward()
+    assert t2.grad is not None and float(t2.grad.abs().sum()) > 0
+
+
+def test_export_equals_network_with_fine_levels(tmp_path):
+    torch.manual_seed(0)
+    p = Params(fine_levels=(16, 32), plane_res=16, unet_base=4)
+    net = SDFNetwork(p, 4, torch.randn(3, 4, 16, 16))
+    with torch.no_grad():
+        for t in net.fine.tables:
+            t.normal_(0, 0.3)
+        net.planes.normal_(0, 0.3)
+        net.sdf.last.weight.normal_(0, 0.1)
+        net.level_weights.copy_(torch.tensor([1.0, 0.5]))
+    x = torch.rand(500, 3) * 2 - 1
+    ex = torch.jit.script(ExportedSDF(net))
+    ex.save(str(tmp_path / "sdf.pt"))
+    with torch.no_grad():
+        a = net.sdf_only(net.fused_planes(), x)
+        b = torch.jit.load(str(tmp_path / "sdf.pt"))(x)
+    assert float((a - (x.norm(dim=-1) - 0.5)).abs().mean()) > 1e-3      # the planes really matter
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_level_weights_open_coarse_to_fine():
+    assert level_weights(0, 100, 3).tolist() == [0.0, 0.0, 0.0]
+    assert torch.allclose(level_weights(50, 100, 3), torch.tensor([1.0, 0.5, 0.0]))
+    assert level_weights(100, 100, 3).tolist() == [1.0, 1.0, 1.0]
+    assert level_weights(7, 0, 2).tolist() == [1.0, 1.0]
+
+
+class _Ball(torch.nn.Module):
+    def __init__(self, r):
+        super().__init__()
+        self.r = r
+
+    def forward(self, x):
+        return x.norm(dim=-1) - self.r
+
+
+def test_occupancy_grid_puts_coarse_samples_in_the_surface_band():
+    ball = _Ball(0.5)
+    occ = OccupancyGrid(64)
+    share = occ.refresh(ball, band=0.02)
+    assert 0.0 < share < 0.1
+    o = torch.tensor([[0.0, -2.0, 0.0], [0.1, -2.0, 0.2]])
+    d = torch.nn.functional.normalize(torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, -0.05]]), dim=-1)
+    near, far, _ = near_far_sphere(o, d, 1.0)
+    t = coarse_samples(o, d, near, far, 32, occ, torch.Generator().manual_seed(0), False)
+    hit = -(o * d).sum(-1) - torch.sqrt((o * d).sum(-1) ** 2 - (o * o).sum(-1) + 0.25)   # first hit of the ball
+    far_hit = 2 * (-(o * d).sum(-1)) - hit
+    dist = torch.minimum((t - hit[:, None]).abs(), (t - far_hit[:, None]).abs())
+    assert float((dist < 0.06).float().mean()) > 0.9                   # stratified would give ~0.08
+    plain = coarse_samples(o, d, near, far, 32, None, torch.Generator().manual_seed(0), False)
+    assert float((torch.minimum((plain - hit[:, None]).abs(), (plain - far_hit[:, None]).abs()) < 0.06).float().mean()) < 0.2
+
+
+def test_tsdf_warm_start_targets_on_an_exact_sphere(tmp_path):
+    from stages.sdf.rays import load_inputs
+    from stages.sdf.warmstart import fuse_tsdf, sample_volume, warm_targets
+    sc = make_sphere_scene(tmp_path, views=8, res=48)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    vol = fuse_tsdf(data, Params(tsdf_voxels=64))
+    r = sc["radius_unit"]
+    assert vol.views == 8 and vol.band.shape[0] > 1000
+    # the fused zero crossing along radial lines lies on the sphere (band values are projective
+    # distances, so only the crossing is exact)
+    dirs = torch.nn.functional.normalize(torch.randn(200, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    rad = torch.linspace(0.6 * r, 1.4 * r, 400)
+    vals = sample_volume(vol, (dirs[:, None] * rad[None, :, None]).reshape(-1, 3)).reshape(200, -1)
+    first = (vals > 0).float().argmax(-1)
+    assert bool((first > 0).all())
+    v0, v1 = vals.gather(1, (first - 1)[:, None])[:, 0], vals.gather(1, first[:, None])[:, 0]
+    cross = rad[first - 1] + (rad[1] - rad[0]) * v0 / (v0 - v1)
+    assert float((cross - r).abs().median()) < 0.15 * vol.voxel, float((cross - r).abs().median())
+    assert float((cross - r).abs().max()) < 1.0 * vol.voxel
+    # warm-start targets: points near the fused surface, saturating at the truncation
+    x, t = warm_targets(vol, 2000, torch.Generator().manual_seed(0), band_share=1.0)
+    assert float(((x.norm(dim=-1) - r).abs() < 1.5 * vol.trunc).float().mean()) > 0.99
+    assert float(t.abs().max()) <= vol.trunc + 1e-6
+    # carved outside (background rays), solid deep inside (never observed)
+    vals = sample_volume(vol, torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.9], [0.75, 0.0, 0.0]]))
+    assert float(vals[0]) == -1.0 and float(vals[1]) == 1.0 and float(vals[2]) == 1.0

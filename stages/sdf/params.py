@@ -1,0 +1,130 @@
+"""The sdf stage's parameters: one frozen dataclass, passed as it is to the network, the warm start
+and the loop (nothing is copied into other config objects). Defaults are the quick (2-core CPU)
+profile; pipeline.yaml's ``paper`` profile gives the paper's sizes."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Params:
+    # -- budget and batch -------------------------------------------------------------------------
+    iterations: int = 1200
+    """Volume-rendering steps after the warm start (the lr schedule is laid over them)."""
+    rays: int = 512
+    """Rays per step (a quarter from background pixels inside the sphere when masks exist)."""
+    n_coarse: int = 32
+    """Gradient-free samples per ray that locate the surface (paper: 64)."""
+    n_importance: int = 16
+    """Importance samples per ray near the surface, with gradients (paper: 64)."""
+    n_extra: int = 8
+    """Stratified samples per ray with gradients, so free space keeps being seen."""
+    eik_points: int = 256
+    """Random points in the sphere per step for the Eikonal term (besides the ray samples)."""
+    # -- optimiser ----------------------------------------------------------------------------------
+    lr_mlp: float = 2e-3
+    """Adam lr of the MLPs, U-Net and s."""
+    lr_planes: float = 3e-2
+    """Adam lr of the coarse triplane features."""
+    lr_fine: float = 1e-2
+    """Adam lr of the fine plane levels."""
+    warmup_frac: float = 0.03
+    """Share of the budget for linear lr warm-up."""
+    lr_min_frac: float = 0.05
+    """Final lr as a share of the base lr (cosine decay)."""
+    anneal_frac: float = 0.1
+    """Share of the budget over which NeuS cos annealing goes 0 -> 1 (0 after a warm start: no annealing)."""
+    coarse_to_fine_frac: float = 0.5
+    """Share of the geometric warm start (or of the budget, without one) over which the fine levels open one by one."""
+    # -- loss weights (Eq. 9) -----------------------------------------------------------------------
+    w_eikonal: float = 0.1
+    """lambda_Eik (Eq. 9)."""
+    w_depth: float = 1.0
+    """lambda_depth (Eq. 9), confidence-weighted MSE of z-depth in unit-frame units."""
+    w_mask: float = 0.1
+    """Weight of the mask BCE (only with masks)."""
+    w_patch: float = 0.0
+    """Weight of the SparseNeuS patch NCC loss (0 = off)."""
+    patch_size: int = 5
+    """k of the k x k patches of the patch loss."""
+    # -- representation -----------------------------------------------------------------------------
+    plane_res: int = 64
+    """Resolution R of the paper's triplane (3 x R x R x C), the level fused with the wavelet planes by the U-Net."""
+    plane_channels: int = 16
+    """Channels C of the paper's triplane."""
+    fine_levels: tuple[int, ...] = (128, 256, 512)
+    """Resolutions of the fine plane levels beside the triplane (empty = the paper's triplane only)."""
+    fine_channels: int = 4
+    """Channels per plane of each fine level."""
+    unet_base: int = 12
+    """Channels of the U-Net's first level (x2 per level, capped at x4)."""
+    hidden: int = 64
+    """Width of the SDF MLP."""
+    sdf_layers: int = 2
+    """Hidden layers of the SDF MLP."""
+    color_hidden: int = 64
+    """Width of the colour MLP."""
+    color_layers: int = 2
+    """Hidden layers of the colour MLP."""
+    feature_dim: int = 32
+    """Feature vector from the SDF MLP to the colour head."""
+    pe_freqs: int = 6
+    """Positional-encoding frequencies of x."""
+    dir_freqs: int = 4
+    """Positional-encoding frequencies of the view direction."""
+    init_radius: float = 0.5
+    """Radius of the geometric-init sphere (unit frame)."""
+    wavelet_stride: int = 2
+    """Pixel stride when back-projecting depth for the wavelet splat."""
+    # -- geometric warm start -----------------------------------------------------------------------
+    warm_start: bool = True
+    """Fit the SDF to a TSDF fused from the confident depth maps before volume rendering."""
+    warm_steps: int = 400
+    """Steps of the warm-start regression."""
+    warm_points: int = 16384
+    """Points per warm-start step (near the fused surface, in free space and inside the visual hull)."""
+    tsdf_voxels: int = 256
+    """TSDF voxels per axis over the unit cube [-1, 1]^3 (Open3D UniformTSDFVolume)."""
+    tsdf_trunc_voxels: float = 4.0
+    """TSDF truncation in voxels."""
+    tsdf_conf_min: float = 0.5
+    """Depth pixels below this confidence are not fused."""
+    warm_inv_s: float = 200.0
+    """NeuS sharpness s when volume rendering starts after a warm start (the surface is already there)."""
+    # -- Table 3 ablation switches ------------------------------------------------------------------
+    no_triplane: bool = False
+    """Ablation: MLP on PE(x) only (no planes of any level, hence no wavelet planes)."""
+    no_wavelet: bool = False
+    """Ablation: triplane only, no projected wavelet features."""
+    single_scale_wavelet: bool = False
+    """Ablation: only the finest-scale wavelet features (needs per-scale maps in the features)."""
+    no_unet: bool = False
+    """Ablation: plain concat [F; Z], no U-Net fusion."""
+    no_ce: bool = False
+    """Ablation: L1 colour/mask losses instead of cross-entropy."""
+    no_depth: bool = False
+    """Ablation: no depth prior at all (no depth loss and no warm start)."""
+    no_eikonal: bool = False
+    """Ablation: no Eikonal loss."""
+    # -- bookkeeping --------------------------------------------------------------------------------
+    holdout_every: int = 8
+    """Hold out every N-th view (index % N == N // 2) for PSNR; 0 = train on all."""
+    heldout_scale: float = 0.5
+    """Resolution scale of the held-out renders."""
+    seed: int = 0
+    """Seed of the init and of every random draw of the loop."""
+    checkpoint_every: int = 100
+    """Steps between checkpoints."""
+    bf16: bool = False
+    """Run the SDF and colour MLPs under bfloat16 autocast (CPU AMX / CUDA); sums and the NeuS alpha stay fp32."""
+    threads: int = 1
+    """torch CPU threads (0 = torch's default; 1 ran faster than 2 on a shared 2-core machine)."""
+
+    @property
+    def use_wavelet(self) -> bool:
+        return not (self.no_wavelet or self.no_triplane)
+
+    @property
+    def fine(self) -> tuple[int, ...]:
+        """The fine levels in use (none without planes)."""
+        return () if self.no_triplane else tuple(self.fine_levels)

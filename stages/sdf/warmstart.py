@@ -1,0 +1,131 @@
+"""Geometric warm start: fit the SDF to what the confident depth maps already say, before rendering.
+
+1. ``fuse_tsdf``: Open3D's ``UniformTSDFVolume`` (the classical peer's fusion, here over the unit
+   cube [-1, 1]^3) integrates the training views' depth maps, foreground-masked and
+   confidence-thresholded. Voxels carry a truncated signed distance in [-1, 1] (truncation units)
+   and a weight; weight 0 means no view saw the voxel in front of, or near, a surface.
+   Every voxel gets a value to regress to: the TSDF where some depth observed it; elsewhere +1 where
+   the masks' background rays pass (a second integration of those rays at a depth
+   beyond the sphere: the visual hull), else -1 (solid: behind every surface seen).
+3. ``warm_targets``: each warm-start step draws points near the fused surface (jittered band voxels)
+   and uniformly in the sphere; targets are the trilinear sign volume times the truncation.
+   The loss (train.py) is L1 to the targets where |target| < truncation, a hinge beyond it
+   (f >= trunc outside, f <= -trunc inside), plus the Eikonal term.
+The rendering loop then refines a surface instead of discovering one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .params import Params
+from .rays import RayData, view_pixels
+
+
+@dataclass
+class TSDFVolume:
+    """A fused volume over [-1, 1]^3 with voxel centres at -1 + (i + 0.5) * voxel, indexed [z, y, x]."""
+    values: torch.Tensor          # [R, R, R] target in [-1, 1] (truncation units) everywhere
+    band: torch.Tensor            # [M, 3] long (x, y, z) voxel indices with |TSDF| < 1, observed
+    voxel: float                  # unit-frame voxel size
+    trunc: float                  # unit-frame truncation distance
+    views: int                    # views fused
+    observed_share: float         # share of voxels with weight > 0
+
+
+def _integrate(data: RayData, res: int, trunc: float, conf_min: float, carve: bool) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Open3D UniformTSDFVolume over [-1, 1]^3 of the training views -> (tsdf, weight) [R, R, R]
+    ([z, y, x]) and the views integrated. ``carve``: integrate only the masks' background pixels, at a
+    depth beyond the sphere, so their rays mark free space (the visual hull)."""
+    import open3d as o3d
+    vol = o3d.pipelines.integration.UniformTSDFVolume(
+        length=2.0, resolution=res, sdf_trunc=trunc,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=[-1.0, -1.0, -1.0])
+    used = 0
+    for v in data.train_views:
+        z = _fusion_depth(data, v, conf_min, carve)
+        if z is None:
+            continue
+        h, w = z.shape
+        K = data.K[v].double().numpy()
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.zeros((h, w, 3), np.uint8)), o3d.geometry.Image(z),
+            depth_scale=1.0, depth_trunc=1e6, convert_rgb_to_intensity=False)
+        # our pixel centres sit at +0.5, Open3D's at integers
+        intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
+        vol.integrate(rgbd, intr, data.cam[v].double().numpy())
+        used += 1
+    tw = np.asarray(vol.extract_volume_tsdf(), np.float32).reshape(res, res, res, 2)   # [x, y, z, (tsdf, w)]
+    tw = np.ascontiguousarray(tw.transpose(2, 1, 0, 3))
+    return torch.from_numpy(tw[..., 0].copy()), torch.from_numpy(tw[..., 1].copy()), used
+
+
+def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
+    """The training views' confident, foreground depth fused into a TSDF (Open3D) -> TSDFVolume.
+
+    Voxels no depth observed are solid (-1) unless the masks' background rays carve them (+1): the
+    carving runs as a second integration so it never biases the fused distances."""
+    res = p.tsdf_voxels
+    voxel = 2.0 / res
+    trunc = p.tsdf_trunc_voxels * voxel
+    tsdf, weight, used = _integrate(data, res, trunc, p.tsdf_conf_min, carve=False)
+    observed = weight > 0
+    unseen = torch.full_like(tsdf, -1.0)
+    if data.mask is not None:
+        _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, carve=True)
+        unseen = torch.where(carved > 0, 1.0, -1.0)
+    values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
+    band_zyx = torch.nonzero(observed & (tsdf.abs() < 1.0))
+    return TSDFVolume(values=values, band=band_zyx.flip(1), voxel=voxel, trunc=trunc, views=used,
+                      observed_share=float(observed.float().mean()))
+
+
+def _fusion_depth(data: RayData, v: int, conf_min: float, carve: bool) -> np.ndarray | None:
+    """[H, W] float32 z-depth to integrate for view v (0 = skipped): confident foreground depth, or with
+    ``carve`` a depth beyond the bounding sphere on the masks' background pixels. None: nothing."""
+    sel = view_pixels(data, v)
+    h, w = data.sizes[v]
+    if carve:
+        keep = data.mask[sel] == 0
+        centre = -(data.cam[v, :3, :3].T @ data.cam[v, :3, 3])
+        z = torch.full_like(data.mask[sel], float(centre.norm()) + 2.0)
+    else:
+        z = data.depth[sel]
+        keep = z > 0
+        if data.conf is not None:
+            keep &= data.conf[sel] >= conf_min
+        if data.mask is not None:
+            keep &= data.mask[sel] > 0.5
+    if not bool(keep.any()):
+        return None
+    return torch.where(keep, z, torch.zeros_like(z)).reshape(h, w).numpy().astype(np.float32)
+
+
+def sample_volume(vol: TSDFVolume, x: torch.Tensor) -> torch.Tensor:
+    """Trilinear values of the volume at x [N, 3] (unit frame) -> [N] in truncation units."""
+    g = x.view(1, -1, 1, 1, 3)
+    out = F.grid_sample(vol.values[None, None], g, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.view(-1)
+
+
+def warm_targets(vol: TSDFVolume, n: int, gen: torch.Generator, band_share: float = 0.75
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points [n, 3] (band voxels jittered within a voxel, and uniform in the unit ball) and their
+    targets [n] in unit-frame distance (TSDF x truncation, saturating at +-truncation)."""
+    nb = int(n * band_share) if vol.band.shape[0] else 0
+    pick = vol.band[torch.randint(0, max(vol.band.shape[0], 1), (nb,), generator=gen)].float()
+    xb = (pick + torch.rand(nb, 3, generator=gen)) * vol.voxel - 1.0
+    xu = torch.randn(n - nb, 3, generator=gen)
+    xu = xu / xu.norm(dim=-1, keepdim=True) * torch.rand(n - nb, 1, generator=gen) ** (1 / 3)
+    x = torch.cat([xb, xu], 0)
+    return x, sample_volume(vol, x) * vol.trunc
+
+
+def warm_loss(f: torch.Tensor, target: torch.Tensor, trunc: float) -> torch.Tensor:
+    """L1 inside the band, one-sided hinge beyond it (f [N], target [N], unit-frame distances)."""
+    band = target.abs() < trunc * 0.999
+    err = torch.where(band, (f - target).abs(), F.relu(trunc - f * torch.sign(target)))
+    return err.mean()
