@@ -8,18 +8,32 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Iterable, Iterator, Mapping, TypeVar
+from typing import IO, Any, Iterable, Iterator, Mapping, TypeVar
 
 T = TypeVar("T")
 
 
 class StageInputError(Exception):
     """Bad input for a stage: the message is one line that names the file or field and the fix."""
+
+
+def resolve_param_path(value: str, scene_dir: Path, repo: Path) -> Path | None:
+    """The one rule for params that name a file or folder (models, pretrained weights, extra data):
+    ``~`` is expanded, an absolute path is taken as it is, a relative one is looked up in the scene
+    folder first, then in the repository. None when nothing exists there."""
+    p = Path(value).expanduser()
+    for base in ([None] if p.is_absolute() else [Path(scene_dir), Path(repo)]):
+        q = p if base is None else base / p
+        try:
+            if q.exists() and (base is None or q.resolve() != base.resolve()):
+                return q.resolve()
+        except OSError:
+            return None
+    return None
 
 
 @dataclass(frozen=True)
@@ -47,12 +61,15 @@ class SceneInfo:
 
 
 class StageContext:
-    """What ``run(ctx, params)`` receives. Built by the runner (or by tests via ``for_test``)."""
+    """What ``run(ctx, params)`` receives. Built by the runner (or by tests via ``for_test``).
+
+    ``console`` is the terminal (the runner's stderr); the worker points the process's own stdout
+    and stderr at the stage's log.txt, so library output never reaches the console."""
 
     def __init__(self, stage: str, scene: SceneInfo, inputs: Mapping[str, Path | None],
                  outputs: Mapping[str, Path], checkpoint_dir: Path, device: str = "cpu",
                  log: logging.Logger | None = None, receipts: Mapping[str, dict] | None = None,
-                 progress_every_s: float = 10.0):
+                 progress_every_s: float = 10.0, console: IO[str] | None = None, repo: Path | None = None):
         self.stage = stage
         self.scene = scene
         self._inputs = dict(inputs)
@@ -62,11 +79,13 @@ class StageContext:
         self.log = log or logging.getLogger(f"stage.{stage}")
         self._receipts = MappingProxyType(dict(receipts or {}))
         self._progress_every_s = progress_every_s
+        self.console = console
+        self.repo = Path(repo) if repo else Path.cwd()
 
     # -- artifacts ---------------------------------------------------------------------------
     def input(self, name: str) -> Path:
         """Folder of a declared input artifact. Raises KeyError for an undeclared name and
-        StageInputError for an optional input that is absent (use ``has_input`` first)."""
+        StageInputError for an optional input that is absent (see ``optional_input``)."""
         if name not in self._inputs:
             raise KeyError(f"stage {self.stage!r} declares no input {name!r}; declared: {sorted(self._inputs)}")
         p = self._inputs[name]
@@ -78,6 +97,10 @@ class StageContext:
         """True when the (possibly optional) input exists for this run."""
         return self._inputs.get(name) is not None
 
+    def optional_input(self, name: str) -> Path | None:
+        """Folder of an optional input (declared ``stage.output?``), None when it is absent."""
+        return self.input(name) if self.has_input(name) else None
+
     def output(self, name: str) -> Path:
         """Folder to write a declared output artifact into (created on first use)."""
         if name not in self._outputs:
@@ -86,34 +109,44 @@ class StageContext:
         p.mkdir(parents=True, exist_ok=True)
         return p
 
+    def param_path(self, value: str, what: str) -> Path:
+        """A path param resolved by ``resolve_param_path``; refused in one line when it does not exist."""
+        p = resolve_param_path(value, self.scene.dir, self.repo) if isinstance(value, str) and value else None
+        if p is None:
+            raise StageInputError(f"{what}: {value!r} not found (looked in the scene folder {self.scene.dir} and in "
+                                  f"{self.repo}); give an existing path, absolute or relative to the scene folder")
+        return p
+
     def receipts(self) -> Mapping[str, dict]:
         """Receipts (``_stage.json`` contents) of the scene's published stages, read-only."""
         return self._receipts
 
     # -- progress ----------------------------------------------------------------------------
     def progress(self, iterable: Iterable[T], desc: str = "", total: int | None = None) -> Iterator[T]:
-        """Iterate with progress: a tqdm bar with ETA on a terminal, periodic log lines otherwise."""
+        """Iterate with progress: one tqdm bar on a terminal console; otherwise a line in the log every
+        ``progress_every_s`` and on the console every minute (only loops that long show there)."""
         if total is None:
             try:
                 total = len(iterable)  # type: ignore[arg-type]
             except TypeError:
                 total = None
-        if sys.stderr.isatty() and os.environ.get("RUNNER_NO_TQDM") != "1":
+        con = self.console
+        if con is not None and con.isatty() and os.environ.get("RUNNER_NO_TQDM") != "1":
             from tqdm import tqdm
-            yield from tqdm(iterable, desc=f"{self.stage}: {desc}", total=total, leave=False)
-            return
-        t0 = last = time.monotonic()
+            iterable = tqdm(iterable, desc=f"{self.stage}: {desc}", total=total, leave=False, file=con)
+        t0 = last = last_con = time.monotonic()
         for i, item in enumerate(iterable):
             yield item
             now = time.monotonic()
-            if now - last >= self._progress_every_s:
-                last = now
-                done = i + 1
-                if total:
-                    eta = (now - t0) / done * (total - done)
-                    self.log.info("%s %d/%d (%.0f%%) ETA %.0fs", desc, done, total, 100 * done / total, eta)
-                else:
-                    self.log.info("%s %d", desc, done)
+            if now - last < self._progress_every_s:
+                continue
+            last, done = now, i + 1
+            line = (f"{desc} {done}/{total} ({100 * done / total:.0f}%) ETA {(now - t0) / done * (total - done):.0f}s"
+                    if total else f"{desc} {done}")
+            self.log.info("%s", line)
+            if con is not None and not con.isatty() and now - last_con >= 60.0:
+                last_con = now
+                print(f"  [{self.stage}] {line}", file=con, flush=True)
 
     # -- tests -------------------------------------------------------------------------------
     @classmethod

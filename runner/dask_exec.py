@@ -15,15 +15,12 @@ from .engine import RunSummary, SceneRun, StageResult
 
 def _run_stage_task(repo: str, name: str, profile: str | None, stage: str, force: bool, runs_root: str,
                     scenes_root: str | None, *upstream: StageResult) -> StageResult:
-    sroot = Path(scenes_root) if scenes_root else None
+    sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root),
+                  scenes_root=Path(scenes_root) if scenes_root else None)
+    required = {r.stage for r in sr.pipe.stages[stage].inputs.values() if not r.optional}
     for u in upstream:
-        if u.state not in ("ran", "cached"):
-            sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root), scenes_root=sroot)
-            spec = sr.pipe.stages[stage]
-            req = {r.stage for r in spec.inputs.values() if not r.optional}
-            if u.stage in req:
-                return StageResult(stage, "skipped", f"needs {u.stage}, which did not complete")
-    sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root), scenes_root=sroot)
+        if u.state not in ("ran", "cached") and u.stage in required:
+            return StageResult(stage, "skipped", f"needs {u.stage}, which did not complete")
     return sr.run_stage(stage, force=force)
 
 

@@ -34,11 +34,8 @@ def fingerprint(folder: Path) -> Fingerprint:
 
 
 def file_sha(path: Path) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def folder_digest(folder: Path, cache: dict[str, list] | None = None) -> tuple[str, Fingerprint, dict[str, list]]:
@@ -70,15 +67,3 @@ def text_digest(*parts: str) -> str:
 
 def canonical_json(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-
-
-def files_digest(paths: list[Path], root: Path) -> str:
-    """Digest of source files (path relative to root + content)."""
-    h = hashlib.sha256()
-    for p in paths:
-        try:
-            rel = Path(p).resolve().relative_to(root.resolve()).as_posix()
-        except ValueError:
-            rel = str(p)
-        h.update(rel.encode() + b"\0" + file_sha(p).encode() + b"\n")
-    return h.hexdigest()

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from .errors import RunError
+from .files import read_json
 
 
 def _alive(pid: int) -> bool:
@@ -18,60 +19,45 @@ def _alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    # a zombie child counts as dead
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
+    try:  # a zombie child counts as dead
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
     except OSError:
         return True
 
 
 class SceneLock:
     def __init__(self, path: Path, scene: str):
-        self.path = Path(path)
-        self.scene = scene
-        self.held = False
+        self.path, self.scene, self.held = Path(path), scene, False
 
     def acquire(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
+        host = socket.gethostname()
         for _ in range(3):
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                try:
-                    owner = json.loads(self.path.read_text() or "{}")
-                except (OSError, json.JSONDecodeError):
-                    owner = {}
+                owner = read_json(self.path, {})
+                owner = owner if isinstance(owner, dict) else {}
                 pid = int(owner.get("pid", 0) or 0)
-                same_host = owner.get("host", socket.gethostname()) == socket.gethostname()
-                if pid and same_host and _alive(pid) and pid != os.getpid():
-                    raise RunError(f"scene {self.scene!r} is already being run by pid {pid} (lock {self.path}); "
-                                   "wait for it to finish, or stop it and rerun")
-                if pid and not same_host:
+                if pid and owner.get("host", host) != host:
                     raise RunError(f"scene {self.scene!r} is locked by pid {pid} on host {owner.get('host')} "
-                                   f"({self.path}); delete the lock if that run is gone")
+                                   f"({self.path}); delete the lock if that run is gone") from None
+                if pid and _alive(pid) and pid != os.getpid():
+                    raise RunError(f"scene {self.scene!r} is already being run by pid {pid} (lock {self.path}); "
+                                   "wait for it to finish, or stop it and rerun") from None
                 print(f"warning: taking over the stale lock {self.path} of dead pid {pid or '?'}", file=sys.stderr)
-                try:
-                    os.unlink(self.path)
-                except FileNotFoundError:
-                    pass
+                self.path.unlink(missing_ok=True)
                 continue
             with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
+                json.dump({"pid": os.getpid(), "host": host, "since": time.time()}, f)
             self.held = True
             return
         raise RunError(f"could not take the lock {self.path}; another run keeps taking it")
 
     def release(self) -> None:
-        if self.held:
-            try:
-                owner = json.loads(self.path.read_text())
-                if owner.get("pid") == os.getpid():
-                    os.unlink(self.path)
-            except (OSError, json.JSONDecodeError):
-                pass
-            self.held = False
+        if self.held and (read_json(self.path) or {}).get("pid") == os.getpid():
+            self.path.unlink(missing_ok=True)
+        self.held = False
 
     def __enter__(self) -> "SceneLock":
         self.acquire()

@@ -31,58 +31,47 @@ def did_you_mean(name: str, options) -> str:
 def _type_name(hint: Any) -> str:
     if hint is type(None):
         return "null"
-    if isinstance(hint, type):
-        return hint.__name__
-    return str(hint).replace("typing.", "")
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+SCALARS = {  # type: (accepts, what the message says is expected)
+    bool: (lambda v: isinstance(v, bool), "true/false"),
+    int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+    str: (lambda v: isinstance(v, str), "a string"),
+    type(None): (lambda v: v is None, "null"),
+}
 
 
 def check_value(value: Any, hint: Any, where: str) -> Any:
     """Return ``value`` converted to the JSON-canonical form of ``hint`` or raise TypeError."""
-    origin = get_origin(hint)
+    origin, args = get_origin(hint), get_args(hint)
     if hint is Any:
         return value
     if origin in (Union, types.UnionType):
-        errors = []
-        for h in get_args(hint):
+        for h in args:
             try:
                 return check_value(value, h, where)
-            except TypeError as e:
-                errors.append(str(e))
+            except TypeError:
+                pass
         raise TypeError(f"{where}: expected {_type_name(hint)}, got {value!r}")
-    if hint is type(None):
-        if value is None:
-            return None
-        raise TypeError(f"{where}: expected null, got {value!r}")
     if origin is Literal:
-        if value in get_args(hint) and type(value) in {type(a) for a in get_args(hint)}:
+        if value in args and type(value) in {type(a) for a in args}:
             return value
-        raise TypeError(f"{where}: expected one of {list(get_args(hint))}, got {value!r}")
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        raise TypeError(f"{where}: expected true/false, got {value!r}")
-    if hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise TypeError(f"{where}: expected an integer, got {value!r}")
-    if hint is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        raise TypeError(f"{where}: expected a number, got {value!r}")
-    if hint is str:
-        if isinstance(value, str):
-            return value
-        raise TypeError(f"{where}: expected a string, got {value!r}")
+        raise TypeError(f"{where}: expected one of {list(args)}, got {value!r}")
+    if hint in SCALARS:
+        ok, what = SCALARS[hint]
+        if not ok(value):
+            raise TypeError(f"{where}: expected {what}, got {value!r}")
+        return float(value) if hint is float else value
     if origin in (tuple, list) or hint in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise TypeError(f"{where}: expected a list, got {value!r}")
-        args = get_args(hint)
         if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
             if len(value) != len(args):
                 raise TypeError(f"{where}: expected {len(args)} items, got {len(value)}")
             return [check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
-        item = args[0] if args else Any
-        return [check_value(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        return [check_value(v, args[0] if args else Any, f"{where}[{i}]") for i, v in enumerate(value)]
     if origin is dict or hint is dict:
         if not isinstance(value, dict):
             raise TypeError(f"{where}: expected a mapping, got {value!r}")
@@ -90,42 +79,29 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
     raise TypeError(f"{where}: unsupported Params type {_type_name(hint)}")
 
 
-def field_hints(params_cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(params_cls)
-
-
 def field_docs(params_cls: type) -> dict[str, str]:
-    """The docstring line under each dataclass field (the string literal after it)."""
+    """The first line of the docstring under each dataclass field (the string literal after it)."""
     try:
         tree = ast.parse(inspect.getsource(params_cls))
     except (OSError, TypeError, SyntaxError):
         return {}
     cls = next((n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)), None)
-    docs: dict[str, str] = {}
-    if cls is None:
-        return docs
-    body = cls.body
-    for a, b in zip(body, body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
-                and isinstance(getattr(b, "value", None), ast.Constant) and isinstance(b.value.value, str):
-            docs[a.target.id] = b.value.value.strip().splitlines()[0]
-    return docs
+    body = cls.body if cls is not None else []
+    return {a.target.id: b.value.value.strip().splitlines()[0] for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
 
 
 def defaults(params_cls: type | None) -> dict[str, Any]:
     """Default values of every field as canonical JSON values."""
     if params_cls is None:
         return {}
-    out = {}
-    hints = field_hints(params_cls)
+    hints, out = typing.get_type_hints(params_cls), {}
     for f in dataclasses.fields(params_cls):
         if f.default is not dataclasses.MISSING:
-            v = f.default
+            out[f.name] = check_value(f.default, hints[f.name], f.name)
         elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            v = f.default_factory()  # type: ignore[misc]
-        else:
-            continue
-        out[f.name] = check_value(v, hints[f.name], f.name)
+            out[f.name] = check_value(f.default_factory(), hints[f.name], f.name)  # type: ignore[misc]
     return out
 
 
@@ -135,8 +111,7 @@ def check_overrides(params_cls: type | None, overrides: dict, stage: str) -> dic
         raise ParamError("", f"params of stage {stage!r} must be a mapping, got {overrides!r}")
     if params_cls is None:  # stages without a Params dataclass (shell commands) take free params
         return dict(overrides)
-    hints = field_hints(params_cls)
-    out = {}
+    hints, out = typing.get_type_hints(params_cls), {}
     for k, v in overrides.items():
         if k not in hints:
             raise ParamError(k, f"stage {stage!r} has no param {k!r}{did_you_mean(k, hints)}")
@@ -147,18 +122,16 @@ def check_overrides(params_cls: type | None, overrides: dict, stage: str) -> dic
     return out
 
 
+def _is_tuple(h: Any) -> bool:
+    return h is not None and (get_origin(h) is tuple or tuple in get_args(h) or any(get_origin(a) is tuple for a in get_args(h)))
+
+
 def build(params_cls: type | None, resolved: dict[str, Any]) -> Any:
     """Instantiate the Params dataclass from resolved canonical values (lists -> tuples)."""
     if params_cls is None:
         return dict(resolved)
-    hints = field_hints(params_cls)
-    kw = {}
-    for k, v in resolved.items():
-        h = hints.get(k)
-        if isinstance(v, list) and h is not None and (get_origin(h) is tuple or tuple in get_args(h)
-                                                      or any(get_origin(a) is tuple for a in get_args(h))):
-            v = tuple(v)
-        kw[k] = v
+    hints = typing.get_type_hints(params_cls)
+    kw = {k: tuple(v) if isinstance(v, list) and _is_tuple(hints.get(k)) else v for k, v in resolved.items()}
     missing = [f.name for f in dataclasses.fields(params_cls)
                if f.name not in kw and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]  # type: ignore[misc]

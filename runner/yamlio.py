@@ -15,58 +15,51 @@ _PLAIN_TAGS = {"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq", "tag:yaml.org,2
 def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
     """Parse ``path`` with the safe constructor only. Returns (data, lines) where ``lines`` maps a
     key path tuple (e.g. ("stages", "depth", "inputs")) to its 1-based line. Python-object tags,
-    duplicate keys and non-string keys are refused with ``label:LINE``."""
+    merge keys, duplicate keys and non-string keys are refused with ``label:LINE``."""
     label = label or Path(path).name
-    text = Path(path).read_text()
-    return load_yaml_text(text, label)
-
-
-def load_yaml_text(text: str, label: str) -> tuple[Any, Lines]:
-    loader = yaml.SafeLoader(text)
+    loader = yaml.SafeLoader(Path(path).read_text())
     try:
         node = loader.get_single_node()
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
-        line = f"{mark.line + 1}" if mark else "?"
-        raise SpecError(f"{label}:{line}: invalid YAML: {getattr(e, 'problem', e)}; fix the syntax") from None
+        raise SpecError(f"{label}:{mark.line + 1 if mark else '?'}: invalid YAML: {getattr(e, 'problem', e)}; "
+                        "fix the syntax") from None
     lines: Lines = {}
-    if node is None:
-        loader.dispose()
-        return None, lines
+
+    def refuse(n: yaml.Node, what: str) -> SpecError:
+        return SpecError(f"{label}:{n.start_mark.line + 1}: {what}")
+
+    def scalar(n: yaml.Node) -> Any:
+        if not isinstance(n, yaml.ScalarNode):
+            raise refuse(n, "a key must be a plain scalar")
+        try:
+            return loader.construct_object(n, deep=True)
+        except yaml.constructor.ConstructorError:
+            raise refuse(n, f"YAML tag {n.tag!r} is not allowed (only plain safe YAML; remove the tag)") from None
 
     def conv(n: yaml.Node, p: tuple) -> Any:
         lines.setdefault(p, n.start_mark.line + 1)
         if isinstance(n, (yaml.MappingNode, yaml.SequenceNode)) and n.tag not in _PLAIN_TAGS:
-            raise SpecError(f"{label}:{n.start_mark.line + 1}: YAML tag {n.tag!r} is not allowed "
-                            "(only plain safe YAML; remove the tag)")
-        if isinstance(n, yaml.MappingNode):
-            out: dict = {}
-            for k, v in n.value:
-                if k.tag == "tag:yaml.org,2002:merge":
-                    raise SpecError(f"{label}:{k.start_mark.line + 1}: YAML merge keys (<<) are not supported; write the keys out")
-                key = scalar(k)
-                if not isinstance(key, str):
-                    raise SpecError(f"{label}:{k.start_mark.line + 1}: key {key!r} must be a string")
-                if key in out:
-                    raise SpecError(f"{label}:{k.start_mark.line + 1}: duplicate key {key!r}; keep one")
-                lines[p + (key,)] = k.start_mark.line + 1
-                out[key] = conv(v, p + (key,))
-            return out
+            raise refuse(n, f"YAML tag {n.tag!r} is not allowed (only plain safe YAML; remove the tag)")
         if isinstance(n, yaml.SequenceNode):
             return [conv(v, p + (i,)) for i, v in enumerate(n.value)]
-        return scalar(n)
-
-    def scalar(n: yaml.Node) -> Any:
-        if not isinstance(n, yaml.ScalarNode):
-            raise SpecError(f"{label}:{n.start_mark.line + 1}: a key must be a plain scalar")
-        try:
-            return loader.construct_object(n, deep=True)
-        except yaml.constructor.ConstructorError:
-            raise SpecError(f"{label}:{n.start_mark.line + 1}: YAML tag {n.tag!r} is not allowed "
-                            "(only plain safe YAML; remove the tag)") from None
+        if not isinstance(n, yaml.MappingNode):
+            return scalar(n)
+        out: dict = {}
+        for k, v in n.value:
+            if k.tag == "tag:yaml.org,2002:merge":
+                raise refuse(k, "YAML merge keys (<<) are not supported; write the keys out")
+            key = scalar(k)
+            if not isinstance(key, str):
+                raise refuse(k, f"key {key!r} must be a string")
+            if key in out:
+                raise refuse(k, f"duplicate key {key!r}; keep one")
+            lines[p + (key,)] = k.start_mark.line + 1
+            out[key] = conv(v, p + (key,))
+        return out
 
     try:
-        return conv(node, ()), lines
+        return (None if node is None else conv(node, ())), lines
     finally:
         loader.dispose()
 
@@ -74,8 +67,6 @@ def load_yaml_text(text: str, label: str) -> tuple[Any, Lines]:
 def line_of(lines: Lines, path: tuple) -> int | str:
     """Line of the deepest known prefix of ``path`` (or '?')."""
     p = tuple(path)
-    while p:
-        if p in lines:
-            return lines[p]
+    while p and p not in lines:
         p = p[:-1]
-    return lines.get((), "?")
+    return lines.get(p, "?")

@@ -348,15 +348,15 @@ def test_custom_stage_disk_full(fake, capfd):
 
 def test_disk_full_while_publishing(fake, capfd, monkeypatch):
     repo, root = fake
-    from runner import engine
-    real = engine._write_json
+    from runner import execute
+    real = execute.write_json
 
-    def full(path, data):
-        if Path(path).name == engine.RECEIPT:
+    def full(path, data, **kw):
+        if Path(path).name == execute.RECEIPT:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
-        return real(path, data)
+        return real(path, data, **kw)
 
-    monkeypatch.setattr(engine, "_write_json", full)
+    monkeypatch.setattr(execute, "write_json", full)
     _refused(capfd, repo, root, "run", "s1", "--until", "b", needles=("stage b failed", "disk full while publishing"))
 
 
@@ -643,7 +643,7 @@ def test_onnx_model_with_wrong_output_shape(posed, capfd):
 
 
 def test_onnx_model_path_that_does_not_exist(posed, capfd):
-    _depth_refused(capfd, posed, posed / "models" / "missing.onnx", "params.model: ONNX model", "missing.onnx not found")
+    _depth_refused(capfd, posed, posed / "models" / "missing.onnx", "depth.model:", "missing.onnx' not found")
 
 
 def test_user_masks_missing_a_view(posed, capfd):

@@ -12,6 +12,11 @@ Readers (``load_cameras`` / ``read_camera_file`` pick one from the path):
   exactly orthonormal by SVD since the files print 6 digits; the centre C is kept exactly).
 Writers: ``write_transforms_json`` (nerfstudio), ``write_colmap_text`` (PINHOLE), ``write_cameras_npz``.
 Image ids are file stems with characters outside ``[A-Za-z0-9_.-]`` replaced by ``_`` (``id_from_name``).
+
+Every reader validates what it reads: matrices of the right shape with finite values, rigid poses
+(orthonormal rotation to 1e-3, as files print ~6 digits; bottom row [0, 0, 0, 1]), positive focal
+lengths and image sizes. A file that fails is refused with one ``CameraFileError`` line naming the
+file, the frame and the field.
 """
 from __future__ import annotations
 
@@ -23,10 +28,50 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .cameras import Camera
+from runner.context import StageInputError
+
+from .cameras import Camera, rigid_problem
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips y and z camera axes (its own inverse)
 CROPS = {"monosdf_dtu": (200.0, 0.0, 384.0 / 1200.0)}  # (dx, dy, scale) applied as K[0,2]-=dx ... K[:2]*=s
+FILE_TOL = 1e-3  # rotations in camera files are printed with ~6 digits: orthonormal to this, then made exact
+
+
+class CameraFileError(StageInputError):
+    """A camera file that cannot be used: one line naming the file, the frame and the field."""
+
+
+def read_matrix(value, path: Path, frame: str, field_name: str, shapes: tuple = ((4, 4),)) -> np.ndarray:
+    """``value`` as a float64 matrix of one of ``shapes`` with finite values, else CameraFileError."""
+    where = f"{path}: {frame}: {field_name}"
+    try:
+        M = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CameraFileError(f"{where} is not a numeric matrix; write it as rows of numbers") from None
+    if M.shape not in shapes:
+        want = " or ".join(f"{a}x{b}" for a, b in shapes)
+        raise CameraFileError(f"{where} must be {want}, got {'x'.join(map(str, M.shape)) or 'a scalar'}; "
+                              "write the full matrix")
+    if not np.all(np.isfinite(M)):
+        raise CameraFileError(f"{where} has {int((~np.isfinite(M)).sum())} non-finite value(s) (NaN or inf); "
+                              "fix that frame or remove it")
+    return M
+
+
+def check_cameras(cams: Sequence[Camera], path: Path, fmt: str) -> None:
+    """Refuse a camera that is not usable: K with finite, positive focal lengths, a positive image size,
+    and a rigid cam_from_world (``rigid_problem``)."""
+    for c in cams:
+        where = f"{path}: camera {c.id} ({fmt})"
+        K = np.asarray(c.K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise CameraFileError(f"{where}: intrinsics must be finite with positive focal lengths, got "
+                                  f"{np.round(K, 3).tolist()}")
+        if c.width <= 0 or c.height <= 0:
+            raise CameraFileError(f"{where}: image size {c.width}x{c.height} must be positive")
+        problem = rigid_problem(c.cam_from_world, FILE_TOL)
+        if problem:
+            raise CameraFileError(f"{where}: cam_from_world {problem}")
 
 
 @dataclass(frozen=True)
@@ -81,30 +126,38 @@ def read_camera_file(path: Path, *, image_ids: Sequence[str] | None = None,
                      image_sizes: Mapping[str, tuple[int, int]] | None = None, crop: str = "auto") -> CameraFile:
     """Like ``load_cameras`` but also returns distortion, source names and the npz unit frame."""
     fmt = detect_format(path)
-    return {"npz": lambda: read_cameras_npz(path, image_ids, image_sizes, crop), "colmap": lambda: read_colmap(path),
-            "transforms": lambda: read_transforms_json(path, image_sizes), "strecha": lambda: read_strecha_json(path)}[fmt]()
+    out = {"npz": lambda: read_cameras_npz(path, image_ids, image_sizes, crop), "colmap": lambda: read_colmap(path),
+           "transforms": lambda: read_transforms_json(path, image_sizes), "strecha": lambda: read_strecha_json(path)}[fmt]()
+    check_cameras(out.cameras, path, fmt)
+    return out
 
 
 # -- transforms.json ----------------------------------------------------------------------------
-def _intrinsics(d: Mapping, base: Mapping, size: tuple[int, int] | None) -> tuple[np.ndarray, int, int, np.ndarray]:
-    g = lambda k, default=None: d.get(k, base.get(k, default))  # noqa: E731
+def _intrinsics(d: Mapping, base: Mapping, size: tuple[int, int] | None,
+                where: str) -> tuple[np.ndarray, int, int, np.ndarray]:
+    def g(k: str, default=None):
+        v = d.get(k, base.get(k, default))
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)):
+            raise CameraFileError(f"{where}: {k} must be a finite number, got {v!r}")
+        return v
     w, h = g("w"), g("h")
     if (w is None or h is None) and size is not None:
         w, h = size
     if w is None or h is None:
-        raise ValueError("transforms.json: no image size (w, h); add w and h")
+        raise CameraFileError(f"{where}: no image size (w, h); add w and h")
     w, h = int(round(float(w))), int(round(float(h)))
     fx = g("fl_x")
     if fx is None:
         if g("camera_angle_x") is None:
-            raise ValueError("transforms.json: neither fl_x nor camera_angle_x given; add one of them")
+            raise CameraFileError(f"{where}: neither fl_x nor camera_angle_x given; add one of them")
         fx = 0.5 * w / np.tan(0.5 * float(g("camera_angle_x")))
     fy = g("fl_y")
     if fy is None:
         fy = 0.5 * h / np.tan(0.5 * float(g("camera_angle_y"))) if g("camera_angle_y") is not None and g("fl_x") is None else fx
     K = np.array([[float(fx), 0.0, float(g("cx", w / 2.0))], [0.0, float(fy), float(g("cy", h / 2.0))], [0, 0, 1.0]])
-    if str(g("camera_model", "OPENCV")).upper() not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-        raise ValueError(f"transforms.json: camera_model {g('camera_model')} not supported; undistort to OPENCV first")
+    model = d.get("camera_model", base.get("camera_model", "OPENCV"))
+    if str(model).upper() not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        raise CameraFileError(f"{where}: camera_model {model} not supported; undistort to OPENCV first")
     dist = np.array([float(g(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")])
     return K, w, h, dist
 
@@ -112,14 +165,22 @@ def _intrinsics(d: Mapping, base: Mapping, size: tuple[int, int] | None) -> tupl
 def read_transforms_json(path: Path, image_sizes: Mapping[str, tuple[int, int]] | None = None) -> CameraFile:
     with open(path) as f:
         d = json.load(f)
+    if not isinstance(d.get("frames"), list):
+        raise CameraFileError(f"{path}: 'frames' must be a list of frames with file_path and transform_matrix")
     cams, dist, names = [], {}, {}
-    for fr in d["frames"]:
+    for i, fr in enumerate(d["frames"]):
+        if not isinstance(fr, dict) or not isinstance(fr.get("file_path"), str) or "transform_matrix" not in fr:
+            raise CameraFileError(f"{path}: frames[{i}]: needs a file_path and a transform_matrix")
         cid = id_from_name(fr["file_path"])
-        K, w, h, dk = _intrinsics(fr, d, (image_sizes or {}).get(cid))
-        c2w = np.asarray(fr["transform_matrix"], dtype=np.float64) @ GL_FROM_CV
-        cams.append(Camera(cid, w, h, K, np.linalg.inv(c2w)))
+        frame = f"frames[{i}] ({fr['file_path']})"
+        K, w, h, dk = _intrinsics(fr, d, (image_sizes or {}).get(cid), f"{path}: {frame}")
+        c2w = read_matrix(fr["transform_matrix"], path, frame, "transform_matrix")
+        problem = rigid_problem(c2w, FILE_TOL)
+        if problem:
+            raise CameraFileError(f"{path}: {frame}: transform_matrix {problem}; give a camera-to-world pose")
+        cams.append(Camera(cid, w, h, K, np.linalg.inv(c2w @ GL_FROM_CV)))
         dist[cid], names[cid] = dk, fr["file_path"]
-    wfu = np.asarray(d["world_from_unit"], dtype=np.float64) if "world_from_unit" in d else None
+    wfu = read_matrix(d["world_from_unit"], path, "top level", "world_from_unit") if "world_from_unit" in d else None
     return CameraFile(cams, dist, wfu, "transforms", names)
 
 
@@ -245,7 +306,11 @@ def read_cameras_npz(path: Path, image_ids: Sequence[str] | None = None,
     cams, scales = [], []
     for n, i in enumerate(idx):
         cid = image_ids[n] if image_ids is not None else f"{i:06d}"
-        K, M = decompose_projection(d[f"world_mat_{i}"])
+        P = read_matrix(d[f"world_mat_{i}"], path, f"camera {i} ({cid})", f"world_mat_{i}", ((4, 4), (3, 4)))
+        if abs(np.linalg.det(P[:3, :3])) < 1e-12 * max(1.0, np.abs(P[:3, :3]).max()) ** 3:
+            raise CameraFileError(f"{path}: camera {i} ({cid}): world_mat_{i} is singular (K [R | t] needs an "
+                                  "invertible left 3x3); fix that camera")
+        K, M = decompose_projection(P)
         w, h = (image_sizes or {}).get(cid, (int(round(2 * K[0, 2])), int(round(2 * K[1, 2]))))
         c = crop
         if c == "auto":
@@ -257,7 +322,10 @@ def read_cameras_npz(path: Path, image_ids: Sequence[str] | None = None,
             K = _crop_k(K, CROPS[c])
         cams.append(Camera(cid, int(w), int(h), K, M))
         if f"scale_mat_{i}" in d.files:
-            scales.append(np.asarray(d[f"scale_mat_{i}"], dtype=np.float64))
+            S = read_matrix(d[f"scale_mat_{i}"], path, f"camera {i} ({cid})", f"scale_mat_{i}")
+            if np.abs(S[3] - [0, 0, 0, 1]).max() > 1e-9:
+                raise CameraFileError(f"{path}: camera {i} ({cid}): scale_mat_{i} bottom row must be [0, 0, 0, 1]")
+            scales.append(S)
     wfu = scales[0] if scales and all(np.allclose(s, scales[0], rtol=0, atol=1e-12) for s in scales) else None
     return CameraFile(cams, {c.id: np.zeros(5) for c in cams}, wfu, "npz", {c.id: c.id for c in cams})
 
@@ -287,14 +355,17 @@ def read_strecha_json(path: Path) -> CameraFile:
         d = json.load(f)
     cams, dist, names = [], {}, {}
     for name in sorted(d["cameras"]):
-        e = d["cameras"][name]
-        U, _, Vt = np.linalg.svd(np.asarray(e["R"], dtype=np.float64))
+        e, frame = d["cameras"][name], f"camera {name}"
+        R0 = read_matrix(e["R"], path, frame, "R", ((3, 3),))
+        if abs(np.linalg.det(R0) - 1) > 0.01:
+            raise CameraFileError(f"{path}: {frame}: R is not a rotation (det {np.linalg.det(R0):.3f}); fix that camera")
+        U, _, Vt = np.linalg.svd(R0)
         R = U @ Vt  # camera-to-world rotation, printed with 6 digits: the nearest exact rotation
-        C = np.asarray(e["C"], dtype=np.float64)
+        C = read_matrix(e["C"], path, frame, "C", ((3,),))
         M = np.eye(4)
         M[:3, :3], M[:3, 3] = R.T, -R.T @ C
         cid = id_from_name(name)
-        cams.append(Camera(cid, int(e["width"]), int(e["height"]), np.asarray(e["K"], dtype=np.float64), M))
+        cams.append(Camera(cid, int(e["width"]), int(e["height"]), read_matrix(e["K"], path, frame, "K", ((3, 3),)), M))
         rd = list(e.get("radial_distortion", [0.0, 0.0, 0.0])) + [0.0] * 3
         dist[cid], names[cid] = np.array([rd[0], rd[1], 0.0, 0.0, rd[2]]), name
     return CameraFile(cams, dist, None, "strecha", names)

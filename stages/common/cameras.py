@@ -28,6 +28,23 @@ class Camera:
         return -R.T @ t
 
 
+def rigid_problem(M: np.ndarray, tol: float = 1e-6) -> str | None:
+    """What keeps ``M`` from being a rigid cam_from_world [4, 4] (finite, rotation orthonormal with
+    det +1, bottom row [0, 0, 0, 1]), or None when it is one."""
+    M = np.asarray(M, dtype=np.float64)
+    if M.shape != (4, 4):
+        return f"must be a 4x4 matrix, got shape {'x'.join(map(str, M.shape)) or 'scalar'}"
+    if not np.all(np.isfinite(M)):
+        return f"has {int((~np.isfinite(M)).sum())} non-finite value(s) (NaN or inf)"
+    if np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9:
+        return f"bottom row must be [0, 0, 0, 1], got {np.round(M[3], 6).tolist()}"
+    R = M[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > tol or np.linalg.det(R) < 0:
+        return f"rotation is not orthonormal (max |R^T R - I| = {err:.2g}, det = {np.linalg.det(R):.3f})"
+    return None
+
+
 def similarity_scale(world_from_unit: np.ndarray) -> float:
     """The uniform scale s of a similarity [4, 4]."""
     return float(np.cbrt(abs(np.linalg.det(world_from_unit[:3, :3]))))
@@ -65,13 +82,22 @@ def write_camera_set(folder: Path, cams: list[Camera], world_from_unit: np.ndarr
     return idx
 
 
+def pixel_centers(width: int, height: int) -> np.ndarray:
+    """(u, v) of every pixel centre [H*W, 2], row by row: pixel (x, y) has its centre at (x + .5, y + .5)."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    return np.stack([u.ravel(), v.ravel()], 1)
+
+
+def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Camera-frame rays [H*W, 3] through every pixel centre, scaled to z = 1 (z-depth d gives d * ray)."""
+    uv = pixel_centers(width, height)
+    return np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
+
+
 def pixel_rays(K: np.ndarray, cam_from_x: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Ray origins [H*W, 3] and unit directions [H*W, 3] in frame x through every pixel centre."""
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
-    d_cam = pix @ np.linalg.inv(K).T
     R, t = cam_from_x[:3, :3], cam_from_x[:3, 3]
-    d = d_cam @ R  # R^T d_cam per row
+    d = camera_rays(K, width, height) @ R  # R^T d_cam per row
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = np.broadcast_to(-R.T @ t, d.shape).copy()
     return o, d
@@ -80,9 +106,7 @@ def pixel_rays(K: np.ndarray, cam_from_x: np.ndarray, width: int, height: int) -
 def backproject(depth: np.ndarray, K: np.ndarray, cam_from_x: np.ndarray) -> np.ndarray:
     """World (frame x) points [H, W, 3] from z-depth [H, W] (camera z axis)."""
     h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    pix = np.stack([u, v, np.ones_like(u)], -1)
-    p_cam = (pix @ np.linalg.inv(K).T) * depth[..., None]
+    p_cam = camera_rays(K, w, h).reshape(h, w, 3) * depth[..., None]
     R, t = cam_from_x[:3, :3], cam_from_x[:3, 3]
     return (p_cam - t) @ R
 

@@ -7,22 +7,21 @@ depth / confidence [H, W] float32.
 from __future__ import annotations
 
 import json
-import os
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
+
+from runner.context import StageInputError
+from runner.files import atomic_write
+from runner.files import write_json as _write_json
 
 
 # -- JSON ---------------------------------------------------------------------------------------
 def write_json(path: Path, data: Any) -> None:
     """Write JSON atomically (temp file + rename), with sorted keys for stable digests."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1, sort_keys=True, default=_json_default)
-        f.write("\n")
-    os.replace(tmp, path)
+    _write_json(path, data, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:
@@ -41,8 +40,163 @@ def read_json(path: Path) -> Any:
 
 
 def read_index(folder: Path, name: str = "index.json") -> dict:
-    """Read an artifact's index file."""
+    """Read an artifact's index file as it is (prefer the typed readers below)."""
     return read_json(Path(folder) / name)
+
+
+# -- typed index readers: one per schema ----------------------------------------------------------
+@dataclass(frozen=True)
+class Entry:
+    """One file an index lists: its id, file (relative to the artifact folder), size when the schema
+    has one, and the entry as written (``fields``: per-view stats, detections, ...)."""
+    id: str
+    file: str
+    width: int = 0
+    height: int = 0
+    fields: Mapping[str, Any] = field(default_factory=dict, repr=False)
+
+
+def _index(folder: Path, schema: str, name: str = "index.json") -> dict:
+    path = Path(folder) / name
+    try:
+        idx = read_json(path)
+    except (OSError, ValueError) as e:
+        raise StageInputError(f"{path}: {schema} index missing or unreadable ({e}); rerun the stage that "
+                              "writes it") from None
+    if not isinstance(idx, dict) or idx.get("schema", schema) != schema:
+        raise StageInputError(f"{path}: not a {schema} index (schema {idx.get('schema') if isinstance(idx, dict) else idx!r})")
+    return idx
+
+
+def _entries(idx: dict, key: str, path: Path, file_key: str = "file") -> tuple[Entry, ...]:
+    out = []
+    for i, e in enumerate(idx.get(key) or []):
+        if not isinstance(e, dict) or not isinstance(e.get("id"), str) or not isinstance(e.get(file_key), str):
+            raise StageInputError(f"{path}: {key}[{i}]: needs a string 'id' and '{file_key}'")
+        out.append(Entry(e["id"], e[file_key], int(e.get("width") or 0), int(e.get("height") or 0), e))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class ImageSet:
+    """An image_set index: 8-bit RGB PNGs (``images``), optional per-image pinhole ``K``."""
+    folder: Path
+    images: tuple[Entry, ...]
+    raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
+
+    @classmethod
+    def read(cls, folder: Path) -> "ImageSet":
+        idx = _index(folder, "image_set")
+        return cls(Path(folder), _entries(idx, "images", Path(folder) / "index.json"), idx)
+
+    def path(self, e: Entry) -> Path:
+        return self.folder / e.file
+
+    def by_id(self) -> dict[str, Entry]:
+        return {e.id: e for e in self.images}
+
+
+@dataclass(frozen=True)
+class MaskSet:
+    """A mask_set index: foreground masks (255 = object) and optional distractor masks (255 = distractor)."""
+    folder: Path
+    masks: tuple[Entry, ...]
+    distractors: tuple[Entry, ...] = ()
+    raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
+
+    @classmethod
+    def read(cls, folder: Path) -> "MaskSet":
+        idx, where = _index(folder, "mask_set"), Path(folder) / "index.json"
+        return cls(Path(folder), _entries(idx, "masks", where), _entries(idx, "distractors", where), idx)
+
+    def files(self, distractors: bool = False) -> dict[str, Path]:
+        return {e.id: self.folder / e.file for e in (self.distractors if distractors else self.masks)}
+
+
+@dataclass(frozen=True)
+class DepthSet:
+    """A depth_set index: per view a float32 z-depth EXR (``file``) and a confidence EXR."""
+    folder: Path
+    depths: tuple[Entry, ...]
+    frame: str = "unit"
+    raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
+
+    @classmethod
+    def read(cls, folder: Path) -> "DepthSet":
+        idx = _index(folder, "depth_set")
+        return cls(Path(folder), _entries(idx, "depths", Path(folder) / "index.json", "depth"),
+                   idx.get("frame", "unit"), idx)
+
+    def depth_path(self, e: Entry) -> Path:
+        return self.folder / e.file
+
+    def confidence_path(self, e: Entry) -> Path | None:
+        return self.folder / e.fields["confidence"] if e.fields.get("confidence") else None
+
+
+@dataclass(frozen=True)
+class GtIndex:
+    """A gt index: whether GT exists, its mesh and cameras files, depth and mask files by view id,
+    and the object's bounding radius and centre (GT world frame)."""
+    folder: Path
+    available: bool
+    mesh: str | None = None
+    cameras: str | None = None
+    depths: Mapping[str, str] = field(default_factory=dict)
+    masks: Mapping[str, str] = field(default_factory=dict)
+    radius: float | None = None
+    center: np.ndarray | None = None
+
+    @classmethod
+    def read(cls, folder: Path) -> "GtIndex":
+        idx, where = _index(folder, "gt"), Path(folder) / "index.json"
+        center = idx.get("center")
+        return cls(Path(folder), bool(idx.get("available")), idx.get("mesh"), idx.get("cameras"),
+                   {e.id: e.file for e in _entries(idx, "depths", where)},
+                   {e.id: e.file for e in _entries(idx, "masks", where)},
+                   float(idx["radius"]) if idx.get("radius") else None,
+                   None if center is None else np.asarray(center, dtype=np.float64))
+
+    def path(self, rel: str) -> Path:
+        return self.folder / rel
+
+
+@dataclass(frozen=True)
+class FileIndex:
+    """An index naming one payload file: point_cloud (``frame`` world | unit), mesh, sdf_model
+    (``file`` = weights; ``fields`` holds sdf_function, world_from_unit, heldout, config)."""
+    folder: Path
+    file: str
+    frame: str = "world"
+    fields: Mapping[str, Any] = field(repr=False, default_factory=dict)
+
+    @classmethod
+    def read(cls, folder: Path, schema: str, key: str = "file") -> "FileIndex":
+        idx = _index(folder, schema)
+        if not isinstance(idx.get(key), str):
+            raise StageInputError(f"{Path(folder) / 'index.json'}: {schema} index names no {key!r} file; "
+                                  "rerun the stage that writes it")
+        return cls(Path(folder), idx[key], idx.get("frame", "world"), idx)
+
+    @property
+    def path(self) -> Path:
+        return self.folder / self.file
+
+
+@dataclass(frozen=True)
+class WaveletFeatures:
+    """A wavelet_features index: Z_wave per view (``features``: .npy [C, h, w], per-scale maps in the
+    entry's ``scales``) and the ids the sdf stage should project (``selected``)."""
+    folder: Path
+    features: tuple[Entry, ...]
+    selected: tuple[str, ...]
+    raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
+
+    @classmethod
+    def read(cls, folder: Path) -> "WaveletFeatures":
+        idx = _index(folder, "wavelet_features")
+        feats = _entries(idx, "features", Path(folder) / "index.json")
+        return cls(Path(folder), feats, tuple(idx.get("selected") or [e.id for e in feats]), idx)
 
 
 # -- images -------------------------------------------------------------------------------------
@@ -85,8 +239,8 @@ def read_mask(path: Path) -> np.ndarray:
 
 def read_image_set(folder: Path) -> tuple[dict, list[np.ndarray]]:
     """Index and all images of an image_set artifact."""
-    idx = read_index(folder)
-    return idx, [read_rgb(Path(folder) / e["file"]) for e in idx["images"]]
+    s = ImageSet.read(folder)
+    return dict(s.raw), [read_rgb(s.path(e)) for e in s.images]
 
 
 def write_image_set(folder: Path, ids: list[str], images: list[np.ndarray], extra: dict | None = None) -> dict:
@@ -104,8 +258,8 @@ def write_image_set(folder: Path, ids: list[str], images: list[np.ndarray], extr
 
 def read_mask_set(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """Index and {id: [H, W] uint8 mask} of a mask_set artifact."""
-    idx = read_index(folder)
-    return idx, {e["id"]: read_mask(Path(folder) / e["file"]) for e in idx["masks"]}
+    s = MaskSet.read(folder)
+    return dict(s.raw), {i: read_mask(p) for i, p in s.files().items()}
 
 
 # -- EXR ----------------------------------------------------------------------------------------
@@ -171,13 +325,11 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray | None = None,
         f_arr["i"] = f
         header += [f"element face {len(f)}", "property list uchar int vertex_indices"]
     header.append("end_header")
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "wb") as fh:
+    with atomic_write(path, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(rec.tobytes())
         if f_arr is not None:
             fh.write(f_arr.tobytes())
-    os.replace(tmp, path)
 
 
 def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:

@@ -13,58 +13,56 @@ import torch
 from stages.common.io import write_json
 
 from .consistency import consistency_confidence, fill_holes
-from .plane_sweep import SweepConfig, depth_bounds, select_sources, sweep_view
+from .params import Params
+from .plane_sweep import depth_bounds, select_sources, sweep_view
 from .views import View, load_points, load_views, visible_points, write_depth_set
 
 
-def plane_sweep_depths(views: list[View], pts: np.ndarray, cfg: SweepConfig, *, margin: float,
-                       check_px: float, check_rel: float, full_views: int, min_ncc: float, fuse: bool,
-                       fill: bool, fill_conf: float, recheck_filled: bool, device: str,
+def _roi_share(v: View, conf: np.ndarray) -> float:
+    """Share of the view's region of interest (its mask, else the image) with confidence >= 0.5."""
+    roi = np.ones(v.hw, bool) if v.mask is None else v.mask
+    return float((conf[roi] >= 0.5).mean()) if roi.any() else 0.0
+
+
+def plane_sweep_depths(views: list[View], pts: np.ndarray, p: Params, device: str,
                        progress: Callable[[Iterable, str], Iterable] = lambda it, d: it,
                        ) -> tuple[list[np.ndarray], list[np.ndarray], list[dict]]:
     """Depth [H, W] (unit frame z) and confidence [H, W] per view, plus per-view stats."""
     center = np.median(pts, 0) if len(pts) >= 20 else np.zeros(3)
-    srcs = [select_sources(views, i, cfg.num_sources, center) for i in range(len(views))]
+    srcs = [select_sources(views, i, p.num_sources, center) for i in range(len(views))]
     depths, nccs, stats = [], [], []
     with torch.no_grad():
         for i in progress(range(len(views)), "plane sweep"):
             v = views[i]
-            _, zp = visible_points(v, pts)
-            near, far = depth_bounds(v, zp, margin)
-            if not srcs[i]:
-                d = torch.zeros(v.hw, device=device)
-                n = torch.zeros(v.hw, device=device)
+            near, far = depth_bounds(v, visible_points(v, pts)[1], p.depth_margin)
+            if srcs[i]:
+                d, n, _ = sweep_view(v, [views[j] for j in srcs[i]], near, far, p, device)
             else:
-                d, n, _ = sweep_view(v, [views[j] for j in srcs[i]], near, far, cfg, device)
+                d, n = torch.zeros(v.hw, device=device), torch.zeros(v.hw, device=device)
             depths.append(d)
             nccs.append(n)
             stats.append({"near": near, "far": far, "sources": [views[j].id for j in srcs[i]]})
-        fused, confs = consistency_confidence(views, depths, nccs, srcs, check_px, check_rel, full_views,
-                                              min_ncc, fuse, device)
+        fused, confs = consistency_confidence(views, depths, nccs, srcs, p.check_px, p.check_rel, p.full_views,
+                                              p.min_ncc, p.fuse, device)
         out_d, out_c = [], []
         for v, d, c, st in zip(views, fused, confs, stats):
-            roi = np.ones(v.hw, bool) if v.mask is None else v.mask
-            st["coverage_measured"] = float((c.cpu().numpy()[roi] >= 0.5).mean()) if roi.any() else 0.0
-            if fill:
-                d, c = fill_holes(v, d, c, fill_conf, device)
+            st["coverage_measured"] = _roi_share(v, c.cpu().numpy())
+            if p.fill_holes:
+                d, c = fill_holes(v, d, c, p.fill_confidence, device)
             elif v.mask is not None:
                 m = torch.from_numpy(v.mask).to(device)
                 d, c = d * m, c * m
             out_d.append(d)
             out_c.append(c)
-        if fill and recheck_filled:
+        if p.fill_holes and p.recheck_filled:
             # filled pixels whose 3D surface the neighbours' (filled) maps agree with get confidence 0.5
-            _, c2 = consistency_confidence(views, out_d, [torch.ones_like(d) for d in out_d], srcs, check_px,
-                                           check_rel, full_views, 0.0, False, device)
+            _, c2 = consistency_confidence(views, out_d, [torch.ones_like(d) for d in out_d], srcs, p.check_px,
+                                           p.check_rel, p.full_views, 0.0, False, device)
             out_c = [torch.where((c < 0.5) & (c2 >= 1.0), torch.full_like(c, 0.5), c) for c, c2 in zip(out_c, c2)]
-        res_d, res_c = [], []
-        for v, d, c, st in zip(views, out_d, out_c, stats):
-            roi = np.ones(v.hw, bool) if v.mask is None else v.mask
-            d_np, c_np = d.cpu().numpy(), c.cpu().numpy()
-            st["coverage"] = float((c_np[roi] >= 0.5).mean()) if roi.any() else 0.0
+        res_d, res_c = [d.cpu().numpy() for d in out_d], [c.cpu().numpy() for c in out_c]
+        for v, d_np, c_np, st in zip(views, res_d, res_c, stats):
+            st["coverage"] = _roi_share(v, c_np)
             st.update(_point_agreement(v, pts, d_np))
-            res_d.append(d_np)
-            res_c.append(c_np)
     return res_d, res_c, stats
 
 
@@ -79,33 +77,33 @@ def _point_agreement(v: View, pts: np.ndarray, depth: np.ndarray) -> dict:
     return {"points": int(ok.sum()), "points_median_relerr": float(np.median(rel)) if ok.any() else None}
 
 
-def run_depth(images: Path, cameras: Path, points: Path, masks: Path | None, gt: Path, out: Path,
-              figures: Path, *, backend: str, sweep: SweepConfig, sweep_opts: dict, onnx_opts: dict,
-              min_track: int, figure_views: int, device: str, log: logging.Logger | None = None,
+def run_depth(p: Params, images: Path, cameras: Path, points: Path, masks: Path | None, gt: Path, out: Path,
+              figures: Path, model: Path | None = None, device: str = "cpu", log: logging.Logger | None = None,
               progress: Callable[[Iterable, str], Iterable] = lambda it, d: it) -> dict:
-    """Compute the depth_set for all posed views with the chosen backend; returns the index."""
+    """Compute the depth_set for all posed views with the chosen backend; returns the index.
+    ``model``: the ONNX file (``p.model`` resolved) for the onnx backend."""
     log = log or logging.getLogger("stage.depth")
     t0 = time.monotonic()
     views, world_from_unit = load_views(images, cameras, masks)
-    pts = load_points(points, world_from_unit, min_track)
-    extra: dict = {"backend": backend, "world_from_unit": world_from_unit.tolist()}
-    if backend == "plane_sweep":
-        depths, confs, stats = plane_sweep_depths(views, pts, sweep, device=device, progress=progress, **sweep_opts)
-    elif backend == "onnx":
+    pts = load_points(points, world_from_unit, p.min_track)
+    extra: dict = {"backend": p.backend, "world_from_unit": world_from_unit.tolist()}
+    if p.backend == "plane_sweep":
+        depths, confs, stats = plane_sweep_depths(views, pts, p, device, progress)
+    elif p.backend == "onnx":
         from .onnx_backend import onnx_depths
-        depths, confs, stats, info = onnx_depths(views, pts, device=device, progress=progress, **onnx_opts)
+        depths, confs, stats, info = onnx_depths(views, pts, p, model, device, progress)
         extra.update(info)
-    elif backend == "gt":
+    elif p.backend == "gt":
         from .gt_backend import gt_depths
         depths, confs, stats, info = gt_depths(views, gt, cameras)
         extra.update(info)
     else:  # Params' Literal already refuses this; kept for direct callers
-        raise ValueError(f"unknown depth backend {backend!r}")
+        raise ValueError(f"unknown depth backend {p.backend!r}")
     extra["seconds"] = round(time.monotonic() - t0, 3)
     idx = write_depth_set(out, views, depths, confs, stats, extra)
-    write_figures(figures, views, depths, confs, figure_views)
+    write_figures(figures, views, depths, confs, p.figure_views)
     cov = [s.get("coverage") for s in stats if s.get("coverage") is not None]
-    log.info("depth (%s): %d views in %.1fs%s", backend, len(views), extra["seconds"],
+    log.info("depth (%s): %d views in %.1fs%s", p.backend, len(views), extra["seconds"],
              f", mean coverage {np.mean(cov):.1%}" if cov else "")
     return idx
 

@@ -13,24 +13,26 @@ import numpy as np
 
 from runner.context import StageInputError
 from stages.common.align import robust_umeyama
-from stages.common.cameras import Camera, read_camera_set, similarity_scale
-from stages.common.io import read_exr, read_index, read_json
+from stages.common.cameras import read_camera_set, similarity_scale
+from stages.common.io import GtIndex, read_exr
 
 from .views import View
 
 
 def gt_to_world_scale(gt_dir: Path, cameras: Path) -> tuple[float, float, int]:
     """(s, relative rms of the centre fit, matched cameras) for sfm_world ~ s R gt_world + t."""
-    idx = read_index(gt_dir)
-    if not idx.get("cameras"):
+    gt = GtIndex.read(gt_dir)
+    if not gt.cameras:
         raise StageInputError(f"{gt_dir}/index.json: GT has no cameras, so GT depth cannot be put in the SfM "
                               "frame; add gt_cameras to scene.yaml or use backend plane_sweep")
-    gt_cams = read_camera_set_file(Path(gt_dir) / idx["cameras"])
+    if not gt.path(gt.cameras).is_file():
+        raise StageInputError(f"{gt.path(gt.cameras)}: GT cameras file missing; rerun ingest")
+    gt_cams, _, _ = read_camera_set(gt_dir, gt.cameras)
     sfm_cams, _, _ = read_camera_set(cameras)
     gt_c = {c.id: c.center for c in gt_cams}
     pairs = [(gt_c[c.id], c.center) for c in sfm_cams if c.id in gt_c]
     if len(pairs) < 3:
-        raise StageInputError(f"{gt_dir}/{idx['cameras']}: only {len(pairs)} camera ids match the camera_set "
+        raise StageInputError(f"{gt.path(gt.cameras)}: only {len(pairs)} camera ids match the camera_set "
                               "(need 3); GT cameras must use the image ids")
     src, dst = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
     s, R, t, inl = robust_umeyama(src, dst)
@@ -39,24 +41,16 @@ def gt_to_world_scale(gt_dir: Path, cameras: Path) -> tuple[float, float, int]:
     return float(s), float(np.sqrt((res ** 2).mean()) / spread), len(pairs)
 
 
-def read_camera_set_file(path: Path) -> list[Camera]:
-    """Cameras of a camera_set-style JSON file (gt/cameras.json)."""
-    if not path.is_file():
-        raise StageInputError(f"{path}: GT cameras file missing; rerun ingest")
-    return [Camera(c["id"], int(c["width"]), int(c["height"]), np.array(c["K"], dtype=np.float64),
-                   np.array(c["cam_from_world"], dtype=np.float64)) for c in read_json(path)["cameras"]]
-
-
 def gt_depths(views: list[View], gt_dir: Path, cameras: Path):
     """(depths, confidences, per-view stats, index info) from the GT depth maps."""
-    idx = read_index(gt_dir)
-    if not idx.get("available") or not idx.get("depths"):
+    gt = GtIndex.read(gt_dir)
+    if not gt.available or not gt.depths:
         raise StageInputError(f"{gt_dir}/index.json: the scene has no GT depth (available: "
-                              f"{idx.get('available')}); use backend plane_sweep or onnx")
+                              f"{gt.available}); use backend plane_sweep or onnx")
     _, world_from_unit, _ = read_camera_set(cameras)
     s, rms, n = gt_to_world_scale(gt_dir, cameras)
     k = s / similarity_scale(world_from_unit)
-    files = {e["id"]: e["file"] for e in idx["depths"]}
+    files = gt.depths
     depths, confs, stats = [], [], []
     for v in views:
         if v.id not in files:

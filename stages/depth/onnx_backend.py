@@ -22,6 +22,7 @@ import numpy as np
 from runner.context import StageInputError
 
 from .align import fit_scale_shift, sample_bilinear
+from .params import Params
 from .views import View, visible_points
 
 IMAGENET = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
@@ -31,19 +32,6 @@ FAMILIES = {  # family: (inverse depth?, shorter side, multiple, (mean, std))
     "metric": (False, 512, 32, IMAGENET),
 }
 MIN_POINTS = 10
-
-
-def resolve_model(model: str | None, scene_dir: Path | None) -> Path:
-    if not model:
-        raise StageInputError("params.model: backend onnx needs a model path; set depth params "
-                              "{backend: onnx, model: path/to/model.onnx} or use backend plane_sweep")
-    p = Path(model).expanduser()
-    if not p.is_absolute() and scene_dir is not None and (Path(scene_dir) / p).is_file():
-        p = Path(scene_dir) / p
-    if not p.is_file():
-        raise StageInputError(f"params.model: ONNX model {model} not found (looked in the scene folder and "
-                              "the working directory); give an existing .onnx file")
-    return p.resolve()
 
 
 def open_model(path: Path, device: str):
@@ -97,14 +85,16 @@ def predict(sess, name: str, image: np.ndarray, hw_in: tuple[int, int], mean, st
     return cv2.resize(y.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def onnx_depths(views: list[View], pts: np.ndarray, *, model: str | None, family: str, input_size: int,
-                mean, std, outlier: float, device: str, scene_dir: Path | None = None,
-                size_multiple: int = 0, progress: Callable[[Iterable, str], Iterable] = lambda it, d: it):
-    """(depths, confidences, per-view stats, index info) for all views."""
+def onnx_depths(views: list[View], pts: np.ndarray, p: Params, path: Path | None, device: str = "cpu",
+                progress: Callable[[Iterable, str], Iterable] = lambda it, d: it):
+    """(depths, confidences, per-view stats, index info) for all views; ``path`` is ``p.model`` resolved."""
+    if path is None:
+        raise StageInputError("depth.model: backend onnx needs a model path; set depth params "
+                              "{backend: onnx, model: path/to/model.onnx} or use backend plane_sweep")
+    family, mean, std = p.family, p.mean, p.std
     inverse, size0, mult0, (mean0, std0) = FAMILIES[family]
-    path = resolve_model(model, scene_dir)
-    sess, name, static = open_model(path, device)
-    size, mult = input_size or size0, size_multiple or mult0
+    sess, name, static = open_model(Path(path), device)
+    size, mult = p.input_size or size0, p.size_multiple or mult0
     raw, fits, stats = [], [], []
     for v in progress(views, "onnx depth"):
         hw_in = static or input_shape(v.hw[0], v.hw[1], size, mult)
@@ -113,7 +103,7 @@ def onnx_depths(views: list[View], pts: np.ndarray, *, model: str | None, family
         fit = None
         if len(z) >= MIN_POINTS:
             target = 1.0 / z if inverse else z
-            fit = fit_scale_shift(sample_bilinear(pred, uv), target, with_shift=inverse, outlier=outlier)
+            fit = fit_scale_shift(sample_bilinear(pred, uv), target, with_shift=inverse, outlier=p.align_outlier)
         raw.append(pred)
         fits.append(fit)
         stats.append({"input_shape": list(hw_in), **(fit.stats() if fit else {"points": int(len(z))})})

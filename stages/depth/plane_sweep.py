@@ -14,28 +14,15 @@ because the refinement recovers sub-plane precision (measured: same error as 64 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from stages.common.cameras import camera_rays
+
 from .ops import GuidedFilter, box_mean, mean_of_smallest, median3
+from .params import MAX_ELEMS, Params
 from .views import View
-
-
-@dataclass(frozen=True)
-class SweepConfig:
-    num_planes: int = 32
-    num_sources: int = 5
-    best_k: int = 3
-    ncc_radius: int = 2
-    agg_radius: int = 4
-    agg_eps: float = 1e-3
-    refine_iters: int = 2
-    refine_hypotheses: int = 5
-    chunk: int = 8
-    max_elems: int = 24_000_000   # bound on chunk x sources x pixels held at once
 
 
 def select_sources(views: list[View], ref: int, k: int, center: np.ndarray,
@@ -77,7 +64,7 @@ def _gray(img: np.ndarray, device: str) -> torch.Tensor:
 class SweepProblem:
     """Reference + sources prepared once: rays through the reference pixels mapped to every source."""
 
-    def __init__(self, ref: View, sources: list[View], cfg: SweepConfig, device: str):
+    def __init__(self, ref: View, sources: list[View], cfg: Params, device: str):
         self.cfg, self.device = cfg, device
         h, w = ref.hw
         self.h, self.w = h, w
@@ -86,9 +73,8 @@ class SweepProblem:
         r = cfg.ncc_radius
         self.mr = box_mean(self.ref, r)
         self.vr = (box_mean(self.ref ** 2, r) - self.mr ** 2).clamp_min(0)
-        self.gf = GuidedFilter(self.ref, cfg.agg_radius, cfg.agg_eps)
-        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        rays = np.linalg.inv(ref.K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # [3, HW], z = 1
+        self.gf = GuidedFilter(self.ref, cfg.aggregation_radius, cfg.aggregation_eps)
+        rays = camera_rays(ref.K, w, h).T  # [3, HW], z = 1
         inv_ref = np.linalg.inv(ref.pose)
         self.ab = []
         for s in sources:
@@ -127,7 +113,7 @@ class SweepProblem:
 
     def chunk_size(self) -> int:
         per = max(1, len(self.src)) * self.h * self.w * 4
-        return max(1, min(self.cfg.chunk, self.cfg.max_elems // per))
+        return max(1, min(self.cfg.plane_chunk, MAX_ELEMS // per))
 
     def wta(self, inv_of, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Winner-take-all over n hypotheses (inv_of(i0, i1) -> [i1-i0, H, W], evenly spaced in index),
@@ -176,12 +162,12 @@ def crop_to_mask(view: View, margin: int) -> tuple[View, tuple[int, int, int, in
                 view.mask[y0:y1, x0:x1]), (y0, y1, x0, x1)
 
 
-def sweep_view(ref: View, sources: list[View], near: float, far: float, cfg: SweepConfig,
+def sweep_view(ref: View, sources: list[View], near: float, far: float, cfg: Params,
                device: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Depth [H, W] (unit frame z, 0 where invalid), best-k NCC [H, W], valid [H, W] for one view;
     only the mask's bounding box (plus the filter support) is swept when the view has a mask."""
     full_hw = ref.hw
-    ref, (y0, y1, x0, x1) = crop_to_mask(ref, 2 * (cfg.ncc_radius + cfg.agg_radius) + 2)
+    ref, (y0, y1, x0, x1) = crop_to_mask(ref, 2 * (cfg.ncc_radius + cfg.aggregation_radius) + 2)
     d, n, v = _sweep(ref, sources, near, far, cfg, device)
     if ref.hw == full_hw:
         return d, n, v
@@ -191,7 +177,7 @@ def sweep_view(ref: View, sources: list[View], near: float, far: float, cfg: Swe
     return out[0], out[1], out[2]
 
 
-def _sweep(ref: View, sources: list[View], near: float, far: float, cfg: SweepConfig,
+def _sweep(ref: View, sources: list[View], near: float, far: float, cfg: Params,
            device: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     prob = SweepProblem(ref, sources, cfg, device)
     h, w = ref.hw

@@ -12,7 +12,7 @@ import numpy as np
 
 from runner.context import StageInputError
 from stages.common.cameras import cam_from_unit, project, read_camera_set
-from stages.common.io import read_index, read_mask, read_ply, read_rgb, write_exr, write_json
+from stages.common.io import FileIndex, ImageSet, MaskSet, read_mask, read_ply, read_rgb, write_exr, write_json
 
 
 @dataclass(frozen=True)
@@ -38,26 +38,25 @@ def load_views(images: Path, cameras: Path, masks: Path | None) -> tuple[list[Vi
         cams, world_from_unit, _ = read_camera_set(cameras)
     except (OSError, KeyError, ValueError) as e:
         raise StageInputError(f"{cameras}/index.json: not a readable camera_set ({e}); rerun sfm") from e
-    img_idx = read_index(images)
-    entries = {e["id"]: e for e in img_idx.get("images", [])}
-    mask_files: dict[str, str] = {}
-    if masks is not None:
-        mask_files = {e["id"]: e["file"] for e in read_index(masks).get("masks", [])}
+    image_set = ImageSet.read(images)
+    entries = image_set.by_id()
+    mask_files = MaskSet.read(masks).files() if masks is not None else {}
     views = []
     for c in cams:
         if c.id not in entries:
             continue
-        im = read_rgb(Path(images) / entries[c.id]["file"])
+        path = image_set.path(entries[c.id])
+        im = read_rgb(path)
         if im.shape[:2] != (c.height, c.width):
-            raise StageInputError(f"{images}/{entries[c.id]['file']}: image is {im.shape[1]}x{im.shape[0]} but camera "
+            raise StageInputError(f"{path}: image is {im.shape[1]}x{im.shape[0]} but camera "
                                   f"{c.id} is {c.width}x{c.height}; use the undistorted images of the same sfm run")
         m = None
         if masks is not None:
             if c.id not in mask_files:
                 raise StageInputError(f"{masks}/index.json: no mask for view {c.id}; the mask_set must cover every image")
-            m = read_mask(Path(masks) / mask_files[c.id])
+            m = read_mask(mask_files[c.id])
             if m.shape != im.shape[:2]:
-                raise StageInputError(f"{masks}/{mask_files[c.id]}: mask is {m.shape[1]}x{m.shape[0]}, image "
+                raise StageInputError(f"{mask_files[c.id]}: mask is {m.shape[1]}x{m.shape[0]}, image "
                                       f"{c.id} is {im.shape[1]}x{im.shape[0]}; masks must match the sfm images")
             m = m > 127
         views.append(View(c.id, im, c.K, cam_from_unit(c.cam_from_world, world_from_unit), m))
@@ -69,14 +68,14 @@ def load_views(images: Path, cameras: Path, masks: Path | None) -> tuple[list[Vi
 
 def load_points(points: Path, world_from_unit: np.ndarray, min_track: int) -> np.ndarray:
     """Sparse points [N, 3] in the unit frame with track_length >= min_track (all when no track)."""
-    idx = read_index(points)
+    cloud = FileIndex.read(points, "point_cloud")
     try:
-        xyz, _, attrs = read_ply(Path(points) / idx["file"])
+        xyz, _, attrs = read_ply(cloud.path)
     except (OSError, ValueError, KeyError) as e:
         raise StageInputError(f"{points}/index.json: point cloud unreadable ({e}); rerun sfm") from e
     if "track_length" in attrs:
         xyz = xyz[np.asarray(attrs["track_length"]) >= min_track]
-    if idx.get("frame", "world") == "unit":
+    if cloud.frame == "unit":
         return xyz
     inv = np.linalg.inv(world_from_unit)
     return xyz @ inv[:3, :3].T + inv[:3, 3]

@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from runner.context import StageInputError
-from stages.common.io import read_exr, read_index, read_rgb
+from stages.common.io import DepthSet, ImageSet, read_exr, read_rgb
+
+from .params import Params
 
 
 @dataclass
@@ -61,30 +63,28 @@ def normalise(depth: np.ndarray, conf: np.ndarray | None, resolution: int, fill:
     return View(view_id, d1, v1, float(lo), float(hi), W, H)
 
 
-def read_depth_folder(folder: Path, resolution: int, fill: float, conf_min: float,
-                      what: str = "depth") -> list[View]:
-    """A depth_set artifact (index.json) or a plain folder of depth EXRs (confidence = depth > 0)."""
+def read_depth_folder(folder: Path, params: Params, what: str = "depth") -> list[View]:
+    """A depth_set artifact (index.json) or a plain folder of depth EXRs (confidence = depth > 0),
+    normalised at ``params.resolution`` with ``params.fill`` and ``params.conf_min``."""
     folder = Path(folder)
+    norm = (params.resolution, params.fill, params.conf_min)
     if not folder.is_dir():
         raise StageInputError(f"{what}: {folder} is not a folder; give a depth_set folder or a folder of .exr")
-    views = []
-    if (folder / "index.json").is_file():
-        idx = read_index(folder)
-        entries = idx.get("depths") or []
-        if not entries:
-            raise StageInputError(f"{folder / 'index.json'}: no 'depths' entries; rerun the depth stage")
-        for e in entries:
-            for key in ("depth", "confidence"):
-                if not (folder / e.get(key, "")).is_file():
-                    raise StageInputError(f"{folder / 'index.json'}: view {e.get('id')}: {key} file "
-                                          f"{e.get(key)!r} missing; rerun the depth stage")
-            views.append(normalise(read_exr(folder / e["depth"]), read_exr(folder / e["confidence"]),
-                                   resolution, fill, conf_min, e["id"]))
-    else:
+    if not (folder / "index.json").is_file():
         files = sorted(p for p in folder.glob("*.exr") if "conf" not in p.stem)
         if not files:
             raise StageInputError(f"{what}: {folder} has neither index.json nor .exr depth maps")
-        views = [normalise(read_exr(p), None, resolution, fill, conf_min, p.stem) for p in files]
+        return [normalise(read_exr(p), None, *norm, p.stem) for p in files]
+    ds = DepthSet.read(folder)
+    if not ds.depths:
+        raise StageInputError(f"{folder / 'index.json'}: no 'depths' entries; rerun the depth stage")
+    views = []
+    for e in ds.depths:
+        for key, p in (("depth", ds.depth_path(e)), ("confidence", ds.confidence_path(e))):
+            if p is None or not p.is_file():
+                raise StageInputError(f"{folder / 'index.json'}: view {e.id}: {key} file {e.fields.get(key)!r} "
+                                      "missing; rerun the depth stage")
+        views.append(normalise(read_exr(ds.depth_path(e)), read_exr(ds.confidence_path(e)), *norm, e.id))
     return views
 
 
@@ -95,7 +95,8 @@ def view_scores(views: list[View], images_dir: Path | None) -> dict[str, float]:
     import cv2
     files = {}
     if images_dir is not None and (Path(images_dir) / "index.json").is_file():
-        files = {e["id"]: Path(images_dir) / e["file"] for e in read_index(images_dir).get("images", [])}
+        ims = ImageSet.read(images_dir)
+        files = {e.id: ims.path(e) for e in ims.images}
     scores = {}
     for v in views:
         h, w = v.depth.shape

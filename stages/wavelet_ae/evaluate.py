@@ -3,7 +3,7 @@
 Both reconstruct the normalised finest-scale map ([-1, 1], fill outside the object). Metrics are
 taken on the valid pixels ("valid") and on the valid pixels at least 4 px from an invalid one
 ("interior", fine relief without silhouettes):
-- PSNR = 10 log10(2^2 / MSE) (peak-to-peak range 2 of the normalised depth);
+- PSNR with data range 2 (the peak-to-peak range of the normalised depth), ``stages.common.evaluation.psnr``;
 - high-band relative error = ||H(pred) - H(gt)|| / ||H(gt)|| over the LH, HL, HH Haar bands of the
   finest scale, on the 2x2 blocks that lie entirely inside the region.
 Baselines: ``bicubic`` up-samples the 1/4-scale map (the paper's 64 px input for 256 px; the
@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+
+from stages.common.evaluation import psnr
 
 from .haar import dwt
 from .model import WaveletAE
@@ -38,13 +40,12 @@ def bicubic(depth: np.ndarray, factor: int = 4) -> np.ndarray:
 def scores(pred: np.ndarray, gt: np.ndarray, region: np.ndarray) -> dict[str, float]:
     """pred, gt [h, w]; region [h, w] bool -> psnr, high_rel_err, mae."""
     err = (pred - gt)[region]
-    mse = float(np.mean(err.astype(np.float64) ** 2)) if err.size else float("nan")
     bp = dwt(torch.from_numpy(pred[None, None].astype(np.float64)))[0, 1:].numpy()  # [3, h/2, w/2]
     bg = dwt(torch.from_numpy(gt[None, None].astype(np.float64)))[0, 1:].numpy()
     r = region.reshape(region.shape[0] // 2, 2, region.shape[1] // 2, 2).all(axis=(1, 3))
     num = np.sqrt(((bp - bg)[:, r] ** 2).sum())
     den = np.sqrt((bg[:, r] ** 2).sum())
-    return {"psnr": 10 * np.log10(4.0 / max(mse, 1e-12)), "high_rel_err": float(num / max(den, 1e-12)),
+    return {"psnr": psnr(gt, pred, region, data_range=2.0), "high_rel_err": float(num / max(den, 1e-12)),
             "mae": float(np.abs(err).mean()) if err.size else float("nan")}
 
 

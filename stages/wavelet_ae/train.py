@@ -15,9 +15,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
@@ -26,30 +25,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from runner.files import atomic_write
+
 from .haar import dwt, idwt
 from .model import WaveletAE
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 600
-    batch: int = 8
-    crop: int = 96
-    lr: float = 2e-3
-    weight_decay: float = 1e-4
-    ll_weight: float = 1.0
-    high_weight: float = 1.0
-    kl_weight: float = 1e-5
-    blur_sigma: float = 1.0
-    charbonnier_eps: float = 1e-3
-    adv_weight: float = 0.0
-    adv_start: int = 0
-    seed: int = 0
-    checkpoint_every: int = 100
-    width: int = 16
-    enc_blocks: int = 1
-    dec_blocks: int = 1
-    skip: bool = True
+from .params import Params
 
 
 def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -66,7 +46,7 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def losses(pred: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
-           cfg: TrainConfig) -> dict[str, torch.Tensor]:
+           cfg: Params) -> dict[str, torch.Tensor]:
     """pred/target Haar bands [B, 4, h, w]; mu/logvar [B, 4, h/2, w/2] -> named loss terms."""
     ll = (gaussian_blur(pred[:, :1], cfg.blur_sigma) - gaussian_blur(target[:, :1], cfg.blur_sigma)).abs().mean()
     d = pred[:, 1:] - target[:, 1:]
@@ -107,7 +87,7 @@ def sample_batch(maps: list[torch.Tensor], crop: int, batch: int, gen: torch.Gen
     return torch.stack(out)[:, None]
 
 
-def lr_at(step: int, cfg: TrainConfig) -> float:
+def lr_at(step: int, cfg: Params) -> float:
     warm = max(1, int(0.03 * cfg.steps))
     if step < warm:
         return cfg.lr * (step + 1) / warm
@@ -115,7 +95,7 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-def fingerprint(maps: list[np.ndarray], cfg: TrainConfig) -> str:
+def fingerprint(maps: list[np.ndarray], cfg: Params) -> str:
     h = hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode())
     for m in maps:
         h.update(np.ascontiguousarray(m, np.float32).tobytes())
@@ -123,12 +103,11 @@ def fingerprint(maps: list[np.ndarray], cfg: TrainConfig) -> str:
 
 
 def _save(path: Path, state: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path, "wb") as f:
+        torch.save(state, f)
 
 
-def train(maps: list[np.ndarray], cfg: TrainConfig, ckpt_dir: Path | None = None, device: str = "cpu",
+def train(maps: list[np.ndarray], cfg: Params, ckpt_dir: Path | None = None, device: str = "cpu",
           log: Callable[[str], None] = print, progress: Callable = lambda it, desc: it,
           stop_after: int | None = None) -> tuple[WaveletAE, list[dict]]:
     """Train on normalised maps (each [h, w], multiples of 8). Resumes from ``ckpt_dir/train.pt``

@@ -217,7 +217,7 @@ def test_onnx_wrong_models_fail_in_one_line(tmp_path):
     cases = [("junk.onnx", "model junk.onnx: not a loadable ONNX model"),
              ("rank3.onnx", r"model rank3.onnx: expected one image input \[1, 3, H, W\]"),
              ("cls.onnx", r"model cls.onnx: output shape \[1, 3\] is not a depth map"),
-             ("missing.onnx", "params.model: ONNX model .*missing.onnx not found")]
+             ("missing.onnx", "depth.model: '.*missing.onnx' not found")]
     for name, msg in cases:
         with pytest.raises(StageInputError, match=msg) as ei:
             run(_ctx(tmp_path, tmp_path / "s", masks=False),

@@ -17,7 +17,7 @@ from stages.wavelet_ae.data import fit_size, normalise
 from stages.wavelet_ae.features import select_views
 from stages.wavelet_ae.haar import dwt, idwt, multiscale_dwt
 from stages.wavelet_ae.model import WaveletAE
-from stages.wavelet_ae.train import TrainConfig, train
+from stages.wavelet_ae.train import train
 
 
 @pytest.fixture(autouse=True)
@@ -76,7 +76,7 @@ def test_normalise_range_fill_and_size():
 
 def test_train_resume_is_bit_identical(tmp_path):
     maps = [normalise(_blob(i, 32, 32), None, 32, 1.0, 0.0, str(i)).depth for i in range(3)]
-    cfg = TrainConfig(steps=12, batch=2, crop=16, width=4, checkpoint_every=4, seed=3)
+    cfg = Params(steps=12, batch=2, crop=16, width=4, checkpoint_every=4, seed=3)
     full, curve = train(maps, cfg, tmp_path / "a", log=lambda s: None)
     train(maps, cfg, tmp_path / "b", log=lambda s: None, stop_after=6)  # "killed" after step 6 (ckpt at 4)
     resumed, curve_b = train(maps, cfg, tmp_path / "b", log=lambda s: None)
@@ -87,7 +87,7 @@ def test_train_resume_is_bit_identical(tmp_path):
 
 def test_adversarial_term_trains_and_resumes(tmp_path):
     maps = [normalise(_blob(i, 32, 32), None, 32, 1.0, 0.0, str(i)).depth for i in range(2)]
-    cfg = TrainConfig(steps=6, batch=2, crop=16, width=4, checkpoint_every=3, adv_weight=0.1, adv_start=2)
+    cfg = Params(steps=6, batch=2, crop=16, width=4, checkpoint_every=3, adv_weight=0.1, adv_start=2)
     full, curve = train(maps, cfg, tmp_path / "a", log=lambda s: None)
     train(maps, cfg, tmp_path / "b", log=lambda s: None, stop_after=4)
     resumed, _ = train(maps, cfg, tmp_path / "b", log=lambda s: None)
@@ -137,7 +137,7 @@ def test_stage_end_to_end_deterministic_and_pretrained(tmp_path):
     z = np.load(a.output("features") / idx["features"][0]["file"])
     assert z.dtype == np.float32 and z.shape == (4, 6, 8) == tuple(idx["features"][0]["shape"])
     heldout = read_index(a.output("model"))["heldout"]
-    assert heldout["views"] == ["v0", "v2"] and "ae_valid_psnr" in heldout["mean"]
+    assert heldout["views"] == ["v1", "v3"] and "ae_valid_psnr" in heldout["mean"]
     b = _run(tmp_path / "b", dd, im)  # same inputs -> same bytes (cache-friendly)
     for f in ("model/model.pt", "features/v1.npy", "features/index.json", "model/index.json"):
         assert (tmp_path / "a/out" / f).read_bytes() == (tmp_path / "b/out" / f).read_bytes(), f

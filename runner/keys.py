@@ -1,0 +1,177 @@
+"""What a stage's cache key is made of, and why it changed.
+
+key(stage) = hash(stage id, digest of its code files, its resolved params as canonical JSON, the
+content digest of every input artifact and of every file or folder a string param names).
+Params resolve in layers: Params defaults < pipeline.yaml < profile < scene.yaml.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .context import resolve_param_path
+from .digest import canonical_json, file_sha, folder_digest, text_digest
+from .errors import SpecError
+from .files import read_json, write_json
+from .execute import RunsFolder
+from .params import ParamError, build, check_overrides, defaults
+from .scene import Scene
+from .spec import SOURCE_STAGE, Pipeline, code_files, load_params_class, module_available, param_error_line
+
+
+@dataclass
+class KeyParts:
+    code: str
+    code_files: dict[str, str]
+    params: dict[str, Any]
+    inputs: dict[str, str | None]   # input name -> digest (None = optional and absent)
+    key: str = field(default="")
+
+
+class CacheKeys:
+    def __init__(self, repo: Path, scene: Scene, pipe: Pipeline, profile: str, runs: RunsFolder):
+        self.repo, self.scene, self.pipe, self.profile, self.runs = repo, scene, pipe, profile, runs
+        self._params: dict[str, dict] = {}
+        self._code: dict[str, tuple[str, dict]] = {}
+        self._scene_digest: str | None = None
+
+    # -- params ------------------------------------------------------------------------------
+    def params(self, stage: str) -> dict[str, Any]:
+        """Resolved, type-checked params (cached on disk by code digest + layers, so a fully cached
+        run does not import every stage)."""
+        if stage not in self._params:
+            spec = self.pipe.stages[stage]
+            scene_params = (self.scene.config.get("params") or {}).get(stage) or {}
+            if not isinstance(scene_params, dict):
+                raise SpecError(f"{self.scene.label}: params.{stage} must be a mapping of param: value")
+            layers = [("pipeline", spec.params), ("profile", self.pipe.profiles[self.profile].get(stage) or {}),
+                      ("scene", scene_params)]
+            cache = (self.runs.root.parent / ".cache" / "params" /
+                     f"{stage}-{text_digest(self.code_digest(stage)[0], canonical_json(layers))[:32]}.json")
+            hit = read_json(cache)
+            self._params[stage] = hit["resolved"] if isinstance(hit, dict) and "resolved" in hit \
+                else self._resolve(stage, layers, cache)
+        return self._params[stage]
+
+    def _resolve(self, stage: str, layers: list[tuple[str, dict]], cache: Path) -> dict[str, Any]:
+        spec = self.pipe.stages[stage]
+        try:
+            cls = load_params_class(spec)
+        except SpecError:
+            raise  # already names file:line
+        except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
+            raise SpecError(f"{spec.line('run')}: stage {stage!r}: importing {spec.target} failed: "
+                            f"{type(e).__name__}: {e}") from None
+        resolved = defaults(cls)
+        for layer, values in layers:
+            try:
+                resolved.update(check_overrides(cls, values, stage))
+            except ParamError as e:
+                where = param_error_line(e, layer, spec, self.pipe, self.profile, self.scene.label, self.scene.lines)
+                raise SpecError(f"{where}: {e}") from None
+        try:
+            build(cls, resolved)
+        except ParamError as e:
+            raise SpecError(f"{spec.line('params')}: {e}") from None
+        except Exception as e:  # noqa: BLE001 - Params.__post_init__ validation
+            raise SpecError(f"{spec.line('params')}: stage {stage!r}: invalid params: {e}") from None
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        write_json(cache, {"resolved": resolved})
+        return resolved
+
+    # -- digests -----------------------------------------------------------------------------
+    def code_digest(self, stage: str) -> tuple[str, dict[str, str]]:
+        if stage not in self._code:
+            spec = self.pipe.stages[stage]
+            per = {}
+            for f in code_files(spec, self.repo):
+                try:
+                    rel = f.resolve().relative_to(self.repo).as_posix()
+                except ValueError:
+                    rel = str(f)
+                per[rel] = file_sha(f)
+            extra = canonical_json([spec.kind, spec.target if spec.kind != "file" else "file"])
+            self._code[stage] = (text_digest(extra, canonical_json(per)), per)
+        return self._code[stage]
+
+    def scene_digest(self) -> str:
+        """The scene folder's content (scene.yaml's keys count through the config, not the file, so
+        a scene.yaml copy of a built-in scene shares the built-in's upstream cache)."""
+        if self._scene_digest is None:
+            cfg = {k: v for k, v in self.scene.config.items() if k not in ("params", "profile", "stages")}
+            cache_path = self.runs.root / ".scene_digest.json"
+            d = "none"
+            if self.scene.dir.is_dir():
+                cache = read_json(cache_path)
+                _, _, new = folder_digest(self.scene.dir, cache if isinstance(cache, dict) else None)
+                new.pop("scene.yaml", None)
+                d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
+                if new != cache:
+                    self.runs.root.mkdir(parents=True, exist_ok=True)
+                    write_json(cache_path, new)
+            self._scene_digest = text_digest(canonical_json(cfg), d)
+        return self._scene_digest
+
+    def input_digest(self, stage: str, iname: str, fresh: dict[str, dict]) -> tuple[str | None, str]:
+        """(digest or None if absent, problem) of one input, from upstream receipts."""
+        ref = self.pipe.stages[stage].inputs[iname]
+        if ref.stage == SOURCE_STAGE:
+            return self.scene_digest(), ""
+        up = fresh.get(ref.stage) or self.runs.receipt(ref.stage)
+        available = module_available(self.pipe.stages[ref.stage])
+        if up is None:
+            if ref.optional and not available:
+                return None, ""
+            return None, f"needs {ref.stage}.{ref.output}, which is {'not run yet' if available else 'not implemented yet'}"
+        o = up.get("outputs", {}).get(ref.output)
+        if o is None:
+            return None, f"needs {ref.stage}.{ref.output}, which {ref.stage}'s receipt does not list"
+        return o["digest"], ""
+
+    def param_file_digests(self, params: dict[str, Any]) -> dict[str, str]:
+        """Content digests of files or folders that string params name (``resolve_param_path``),
+        so replacing such a file reruns the stage."""
+        out: dict[str, str] = {}
+        for k, v in params.items():
+            vals = v if isinstance(v, list) else [v]
+            for i, x in enumerate(vals):
+                if isinstance(x, str) and x and len(x) <= 4096 and "\n" not in x:
+                    p = resolve_param_path(x, self.scene.dir, self.repo)
+                    if p is not None:
+                        out[k if len(vals) == 1 else f"{k}[{i}]"] = folder_digest(p)[0]
+        return out
+
+    def key_parts(self, stage: str, fresh: dict[str, dict] | None = None) -> tuple[KeyParts | None, str]:
+        code, per = self.code_digest(stage)
+        params = self.params(stage)
+        inputs: dict[str, str | None] = {}
+        for iname, ref in self.pipe.stages[stage].inputs.items():
+            d, problem = self.input_digest(stage, iname, fresh or {})
+            if problem and not ref.optional:
+                return None, problem
+            inputs[iname] = None if problem else d
+        inputs.update({f"param:{k}": d for k, d in self.param_file_digests(params).items()})
+        kp = KeyParts(code, per, params, inputs)
+        kp.key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
+        return kp, ""
+
+    def explain_diff(self, stage: str, kp: KeyParts, rec: dict) -> list[str]:
+        """Why ``kp`` differs from the receipt ``rec``: code files, params and inputs, one line each."""
+        out = []
+        if kp.code != rec.get("code_digest"):
+            old = rec.get("code_files", {})
+            changed = sorted(f for f in set(old) | set(kp.code_files) if old.get(f) != kp.code_files.get(f))
+            out.append(f"code changed: {', '.join(changed) or 'stage definition'}")
+        old_p = rec.get("params", {})
+        for k in sorted(set(old_p) | set(kp.params)):
+            a, b = old_p.get(k, "<unset>"), kp.params.get(k, "<unset>")
+            if a != b:
+                out.append(f"param {k}: {json.dumps(a)} -> {json.dumps(b)}")
+        old_i = rec.get("inputs", {})
+        for k in sorted(set(old_i) | set(kp.inputs)):
+            if old_i.get(k) != kp.inputs.get(k):
+                ref = self.pipe.stages[stage].inputs.get(k)
+                out.append(f"input {k} ({ref.label if ref else k}) changed content")
+        return out
