@@ -24,13 +24,14 @@ class StageInputError(Exception):
 def resolve_param_path(value: str, scene_dir: Path, repo: Path) -> Path | None:
     """The one rule for params that name a file or folder (models, pretrained weights, extra data):
     ``~`` is expanded, an absolute path is taken as it is, a relative one is looked up in the scene
-    folder first, then in the repository. None when nothing exists there."""
+    folder first, then in the repository, and may not leave the folder it is found in. None when
+    nothing exists there."""
     p = Path(value).expanduser()
-    for base in ([None] if p.is_absolute() else [Path(scene_dir), Path(repo)]):
-        q = p if base is None else base / p
+    for base in ([None] if p.is_absolute() else [Path(scene_dir).resolve(), Path(repo).resolve()]):
         try:
-            if q.exists() and (base is None or q.resolve() != base.resolve()):
-                return q.resolve()
+            q = (p if base is None else base / p).resolve()
+            if q.exists() and (base is None or base in q.parents):
+                return q
         except OSError:
             return None
     return None
@@ -113,8 +114,11 @@ class StageContext:
         """A path param resolved by ``resolve_param_path``; refused in one line when it does not exist."""
         p = resolve_param_path(value, self.scene.dir, self.repo) if isinstance(value, str) and value else None
         if p is None:
-            raise StageInputError(f"{what}: {value!r} not found (looked in the scene folder {self.scene.dir} and in "
-                                  f"{self.repo}); give an existing path, absolute or relative to the scene folder")
+            leaves = isinstance(value, str) and ".." in Path(value).parts and not Path(value).is_absolute()
+            why = "points outside the scene folder" if leaves else \
+                f"not found (looked in the scene folder {self.scene.dir} and in {self.repo})"
+            raise StageInputError(f"{what}: {value!r} {why}; give an existing path, absolute or relative to the "
+                                  "scene folder")
         return p
 
     def receipts(self) -> Mapping[str, dict]:

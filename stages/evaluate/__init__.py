@@ -12,13 +12,14 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from runner.context import StageContext, StageInputError
+from stages.common.align import rotation_error_deg
 from stages.common.cameras import Camera, read_camera_set, similarity_scale
-from stages.common.io import read_index, read_mask, read_mask_set, read_ply, write_json
+from stages.common.io import DepthSet, FileIndex, GtIndex, read_mask, read_mask_set, read_ply, write_json
 
 from .align import icp_refine, transform
 from .depth import depth_metrics
@@ -61,26 +62,95 @@ class Params:
 
 
 def run(ctx: StageContext, params: Params) -> None:
-    opt = {n: (ctx.input(n) if ctx.has_input(n) else None) for n in ("mesh", "cameras", "depth", "sdf", "masks")}
-    evaluate(ctx.input("gt"), ctx.output("metrics"), ctx.output("figures"), params=params, log=ctx.log, **opt)
+    optional = {n: ctx.optional_input(n) for n in ("mesh", "cameras", "depth", "sdf", "masks")}
+    evaluate(ctx.input("gt"), ctx.output("metrics"), ctx.output("figures"), params=params, log=ctx.log, **optional)
 
 
-def _gt_cameras(gt_dir: Path, name: str | None) -> list[Camera] | None:
-    if not name:
-        return None
-    return read_camera_set(gt_dir, name)[0]
+@dataclass(frozen=True)
+class GroundTruth:
+    """The gt artifact, read: its index, cameras and mesh (GT world frame) when it has them, and the
+    object's bounding radius and centre."""
+    index: GtIndex
+    cameras: list[Camera] | None
+    mesh: tuple[np.ndarray, np.ndarray] | None
+    radius: float | None
+    center: np.ndarray | None
+
+
+def read_ground_truth(gt: Path) -> GroundTruth:
+    index = GtIndex.read(gt)
+    cams = read_camera_set(gt, index.cameras)[0] if index.available and index.cameras else None
+    mesh = None
+    if index.available and index.mesh:
+        path = index.path(index.mesh)
+        if not path.exists():
+            raise StageInputError(f"{path}: GT mesh listed in the gt index is missing; rerun ingest")
+        v, f, _ = read_ply(path)
+        if f is None or len(f) == 0:
+            raise StageInputError(f"{path}: GT mesh has no triangles; give a triangle mesh as gt_mesh")
+        mesh = (v, f)
+    if index.radius and index.center is not None:
+        radius, center = index.radius, index.center
+    elif mesh is not None:
+        lo, hi = mesh[0].min(0), mesh[0].max(0)
+        radius, center = float(np.linalg.norm(hi - lo) / 2), (lo + hi) / 2
+    elif cams:
+        c = np.array([k.center for k in cams])
+        radius, center = float(np.linalg.norm(c - c.mean(0), axis=1).mean()), c.mean(0)
+    else:
+        radius, center = None, None
+    return GroundTruth(index, cams, mesh, radius, center)
 
 
 def _read_mesh(folder: Path, what: str, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mesh vertices (in the reconstruction's world frame) and faces of a mesh artifact."""
-    idx = read_index(folder) if (Path(folder) / "index.json").exists() else {"file": "mesh.ply"}
-    path = Path(folder) / idx.get("file", "mesh.ply")
-    if not path.exists():
-        raise StageInputError(f"{path}: {what} mesh file missing; rerun the stage that writes it")
-    v, f, _ = read_ply(path)
+    idx = FileIndex.read(folder, "mesh") if (Path(folder) / "index.json").exists() else FileIndex(Path(folder), "mesh.ply")
+    if not idx.path.exists():
+        raise StageInputError(f"{idx.path}: {what} mesh file missing; rerun the stage that writes it")
+    v, f, _ = read_ply(idx.path)
     if f is None or len(f) == 0 or len(v) < 3:
-        raise StageInputError(f"{path}: {what} mesh has no triangles; evaluation needs a triangle mesh")
-    return (transform(v, world_from_unit) if idx.get("frame") == "unit" else v), f
+        raise StageInputError(f"{idx.path}: {what} mesh has no triangles; evaluation needs a triangle mesh")
+    return (transform(v, world_from_unit) if idx.frame == "unit" else v), f
+
+
+def _alignment_mode(params: Params, pairs: list, est_cams, truth: GroundTruth, notes: list[str]) -> str:
+    """none | cameras | cameras+icp: ``auto`` aligns unless the estimated cameras sit on the GT ones."""
+    if params.align == "auto":
+        if not pairs and est_cams and truth.cameras is None and truth.mesh is not None:
+            notes.append("no GT cameras: the reconstruction is assumed to be in the GT frame")
+        return "none" if not pairs or same_frame(pairs) else "cameras+icp"
+    if params.align != "none" and len(pairs) < 3:
+        raise StageInputError(f"evaluate.align: {params.align!r} needs >= 3 estimated cameras whose ids match GT "
+                              f"cameras, found {len(pairs)}; set align: none or provide gt cameras")
+    return params.align
+
+
+def _refine_by_icp(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundTruth,
+                   gt_from_rec: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Point-to-plane ICP from the camera alignment; info says how far ICP moved it."""
+    pts, _ = sample_surface(*rec, params.icp_points, np.random.default_rng(params.seed + 1))
+    refined, info = icp_refine(pts, *truth.mesh, gt_from_rec, params.max_dist_rel * truth.radius,
+                               iters=params.icp_iters)
+    correction = refined @ np.linalg.inv(gt_from_rec)
+    scale = similarity_scale(correction)
+    info["rotation_deg"] = rotation_error_deg(correction[:3, :3] / scale, np.eye(3))
+    info["translation_rel"] = float(np.linalg.norm(correction[:3, 3] + correction[:3, :3] @ truth.center
+                                                   - truth.center) / truth.radius)
+    return refined, info
+
+
+def _geometry(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundTruth, masks: Path | None, est_cams, gt_from_rec: np.ndarray) -> tuple[dict, dict]:
+    """Chamfer / F1 block (and the arrays for the figures) of the reconstruction in the GT frame."""
+    cull = cull_views(truth, masks, est_cams, gt_from_rec) if params.cull_masks else None
+    size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
+    geo, arrays = compare_meshes(transform(rec[0], gt_from_rec), rec[1], *truth.mesh, truth.radius,
+                                 spacing_rel=params.spacing_rel, max_dist_rel=params.max_dist_rel,
+                                 taus_rel=tuple(params.taus_rel), tau_rel=params.tau_rel,
+                                 outliers=params.outliers, seed=params.seed, cull_views=cull,
+                                 cull_dilate_px=int(round(params.cull_dilate_rel * size)),
+                                 oversample=params.oversample)
+    geo["culled_by"] = None if not cull else ("gt masks" if truth.index.masks else "mask_set")
+    return geo, arrays
 
 
 def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Params(), log=None,
@@ -89,84 +159,51 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
     """Compute and write metrics.json (+ figures); returns the metrics dict."""
     t_start = time.monotonic()
     timings: dict[str, float] = {}
-    gi = read_index(gt)
-    if gi.get("schema") != "gt":
-        raise StageInputError(f"{Path(gt) / 'index.json'}: not a gt artifact (schema {gi.get('schema')!r})")
-    avail = bool(gi.get("available"))
-    gt_cams = _gt_cameras(gt, gi.get("cameras")) if avail else None
-    gt_mesh = _read_mesh_file(gt, gi["mesh"]) if avail and gi.get("mesh") else None
-    m: dict = {"schema": "metrics", "has_gt": gt_mesh is not None, **{k: None for k in GEOMETRY_KEYS},
-               "tau_rel": params.tau_rel, "radius": None, "pose": None, "depth": None, "notes": []}
-    radius, center = _radius_center(gi, gt_mesh, gt_cams)
-    m["radius"] = radius
-    est_cams, wfu = (read_camera_set(cameras)[:2] if cameras is not None else (None, np.eye(4)))
-    pairs = match_cameras(est_cams, gt_cams) if est_cams and gt_cams else []
-    mode = params.align
-    if mode == "auto":
-        mode = "none" if not pairs or same_frame(pairs) else "cameras+icp"
-        if not pairs and est_cams and gt_cams is None and gt_mesh is not None:
-            m["notes"].append("no GT cameras: the reconstruction is assumed to be in the GT frame")
-    elif mode != "none" and len(pairs) < 3:
-        raise StageInputError(f"evaluate.align: {mode!r} needs >= 3 estimated cameras whose ids match GT "
-                              f"cameras, found {len(pairs)}; set align: none or provide gt cameras")
+    truth = read_ground_truth(gt)
+    m: dict[str, Any] = {"schema": "metrics", "has_gt": truth.mesh is not None, **{k: None for k in GEOMETRY_KEYS},
+                         "tau_rel": params.tau_rel, "radius": truth.radius, "pose": None, "depth": None, "notes": []}
+    est_cams, world_from_unit = (read_camera_set(cameras)[:2] if cameras is not None else (None, np.eye(4)))
+    pairs = match_cameras(est_cams, truth.cameras) if est_cams and truth.cameras else []
+    mode = _alignment_mode(params, pairs, est_cams, truth, m["notes"])
     gt_from_rec = np.eye(4)
     if mode != "none":
         t0 = time.monotonic()
-        gt_from_rec, inl = camera_alignment(pairs)
+        gt_from_rec, inliers = camera_alignment(pairs)
         timings["align_cameras_s"] = time.monotonic() - t0
-        m["alignment"] = {"mode": mode, "camera_inliers": int(inl.sum()), "cameras_matched": len(pairs)}
+        m["alignment"] = {"mode": mode, "camera_inliers": int(inliers.sum()), "cameras_matched": len(pairs)}
     if pairs:
-        m["pose"] = pose_errors(pairs, gt_from_rec, radius)
+        m["pose"] = pose_errors(pairs, gt_from_rec, truth.radius)
     arrays = None
-    if gt_mesh is not None and mesh is not None:
-        rv, rf = _read_mesh(mesh, "reconstructed", wfu)
+    if truth.mesh is not None and mesh is not None:
+        rec = _read_mesh(mesh, "reconstructed", world_from_unit)
         if mode == "cameras+icp":
             t0 = time.monotonic()
-            pts, _ = sample_surface(rv, rf, params.icp_points, np.random.default_rng(params.seed + 1))
-            cam_only = gt_from_rec
-            gt_from_rec, info = icp_refine(pts, *gt_mesh, gt_from_rec, params.max_dist_rel * radius,
-                                           iters=params.icp_iters)
-            D = gt_from_rec @ np.linalg.inv(cam_only)
-            s = similarity_scale(D)
-            info["rotation_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3] / s) - 1) / 2, -1, 1))))
-            info["translation_rel"] = float(np.linalg.norm(D[:3, 3] + D[:3, :3] @ center - center) / radius)
-            m["alignment"]["icp"] = info
+            gt_from_rec, m["alignment"]["icp"] = _refine_by_icp(params, rec, truth, gt_from_rec)
             timings["icp_s"] = time.monotonic() - t0
         t0 = time.monotonic()
-        cull = _cull_views(gi, gt, gt_cams, masks, est_cams, gt_from_rec) if params.cull_masks else None
-        size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
-        geo, arrays = compare_meshes(transform(rv, gt_from_rec), rf, *gt_mesh, radius,
-                                     spacing_rel=params.spacing_rel, max_dist_rel=params.max_dist_rel,
-                                     taus_rel=tuple(params.taus_rel), tau_rel=params.tau_rel,
-                                     outliers=params.outliers, seed=params.seed, cull_views=cull,
-                                     cull_dilate_px=int(round(params.cull_dilate_rel * size)),
-                                     oversample=params.oversample)
+        geo, arrays = _geometry(params, rec, truth, masks, est_cams, gt_from_rec)
         timings["geometry_s"] = time.monotonic() - t0
         m.update(geo)
-        m["culled_by"] = None if not cull else ("gt masks" if gi.get("masks") else "mask_set")
-    elif gt_mesh is not None:
+    elif truth.mesh is not None:
         m["notes"].append("no reconstructed mesh: geometry metrics are null")
     if m.get("alignment") is not None or mode == "none":
         m["gt_from_rec"] = gt_from_rec.tolist()
-    if depth is not None and avail and gi.get("depths"):
-        di = read_index(depth)
-        s = (similarity_scale(wfu) if di.get("frame", "unit") == "unit" else 1.0) * similarity_scale(gt_from_rec)
-        m["depth"] = depth_metrics(depth, di, gt, gi, s, params.depth_conf_min)
-    if sdf is not None:
-        held = read_index(sdf).get("heldout")
-        if held:
-            m["heldout"] = held
-            m["psnr"] = held.get("mean_psnr")
+    if depth is not None and truth.index.available and truth.index.depths:
+        ds = DepthSet.read(depth)
+        to_gt = (similarity_scale(world_from_unit) if ds.frame == "unit" else 1.0) * similarity_scale(gt_from_rec)
+        m["depth"] = depth_metrics(ds, truth.index, to_gt, params.depth_conf_min)
+    if sdf is not None and (held := FileIndex.read(sdf, "sdf_model", "weights").fields.get("heldout")):
+        m["heldout"], m["psnr"] = held, held.get("mean_psnr")
     timings["total_s"] = time.monotonic() - t_start
     m["timings"] = timings
     m = _finite(m)
     Path(metrics_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(metrics_dir) / "metrics.json", m)
     up = None
-    if gt_cams:
+    if truth.cameras:
         from stages.common.render import up_from_cameras
-        up = up_from_cameras([c.cam_from_world for c in gt_cams])
-    write_figures(figures_dir, arrays, m, up, center)
+        up = up_from_cameras([c.cam_from_world for c in truth.cameras])
+    write_figures(figures_dir, arrays, m, up, truth.center)
     if log:
         log.info("metrics: %s", {k: m[k] for k in GEOMETRY_KEYS})
     return m
@@ -183,36 +220,22 @@ def _finite(x):
     return x
 
 
-def _read_mesh_file(gt: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
-    path = Path(gt) / name
-    if not path.exists():
-        raise StageInputError(f"{path}: GT mesh listed in the gt index is missing; rerun ingest")
-    v, f, _ = read_ply(path)
-    if f is None or len(f) == 0:
-        raise StageInputError(f"{path}: GT mesh has no triangles; give a triangle mesh as gt_mesh")
-    return v, f
-
-
-def _radius_center(gi: dict, gt_mesh, gt_cams) -> tuple[float | None, np.ndarray | None]:
-    if gi.get("radius") and gi.get("center") is not None:
-        return float(gi["radius"]), np.array(gi["center"], float)
-    if gt_mesh is not None:
-        lo, hi = gt_mesh[0].min(0), gt_mesh[0].max(0)
-        return float(np.linalg.norm(hi - lo) / 2), (lo + hi) / 2
-    if gt_cams:
-        c = np.array([k.center for k in gt_cams])
-        return float(np.linalg.norm(c - c.mean(0), axis=1).mean()), c.mean(0)
-    return None, None
-
-
-def _cull_views(gi, gt, gt_cams, masks, est_cams, gt_from_rec):
+def cull_views(truth: GroundTruth, masks: Path | None, est_cams, gt_from_rec: np.ndarray):
     """(K, cam_from_GT-world, mask) per view for culling, or None when no masks exist."""
-    if gi.get("masks") and gt_cams:
-        by = {c.id: c for c in gt_cams}
-        return [(by[e["id"]].K, by[e["id"]].cam_from_world, read_mask(Path(gt) / e["file"]))
-                for e in gi["masks"] if e["id"] in by]
+    if truth.index.masks and truth.cameras:
+        return [(c.K, c.cam_from_world, read_mask(truth.index.path(truth.index.masks[c.id])))
+                for c in truth.cameras if c.id in truth.index.masks]
     if masks is not None and est_cams:
         _, ms = read_mask_set(masks)
         rec_from_gt = np.linalg.inv(gt_from_rec)
         return [(c.K, c.cam_from_world @ rec_from_gt, ms[c.id]) for c in est_cams if c.id in ms]
     return None
+
+
+# the names bench/run.py imports (old signatures); new code: read_ground_truth + cull_views
+def _gt_cameras(gt_dir: Path, name: str | None) -> list[Camera] | None:
+    return read_camera_set(gt_dir, name)[0] if name else None
+
+
+def _cull_views(gt_index: dict, gt: Path, gt_cams, masks, est_cams, gt_from_rec):
+    return cull_views(GroundTruth(GtIndex.read(gt), gt_cams, None, None, None), masks, est_cams, gt_from_rec)

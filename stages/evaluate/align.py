@@ -10,20 +10,11 @@ fixed: ICP with a free scale drifts on partial surfaces.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
-
 from scipy.spatial import cKDTree
 
 from .distances import sample_surface
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
 
 
 def transform(points: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -60,7 +51,7 @@ def icp_refine(points: np.ndarray, gt_v: np.ndarray, gt_f: np.ndarray, gt_from_r
         c = ps.mean(0)
         J = np.concatenate([np.cross(ps - c, n), n], 1)          # [m, 6]
         x = -np.linalg.lstsq(J, r[sel], rcond=None)[0]
-        dR = _rodrigues(x[:3])
+        dR = cv2.Rodrigues(x[:3])[0]
         D = np.eye(4)
         D[:3, :3] = dR
         D[:3, 3] = c - dR @ c + x[3:]

@@ -11,33 +11,28 @@ and RMSE over those confident pixels; AbsRel over all foreground pixels, where a
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from stages.common.io import read_exr, read_mask
+from stages.common.io import DepthSet, GtIndex, read_exr, read_mask
 
 
-def depth_metrics(depth_dir: Path, depth_index: dict, gt_dir: Path, gt_index: dict, to_gt_scale: float,
-                  conf_min: float = 0.5) -> dict | None:
+def depth_metrics(prior: DepthSet, gt: GtIndex, to_gt_scale: float, conf_min: float = 0.5) -> dict | None:
     """The metrics ``depth`` block, or None when no view has both a prior and GT depth."""
-    gt_depths = {e["id"]: e["file"] for e in (gt_index.get("depths") or [])}
-    gt_masks = {e["id"]: e["file"] for e in (gt_index.get("masks") or [])}
     views, notes = [], []
     pooled_conf, pooled_all, pooled_sq = [], [], []
     n_fg = n_cov = 0
-    for e in depth_index["depths"]:
-        if e["id"] not in gt_depths:
+    for e in prior.depths:
+        if e.id not in gt.depths:
             continue
-        g = read_exr(Path(gt_dir) / gt_depths[e["id"]])
-        d = read_exr(Path(depth_dir) / e["depth"]) * to_gt_scale
-        c = read_exr(Path(depth_dir) / e["confidence"])
+        g = read_exr(gt.path(gt.depths[e.id]))
+        d = read_exr(prior.depth_path(e)) * to_gt_scale
+        c = read_exr(prior.confidence_path(e)) if prior.confidence_path(e) else np.ones_like(d)
         if d.shape != g.shape or c.shape != g.shape:
-            notes.append(f"{e['id']}: prior {d.shape[::-1]} vs GT {g.shape[::-1]} pixels; skipped")
+            notes.append(f"{e.id}: prior {d.shape[::-1]} vs GT {g.shape[::-1]} pixels; skipped")
             continue
         fg = np.isfinite(g) & (g > 0)
-        if e["id"] in gt_masks:
-            m = read_mask(Path(gt_dir) / gt_masks[e["id"]])
+        if e.id in gt.masks:
+            m = read_mask(gt.path(gt.masks[e.id]))
             if m.shape == g.shape:
                 fg &= m > 127
         if not fg.any():
@@ -52,7 +47,7 @@ def depth_metrics(depth_dir: Path, depth_index: dict, gt_dir: Path, gt_index: di
         pooled_conf.append(rel)
         pooled_all.append(rel_all)
         pooled_sq.append(sq)
-        views.append({"id": e["id"], "coverage": float(conf.sum() / fg.sum()),
+        views.append({"id": e.id, "coverage": float(conf.sum() / fg.sum()),
                       "absrel_median": float(np.median(rel)) if len(rel) else None,
                       "absrel_mean": float(rel.mean()) if len(rel) else None,
                       "rmse": float(np.sqrt(sq.mean())) if len(sq) else None,

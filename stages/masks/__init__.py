@@ -1,6 +1,6 @@
 """Foreground masks (distractors, background, sky) and inpainted images for the colour loss.
 
-Per view, composable steps (seed Sec. 3.2, Fig. 2-3): detect distractors (HOG people detector +
+Per view, composable steps (the wavelet-SDF paper, Sec. 3.2, Fig. 2-3): detect distractors (HOG people detector +
 NMS, or a YOLO-style ONNX model for person / animal / vehicle) -> segment each box (GrabCut, or a
 box-prompted SAM ONNX pair) -> optional multi-view check (plane-sweep photo-consistency: pixels no
 other view confirms are transient) -> background (``dark``: the SparseNeuS DTU recipe; ``sky``:
@@ -42,7 +42,7 @@ class Params:
     sky_texture: float = 0.035
     """Sky: maximum local 7x7 grey standard deviation in [0, 1] at ~320 px."""
     sky_model: str | None = None
-    """Optional ONNX semantic segmentation model for sky (path; relative paths are in the scene folder)."""
+    """Optional ONNX semantic segmentation model for sky (path: absolute, or relative to the scene folder, then the repository)."""
     sky_class: int = 2
     """Sky label of the ONNX segmentation model (2 = sky in ADE20K)."""
     sky_norm: Literal["imagenet", "unit"] = "imagenet"
@@ -86,7 +86,7 @@ class Params:
     mv_side: int = 192
     """Multi-view: working resolution, longest side in pixels."""
     dilate_px: int = 6
-    """Dilation of distractor masks, pixels (halo, shadow edges; demo_distractors: 2 -> 6 px raised recall 0.57 -> 0.66, chamfer 1.32x -> 1.17x clean)."""
+    """Dilation of distractor masks, pixels (covers their halo and shadow edges)."""
     feather_px: int = 2
     """Soft border: the foreground ramps from 0 to 255 over this many pixels next to removed pixels."""
     inpaint: Literal["telea", "ns", "fsr", "none"] = "telea"
@@ -106,18 +106,18 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
                log: logging.Logger | None = None, progress=lambda it, desc="": it) -> dict:
     """Run the masks stage on plain folders; returns a summary (counts per view, chosen background)."""
     log = log or logging.getLogger("stage.masks")
-    idx, images, cam = read_inputs(images_dir, cameras_dir)
-    entries = idx["images"]
+    image_set, images, cam = read_inputs(images_dir, cameras_dir)
+    entries = image_set.images
     if user_masks is not None:
         user = read_user_masks(user_masks, entries)
         log.info("user masks from %s override the masks stage for %d views", user_masks, len(user))
         import numpy as np
-        results = [core.ViewResult(e["id"], user[e["id"]], np.zeros(im.shape[:2], bool), user[e["id"]] < 128, im)
+        results = [core.ViewResult(e.id, user[e.id], np.zeros(im.shape[:2], bool), user[e.id] < 128, im)
                    for e, im in zip(entries, images)]
         core.write_outputs(results, entries, images, masks_out, images_out, figures_out, "user", params.figure_views,
                            {"source": "user", "background": "user"})
         return {"source": "user", "background": "user", "counts": [0] * len(results)}
-    posed = [e["id"] for e in entries if e["id"] in cam["cameras"]]
+    posed = [e.id for e in entries if e.id in cam["cameras"]]
     single = len(posed) >= 3 and core.one_camera([cam["cameras"][i] for i in posed])
     mode = bgm_mode = params.background
     if mode == "auto":
@@ -130,10 +130,10 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
              "on" if detect else "off", "on" if multiview else "off")
     transients, fars = [None] * len(images), [None] * len(images)
     if multiview:
-        have = [i for i, e in enumerate(entries) if e["id"] in cam["cameras"]]
+        have = [i for i, e in enumerate(entries) if e.id in cam["cameras"]]
         if len(have) < 2:
             raise StageInputError(f"{cameras_dir}/index.json: masks.multiview needs >= 2 posed views, got {len(have)}")
-        tm, far = core.transient_masks([images[i] for i in have], [cam["cameras"][entries[i]["id"]] for i in have],
+        tm, far = core.transient_masks([images[i] for i in have], [cam["cameras"][entries[i].id] for i in have],
                                   cam["world_from_unit"], params.mv_planes, params.mv_sources, 2,
                                   params.mv_threshold, params.mv_side)
         for i, m, f in zip(have, tm, far):
@@ -142,7 +142,7 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
     results = []
     for i in progress(range(len(images)), "views"):
         r = process_view(images[i], detector, segmenter, bg_fn, inpainter, transients[i], params.dilate_px,
-                         params.feather_px, entries[i]["id"], params.max_background_around_box,
+                         params.feather_px, entries[i].id, params.max_background_around_box,
                          fars[i], params.mv_confirm)
         results.append(r)
     counts = [len(r.detections) for r in results]
@@ -154,12 +154,8 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
 
 
 def resolve_models(ctx: StageContext, params: Params) -> dict[str, Path | None]:
-    """Model params -> absolute paths (relative ones are inside the scene folder)."""
-    out = {}
-    for f in MODEL_FIELDS:
-        v = getattr(params, f)
-        out[f] = None if not v else (Path(v) if Path(v).is_absolute() else ctx.scene.path(v, f"masks.{f}"))
-    return out
+    """Model params -> existing paths (``ctx.param_path``: absolute, or in the scene folder, then the repository)."""
+    return {f: ctx.param_path(v, f"masks.{f}") if (v := getattr(params, f)) else None for f in MODEL_FIELDS}
 
 
 def user_mask_dir(ctx: StageContext) -> Path | None:

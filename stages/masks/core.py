@@ -4,12 +4,13 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from runner.context import StageInputError
 from stages.common.cameras import read_camera_set
-from stages.common.io import read_index, read_mask, read_rgb, write_json, write_mask, write_rgb
+from stages.common.io import Entry, ImageSet, read_mask, read_rgb, write_json, write_mask, write_rgb
 
 from . import background as bgm
 from .detect import Detection, OnnxDetector, detect_hog
@@ -31,30 +32,30 @@ class ViewResult:
     detections: list[Detection] = field(default_factory=list)
 
 
-def read_inputs(images_dir: Path, cameras_dir: Path) -> tuple[dict, list[np.ndarray], dict]:
-    """Image index + images, and {id: Camera}; one clear StageInputError on anything malformed."""
+def read_inputs(images_dir: Path, cameras_dir: Path) -> tuple[ImageSet, list[np.ndarray], dict]:
+    """Image set + images, and {id: Camera}; one clear StageInputError on anything malformed."""
     for what, d in (("images", images_dir), ("cameras", cameras_dir)):
         if not (Path(d) / "index.json").is_file():
             raise StageInputError(f"{d}/index.json: masks input {what!r} has no index; rerun the upstream stage")
-    idx = read_index(images_dir)
-    if idx.get("schema") != "image_set" or not idx.get("images"):
+    image_set = ImageSet.read(images_dir)
+    if not image_set.images:
         raise StageInputError(f"{images_dir}/index.json: not an image_set with images; rerun sfm")
-    cams, wfu, _ = read_camera_set(cameras_dir)
+    cams, world_from_unit, _ = read_camera_set(cameras_dir)
     by_id = {c.id: c for c in cams}
     images = []
-    for e in idx["images"]:
-        p = Path(images_dir) / e["file"]
+    for e in image_set.images:
+        p = image_set.path(e)
         if not p.is_file():
             raise StageInputError(f"{p}: image listed in the index is missing; rerun sfm")
         im = read_rgb(p)
-        if im.shape[:2] != (e["height"], e["width"]):
-            raise StageInputError(f"{p}: is {im.shape[1]}x{im.shape[0]} but the index says {e['width']}x{e['height']}")
-        c = by_id.get(e["id"])
-        if c is not None and (c.width, c.height) != (e["width"], e["height"]):
-            raise StageInputError(f"{cameras_dir}/index.json: camera {e['id']} is {c.width}x{c.height} but its image "
-                                  f"is {e['width']}x{e['height']}; images and cameras must come from the same sfm run")
+        if im.shape[:2] != (e.height, e.width):
+            raise StageInputError(f"{p}: is {im.shape[1]}x{im.shape[0]} but the index says {e.width}x{e.height}")
+        c = by_id.get(e.id)
+        if c is not None and (c.width, c.height) != (e.width, e.height):
+            raise StageInputError(f"{cameras_dir}/index.json: camera {e.id} is {c.width}x{c.height} but its image "
+                                  f"is {e.width}x{e.height}; images and cameras must come from the same sfm run")
         images.append(im)
-    return idx, images, {"cameras": by_id, "world_from_unit": wfu}
+    return image_set, images, {"cameras": by_id, "world_from_unit": world_from_unit}
 
 
 def _key(name: str) -> str:
@@ -64,25 +65,25 @@ def _key(name: str) -> str:
     return str(int(k)) if k.isdigit() else k
 
 
-def read_user_masks(folder: Path, entries: list[dict]) -> dict[str, np.ndarray]:
+def read_user_masks(folder: Path, entries: Sequence[Entry]) -> dict[str, np.ndarray]:
     """{id: [H, W] uint8 255 = foreground} from a user folder, matched by id (``000012`` == ``12.png``)
     and resized (nearest) when only the resolution differs; every view needs one."""
     files = {_key(p.name): p for p in sorted(Path(folder).iterdir()) if p.suffix.lower() in MASK_EXT}
     out, missing = {}, []
     for e in entries:
-        p = files.get(_key(e["id"]))
+        p = files.get(_key(e.id))
         if p is None:
-            missing.append(e["id"])
+            missing.append(e.id)
             continue
         m = read_mask(p)
-        h, w = e["height"], e["width"]
+        h, w = e.height, e.width
         if m.shape != (h, w):
             if abs(m.shape[1] / m.shape[0] - w / h) > 0.01 * w / h:
-                raise StageInputError(f"{p}: mask is {m.shape[1]}x{m.shape[0]}, image {e['id']} is {w}x{h} "
+                raise StageInputError(f"{p}: mask is {m.shape[1]}x{m.shape[0]}, image {e.id} is {w}x{h} "
                                       "(different aspect ratio); give masks at the photos' resolution")
             import cv2
             m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
-        out[e["id"]] = np.where(m > 127, 255, 0).astype(np.uint8)
+        out[e.id] = np.where(m > 127, 255, 0).astype(np.uint8)
     if missing:
         raise StageInputError(f"{folder}: no user mask for {len(missing)} view(s) ({', '.join(missing[:5])}); "
                               "name masks like the images (<id>.png) or remove the folder to compute masks")
@@ -144,7 +145,7 @@ def process_view(rgb: np.ndarray, detector, segmenter, background_fn, inpainter,
     return ViewResult(view_id, fg, dist, bg, painted, dets)
 
 
-def write_outputs(results: list[ViewResult], entries: list[dict], images: list[np.ndarray], masks_dir: Path,
+def write_outputs(results: list[ViewResult], entries: Sequence[Entry], images: list[np.ndarray], masks_dir: Path,
                   images_dir: Path, figures_dir: Path, background_mode: str, figure_views: int, extra: dict) -> None:
     masks_dir, images_dir = Path(masks_dir), Path(images_dir)
     masks_dir.mkdir(parents=True, exist_ok=True)
@@ -154,7 +155,7 @@ def write_outputs(results: list[ViewResult], entries: list[dict], images: list[n
         write_mask(masks_dir / f"{r.id}.png", r.foreground)
         write_mask(masks_dir / f"{r.id}.distractors.png", r.distractor)
         write_rgb(images_dir / f"{r.id}.png", r.inpainted)
-        size = {"width": int(e["width"]), "height": int(e["height"])}
+        size = {"width": int(e.width), "height": int(e.height)}
         m_entries.append({"id": r.id, "file": f"{r.id}.png", **size,
                           "foreground_fraction": round(float((r.foreground >= 128).mean()), 5),
                           "distractor_count": len(r.detections),
@@ -162,7 +163,7 @@ def write_outputs(results: list[ViewResult], entries: list[dict], images: list[n
                                           "label": d.label} for d in r.detections]})
         d_entries.append({"id": r.id, "file": f"{r.id}.distractors.png", **size,
                           "fraction": round(float(r.distractor.mean()), 5)})
-        i_entries.append({**e, "file": f"{r.id}.png"})
+        i_entries.append({**e.fields, "file": f"{r.id}.png"})
     write_json(masks_dir / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": m_entries,
                                           "distractors": d_entries, **extra})
     write_json(images_dir / "index.json", {"schema": "image_set", "color": "srgb8", "images": i_entries})

@@ -1,6 +1,6 @@
 """Marching cubes of the SDF (sparse, chunked), pymeshlab cleanup, back to the input's world frame.
 
-Design note. The sdf stage exports a self-contained TorchScript SDF (``sdf_function`` in the sdf_model
+The sdf stage exports a self-contained TorchScript SDF (``sdf_function`` in the sdf_model
 index, fused planes baked in), so this stage never imports stages.sdf. Extraction runs in the unit
 frame inside the bounding cube [-bound, bound]^3 with f limited to the bounding sphere
 (max(f, |x| - bound)), and the faces of that clip's own spherical cap (where a table top or the
@@ -23,7 +23,7 @@ import numpy as np
 
 from runner.context import StageContext, StageInputError
 from stages.common.cameras import cam_from_unit, read_camera_set
-from stages.common.io import read_index, read_mask_set, write_json, write_ply
+from stages.common.io import FileIndex, read_mask_set, write_json, write_ply
 
 from .cleanup import cleanup, cull_by_masks, drop_bound_cap, mesh_stats, normal_figures
 from .extract import bounded, sparse_marching_cubes
@@ -67,15 +67,14 @@ class Params:
 
 def run(ctx: StageContext, params: Params) -> None:
     """Unpack the context and mesh."""
-    make_mesh(ctx.input("model"), ctx.input("cameras"), ctx.input("masks") if ctx.has_input("masks") else None,
+    make_mesh(ctx.input("model"), ctx.input("cameras"), ctx.optional_input("masks"),
               ctx.output("mesh"), ctx.output("figures"), params, device=ctx.device, log=ctx.log.info)
 
 
 def load_sdf(model_dir: Path, device: str = "cpu", batch: int = 262144) -> Callable[[np.ndarray], np.ndarray]:
     """The exported SDF of an sdf_model artifact as numpy x [N, 3] (unit frame) -> f [N]."""
     import torch
-    idx = read_index(model_dir)
-    fn = idx.get("sdf_function")
+    fn = FileIndex.read(model_dir, "sdf_model", "weights").fields.get("sdf_function")
     if not fn or not (Path(model_dir) / fn).exists():
         raise StageInputError(f"{model_dir}/index.json: no 'sdf_function' TorchScript file; rerun the sdf stage")
     mod = torch.jit.load(str(Path(model_dir) / fn), map_location=device).eval()
@@ -104,9 +103,8 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     if params.threads > 0:
         torch.set_num_threads(params.threads)
     t0 = time.perf_counter()
-    midx = read_index(model)
     cams, wfu_cams, _ = read_camera_set(cameras)
-    wfu = np.array(midx.get("world_from_unit", wfu_cams), np.float64)
+    wfu = np.array(FileIndex.read(model, "sdf_model", "weights").fields.get("world_from_unit", wfu_cams), np.float64)
     sdf = bounded(load_sdf(model, device, params.batch), params.bound if params.clip_sphere else None)
     v, f, ext = sparse_marching_cubes(sdf, params.resolution, params.coarse_resolution, params.bound,
                                       params.chunk, log=log)

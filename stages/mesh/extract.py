@@ -5,9 +5,9 @@ A coarse pass (``coarse`` cells per axis) finds cells that may hold the surface 
 (``resolution`` cells per axis) is visited in chunks of coarse cells: inside a chunk, node values are
 the trilinear interpolation of the coarse values, replaced by exact SDF values at every node of an
 active cell, and scikit-image's marching cubes runs on the chunk. Chunks share their boundary nodes,
-so their vertices coincide there and are welded. Memory is bounded by one chunk
-((resolution / coarse * chunk + 1)^3 floats), so resolution 1024 fits easily (DESIGN: the sparse pass
-matched dense 256^3 metrics in 3-9 s instead of 31-56 s).
+so their vertices coincide there and are welded (cleanup.weld). Memory is bounded by one chunk
+((resolution / coarse * chunk + 1)^3 floats), so resolution 1024 fits easily; the sparse pass gives
+the same metrics as a dense 256^3 grid in a fraction of the time (3-9 s instead of 31-56 s on 2 cores).
 """
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ import math
 from typing import Callable
 
 import numpy as np
+
+from .cleanup import weld
 
 
 def grid_nodes(lo: np.ndarray, n: tuple[int, int, int], h: float) -> np.ndarray:
@@ -101,13 +103,3 @@ def sparse_marching_cubes(sdf: Callable[[np.ndarray], np.ndarray], resolution: i
     v, f = weld(v, f, tol=1e-3 * h)
     # skimage (gradient_direction="descent") already winds faces counter-clockwise seen from f > 0
     return v, f, stats
-
-
-def weld(v: np.ndarray, f: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices closer than ~tol (quantised keys); drop faces that became degenerate."""
-    key = np.round(v / tol).astype(np.int64)
-    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
-    f2 = inv[f]
-    ok = (f2[:, 0] != f2[:, 1]) & (f2[:, 1] != f2[:, 2]) & (f2[:, 0] != f2[:, 2])
-    return v[first], f2[ok]

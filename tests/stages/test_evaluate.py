@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -119,8 +120,7 @@ def _move(cams, S):
 
 
 def _known_sim3():
-    from stages.evaluate.align import _rodrigues
-    return similarity_matrix(1.7, _rodrigues(np.array([0.3, -0.5, 0.2])), np.array([0.4, -1.0, 2.0]))
+    return similarity_matrix(1.7, cv2.Rodrigues(np.array([0.3, -0.5, 0.2]))[0], np.array([0.4, -1.0, 2.0]))
 
 
 def test_sim3_from_cameras_recovers_known_transform_and_pose_errors():
@@ -142,8 +142,7 @@ def test_sim3_from_cameras_recovers_known_transform_and_pose_errors():
 def test_icp_recovers_small_rigid_offset():
     v, f = icosphere(3)
     v = v * np.array([1.0, 0.8, 0.6])            # an ellipsoid so rotations are observable
-    from stages.evaluate.align import _rodrigues
-    D = similarity_matrix(1.0, _rodrigues(np.array([0.02, -0.015, 0.01])), np.array([0.01, -0.02, 0.015]))
+    D = similarity_matrix(1.0, cv2.Rodrigues(np.array([0.02, -0.015, 0.01]))[0], np.array([0.01, -0.02, 0.015]))
     pts, _ = sample_surface(v, f, 3000, np.random.default_rng(4))
     rec_pts = transform(pts, np.linalg.inv(D))      # reconstruction frame = GT moved by D^-1
     M, info = icp_refine(rec_pts, v, f, np.eye(4), max_dist=0.2, iters=40)

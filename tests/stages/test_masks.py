@@ -317,7 +317,10 @@ def test_bad_inputs_fail_first_in_one_line(tmp_path):
     with pytest.raises(StageInputError, match="camera a is 31x20 but its image is 30x20"):
         M.run(_ctx(tmp_path), M.Params())
     write_camera_set(tmp_path / "cameras", [Camera("a", 30, 20, np.eye(3), np.eye(4))], np.eye(4))
+    (tmp_path / "enc.onnx").write_bytes(b"only one half of the pair")
     with pytest.raises(StageInputError, match="give both ONNX files of the SAM pair"):
+        M.run(_ctx(tmp_path), M.Params(sam_encoder=str(tmp_path / "enc.onnx")))
+    with pytest.raises(StageInputError, match="masks.sam_encoder: '/nonexistent.onnx' not found"):
         M.run(_ctx(tmp_path), M.Params(sam_encoder="/nonexistent.onnx"))
     with pytest.raises(StageInputError, match="points outside the scene folder"):
         M.run(_ctx(tmp_path), M.Params(detector_model="../x.onnx"))
