@@ -179,84 +179,54 @@ def _custom(root: Path, src: str, outputs: str = "{out: files}", extra: str = ""
 
 
 # -- pipeline.yaml ------------------------------------------------------------------------------
-def test_pipeline_cycle(fake, capfd):
+PIPELINE_CASES = {  # name: (text replaced in PIPELINE, replacement, what the one error line must name)
+    "cycle": ("inputs: {scene: scene.dir}", "inputs: {src: c.out}", ("pipeline.yaml:", "cycle", "rewire")),
+    "misspelt_input": ("inputs: {src: a.out}", "inputs: {src: a.otu}", ("pipeline.yaml:14:", "did you mean 'a.out'")),
+    "unknown_param": ("params: {value: B}", "params: {valeu: B}",
+                      ("pipeline.yaml:16:", "no param 'valeu'", "did you mean 'value'")),
+    "wrong_type": ("params: {value: B}", "params: {count: lots}", ("pipeline.yaml:16:", "b.count", "expected an integer")),
+    "python_object_tag": ("params: {value: B}", "params: !!python/object/apply:os.system [touch pwned]",
+                          ("pipeline.yaml:16:", "not allowed")),
+    "python_name_tag_scalar": ("description: second", "description: !!python/name:os.system",
+                               ("pipeline.yaml:13:", "not allowed")),
+    "invalid_yaml_syntax": ("params: {value: B}", "params: {value: B", ("pipeline.yaml:", "invalid YAML")),
+    "unknown_top_level_key": ("default_profile: quick", "default_profil: quick",
+                              ("pipeline.yaml:3:", "did you mean 'default_profile'")),
+    "command_as_shell_string": ("run: ./fake/c.py", "command: python x.py {in.src}",
+                                ("pipeline.yaml:18:", "command must be a list")),
+}
+
+
+@pytest.mark.parametrize("case", list(PIPELINE_CASES))
+def test_pipeline_refused(fake, capfd, case):
     repo, root = fake
-    _pipeline(repo, PIPELINE.replace("inputs: {scene: scene.dir}", "inputs: {src: c.out}"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:", "cycle", "rewire"))
-
-
-def test_pipeline_misspelt_input(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("inputs: {src: a.out}", "inputs: {src: a.otu}"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:14:", "did you mean 'a.out'"))
-
-
-def test_pipeline_unknown_param(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("params: {value: B}", "params: {valeu: B}"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:16:", "no param 'valeu'", "did you mean 'value'"))
-
-
-def test_pipeline_wrong_type(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("params: {value: B}", "params: {count: lots}"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:16:", "b.count", "expected an integer"))
-
-
-def test_pipeline_python_object_tag(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("params: {value: B}", "params: !!python/object/apply:os.system [touch pwned]"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:16:", "not allowed"))
+    old, new, needles = PIPELINE_CASES[case]
+    assert old in PIPELINE
+    _pipeline(repo, PIPELINE.replace(old, new))
+    _refused(capfd, repo, root, "run", "s1", needles=needles)
     assert not (REPO / "pwned").exists() and not (root / "pwned").exists()
 
 
-def test_pipeline_python_name_tag_scalar(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("description: second", "description: !!python/name:os.system"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:13:", "not allowed"))
-
-
-def test_pipeline_invalid_yaml_syntax(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("params: {value: B}", "params: {value: B"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:", "invalid YAML"))
-
-
-def test_pipeline_unknown_top_level_key(fake, capfd):
-    repo, root = fake
-    _pipeline(repo, PIPELINE.replace("default_profile: quick", "default_profil: quick"))
-    _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:3:", "did you mean 'default_profile'"))
-
-
 # -- scene.yaml / NAME / CLI --------------------------------------------------------------------
-def test_scene_yaml_path_outside_scene(fake, capfd):
+SCENE_YAML_CASES = {  # name: (scenes/s1/scene.yaml, what the one error line must name)
+    "path_outside_scene": ("description: x\ngt_mesh: ../../etc/passwd\n",
+                           ("scenes/s1/scene.yaml:2:", "gt_mesh", "outside the scene folder")),
+    "absolute_path": ("masks: /etc\n", ("scenes/s1/scene.yaml:1:", "masks", "outside the scene folder")),
+    "unknown_key_did_you_mean": ("profle: quick\n", ("scenes/s1/scene.yaml:1:", "'profle'", "did you mean 'profile'")),
+    "python_tag": ("params: !!python/object/apply:os.system [touch pwned]\n", ("scenes/s1/scene.yaml:1:", "not allowed")),
+    "param_misspelt": ("params:\n  b:\n    cuont: 2\n", ("scenes/s1/scene.yaml:3:", "did you mean 'count'")),
+    "command_as_shell_string": ("stages:\n  bad:\n    command: python x.py {in.src}\n    inputs: {src: a.out}\n"
+                                "    outputs: {out: files}\n", ("scenes/s1/scene.yaml:3:", "command must be a list")),
+}
+
+
+@pytest.mark.parametrize("case", list(SCENE_YAML_CASES))
+def test_scene_yaml_refused(fake, capfd, case):
     repo, root = fake
-    (root / "scenes/s1/scene.yaml").write_text("description: x\ngt_mesh: ../../etc/passwd\n")
-    _refused(capfd, repo, root, "run", "s1", needles=("scenes/s1/scene.yaml:2:", "gt_mesh", "outside the scene folder"))
-
-
-def test_scene_yaml_absolute_path(fake, capfd):
-    repo, root = fake
-    (root / "scenes/s1/scene.yaml").write_text("masks: /etc\n")
-    _refused(capfd, repo, root, "run", "s1", needles=("scenes/s1/scene.yaml:1:", "masks", "outside the scene folder"))
-
-
-def test_scene_yaml_unknown_key_did_you_mean(fake, capfd):
-    repo, root = fake
-    (root / "scenes/s1/scene.yaml").write_text("profle: quick\n")
-    _refused(capfd, repo, root, "run", "s1", needles=("scenes/s1/scene.yaml:1:", "'profle'", "did you mean 'profile'"))
-
-
-def test_scene_yaml_python_tag(fake, capfd):
-    repo, root = fake
-    (root / "scenes/s1/scene.yaml").write_text("params: !!python/object/apply:os.system [touch pwned]\n")
-    _refused(capfd, repo, root, "run", "s1", needles=("scenes/s1/scene.yaml:1:", "not allowed"))
-
-
-def test_scene_yaml_param_misspelt(fake, capfd):
-    repo, root = fake
-    (root / "scenes/s1/scene.yaml").write_text("params:\n  b:\n    cuont: 2\n")
-    _refused(capfd, repo, root, "run", "s1", needles=("scenes/s1/scene.yaml:3:", "did you mean 'count'"))
+    text, needles = SCENE_YAML_CASES[case]
+    (root / "scenes/s1/scene.yaml").write_text(text)
+    _refused(capfd, repo, root, "run", "s1", needles=needles)
+    assert not (REPO / "pwned").exists() and not (root / "pwned").exists()
 
 
 @pytest.mark.parametrize("name", ["../s1", "a/b", ".."])
@@ -292,58 +262,76 @@ def test_custom_module_stage_with_syntax_error(fake, capfd, monkeypatch):
     _refused(capfd, repo, root, "run", "s1", needles=("pipeline.yaml:", "badpkg.stage", "SyntaxError"))
 
 
-def test_custom_command_as_shell_string(fake, capfd):
-    repo, root = fake
-    (root / "scenes/s1/scene.yaml").write_text(
-        "stages:\n  bad:\n    command: python x.py {in.src}\n    inputs: {src: a.out}\n    outputs: {out: files}\n")
-    _refused(capfd, repo, root, "run", "s1", needles=("scenes/s1/scene.yaml:3:", "command must be a list"))
-
-
-def test_custom_stage_unknown_schema(fake, capfd):
-    repo, root = fake
-    _custom(root, "def run(ctx, params):\n    pass\n", outputs="{out: image_sett}")
-    _refused(capfd, repo, root, "run", "s1", needles=("scene.yaml:", "unknown schema 'image_sett'", "did you mean 'image_set'"))
-
-
-def test_custom_stage_writes_outside_its_output(fake, capfd):
-    repo, root = fake
-    _custom(root, """
+CUSTOM_CASES = {  # name: (source of stage "bad" reading a.out, its outputs, what the one error line must name)
+    "unknown_schema": ("def run(ctx, params):\n    pass\n", "{out: image_sett}",
+                       ("scene.yaml:", "unknown schema 'image_sett'", "did you mean 'image_set'")),
+    "writes_outside_its_output": ("""
         import json
         def run(ctx, params):
             out = ctx.output("out")
             (out / "index.json").write_text(json.dumps({"schema": "files"}))
             (ctx.input("src").parent / "stray.txt").write_text("not mine")
-        """)
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("stage bad failed", "wrote outside its output folders: runs/s1/a/stray.txt"))
-
-
-def test_custom_stage_exits_0_without_outputs(fake, capfd):
-    repo, root = fake
-    _custom(root, "def run(ctx, params):\n    pass\n")
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("stage bad failed", "exited 0 without writing its output 'out'"))
-
-
-def test_custom_stage_index_not_json(fake, capfd):
-    repo, root = fake
-    _custom(root, """
+        """, "{out: files}", ("stage bad failed", "wrote outside its output folders: runs/s1/a/stray.txt")),
+    "exits_0_without_outputs": ("def run(ctx, params):\n    pass\n", "{out: files}",
+                                ("stage bad failed", "exited 0 without writing its output 'out'")),
+    "index_not_json": ("""
         def run(ctx, params):
             (ctx.output("out") / "index.json").write_text("{not json")
-        """)
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("artifact bad.out (files)", "index.json: not valid JSON"))
-
-
-def test_custom_stage_disk_full(fake, capfd):
-    repo, root = fake
-    _custom(root, """
+        """, "{out: files}", ("artifact bad.out (files)", "index.json: not valid JSON")),
+    "disk_full": ("""
         import errno, os
         def run(ctx, params):
             p = ctx.output("out") / "big.bin"
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(p))
-        """)
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad", needles=("stage bad failed", "disk full", "big.bin"))
+        """, "{out: files}", ("stage bad failed", "disk full", "big.bin")),
+    "depth_exr_with_nan_where_confident": ("""
+        import json
+        import numpy as np
+        from stages.common.io import write_exr
+        def run(ctx, params):
+            out = ctx.output("out")
+            d = np.ones((8, 8), np.float32); d[2, 3] = np.nan
+            write_exr(out / "v0.exr", d)
+            write_exr(out / "v0_conf.exr", np.ones((8, 8), np.float32))
+            (out / "index.json").write_text(json.dumps({"schema": "depth_set", "frame": "unit",
+                "units": "unit sphere", "depths": [{"id": "v0", "depth": "v0.exr", "confidence": "v0_conf.exr",
+                "width": 8, "height": 8}]}))
+        """, "{out: depth_set}", ("artifact bad.out (depth_set)", "depths[0].depth", "v0.exr", "NaN")),
+    "camera_set_non_orthonormal_rotation": ("""
+        import json
+        import numpy as np
+        def run(ctx, params):
+            M = np.eye(4); M[0, 0] = 1.3
+            cam = {"id": "v0", "width": 8, "height": 8, "K": [[10, 0, 4], [0, 10, 4], [0, 0, 1]],
+                   "cam_from_world": M.tolist()}
+            (ctx.output("out") / "index.json").write_text(json.dumps({"schema": "camera_set",
+                "convention": "opencv", "world_from_unit": np.eye(4).tolist(), "cameras": [cam]}))
+        """, "{out: camera_set}", ("artifact bad.out (camera_set)", "cameras[0] (v0).cam_from_world", "not orthonormal")),
+    "mask_set_with_rgb_mask": ("""
+        import json
+        import numpy as np
+        from PIL import Image
+        def run(ctx, params):
+            out = ctx.output("out")
+            Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(out / "v0.png")
+            (out / "index.json").write_text(json.dumps({"schema": "mask_set", "foreground_value": 255,
+                "masks": [{"id": "v0", "file": "v0.png", "width": 8, "height": 8}]}))
+        """, "{out: mask_set}", ("artifact bad.out (mask_set)", "masks[0].file", "single-channel")),
+    "image_set_listing_a_missing_file": ("""
+        import json
+        def run(ctx, params):
+            (ctx.output("out") / "index.json").write_text(json.dumps({"schema": "image_set", "color": "srgb8",
+                "images": [{"id": "v0", "file": "v0.png", "width": 8, "height": 8}]}))
+        """, "{out: image_set}", ("artifact bad.out (image_set)", "images[0].file", "v0.png does not exist")),
+}
+
+
+@pytest.mark.parametrize("case", list(CUSTOM_CASES))
+def test_custom_stage_refused(fake, capfd, case):
+    repo, root = fake
+    src, outputs, needles = CUSTOM_CASES[case]
+    _custom(root, src, outputs=outputs)
+    _refused(capfd, repo, root, "run", "s1", "--until", "bad", needles=needles)
 
 
 def test_disk_full_while_publishing(fake, capfd, monkeypatch):
@@ -358,69 +346,6 @@ def test_disk_full_while_publishing(fake, capfd, monkeypatch):
 
     monkeypatch.setattr(execute, "write_json", full)
     _refused(capfd, repo, root, "run", "s1", "--until", "b", needles=("stage b failed", "disk full while publishing"))
-
-
-def test_depth_exr_with_nan_where_confident(fake, capfd):
-    repo, root = fake
-    _custom(root, """
-        import json
-        import numpy as np
-        from stages.common.io import write_exr
-        def run(ctx, params):
-            out = ctx.output("out")
-            d = np.ones((8, 8), np.float32); d[2, 3] = np.nan
-            write_exr(out / "v0.exr", d)
-            write_exr(out / "v0_conf.exr", np.ones((8, 8), np.float32))
-            (out / "index.json").write_text(json.dumps({"schema": "depth_set", "frame": "unit",
-                "units": "unit sphere", "depths": [{"id": "v0", "depth": "v0.exr", "confidence": "v0_conf.exr",
-                "width": 8, "height": 8}]}))
-        """, outputs="{out: depth_set}")
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("artifact bad.out (depth_set)", "depths[0].depth", "v0.exr", "NaN"))
-
-
-def test_camera_set_non_orthonormal_rotation(fake, capfd):
-    repo, root = fake
-    _custom(root, """
-        import json
-        import numpy as np
-        def run(ctx, params):
-            M = np.eye(4); M[0, 0] = 1.3
-            cam = {"id": "v0", "width": 8, "height": 8, "K": [[10, 0, 4], [0, 10, 4], [0, 0, 1]],
-                   "cam_from_world": M.tolist()}
-            (ctx.output("out") / "index.json").write_text(json.dumps({"schema": "camera_set",
-                "convention": "opencv", "world_from_unit": np.eye(4).tolist(), "cameras": [cam]}))
-        """, outputs="{out: camera_set}")
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("artifact bad.out (camera_set)", "cameras[0] (v0).cam_from_world", "not orthonormal"))
-
-
-def test_mask_set_with_rgb_mask(fake, capfd):
-    repo, root = fake
-    _custom(root, """
-        import json
-        import numpy as np
-        from PIL import Image
-        def run(ctx, params):
-            out = ctx.output("out")
-            Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(out / "v0.png")
-            (out / "index.json").write_text(json.dumps({"schema": "mask_set", "foreground_value": 255,
-                "masks": [{"id": "v0", "file": "v0.png", "width": 8, "height": 8}]}))
-        """, outputs="{out: mask_set}")
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("artifact bad.out (mask_set)", "masks[0].file", "single-channel"))
-
-
-def test_image_set_listing_a_missing_file(fake, capfd):
-    repo, root = fake
-    _custom(root, """
-        import json
-        def run(ctx, params):
-            (ctx.output("out") / "index.json").write_text(json.dumps({"schema": "image_set", "color": "srgb8",
-                "images": [{"id": "v0", "file": "v0.png", "width": 8, "height": 8}]}))
-        """, outputs="{out: image_set}")
-    _refused(capfd, repo, root, "run", "s1", "--until", "bad",
-             needles=("artifact bad.out (image_set)", "images[0].file", "v0.png does not exist"))
 
 
 def test_two_concurrent_runs_of_one_scene(fake, capfd):
@@ -452,28 +377,22 @@ def _ingest_refused(capfd, tmp_path, files: dict, *needles: str, scene_yaml: str
     return _refused(capfd, REPO, tmp_path, "run", "ph", "--until", "ingest", needles=("stage ingest failed",) + needles)
 
 
-def test_corrupt_image(tmp_path, capfd):
-    _ingest_refused(capfd, tmp_path, {"bad.jpg": b"\xff\xd8\xff\xe0 this is not a JPEG" * 20},
-                    "only 2 usable image(s), need >= 3", "bad.jpg (unreadable", "replace the broken files")
+_PNG = cv2.imencode(".png", _photo(3))[1].tobytes()
+_JPG = cv2.imencode(".jpg", _photo(3))[1].tobytes()
+INGEST_CASES = {  # name: (photos added to two good ones, what the one error line must name)
+    "corrupt_image": ({"bad.jpg": b"\xff\xd8\xff\xe0 this is not a JPEG" * 20},
+                      ("only 2 usable image(s), need >= 3", "bad.jpg (unreadable", "replace the broken files")),
+    "truncated_png": ({"cut.png": _PNG[: len(_PNG) // 2]}, ("only 2 usable", "cut.png (truncated")),
+    "truncated_jpeg": ({"cut.jpg": _JPG[: len(_JPG) // 2]}, ("only 2 usable", "cut.jpg (truncated")),
+    "zero_byte_image": ({"empty.png": b""}, ("only 2 usable", "empty.png (empty file)")),
+    "one_by_one_image": ({"dot.png": np.zeros((1, 1, 3), np.uint8)}, ("only 2 usable", "dot.png (too small (1x1 px")),
+}
 
 
-def test_truncated_png(tmp_path, capfd):
-    ok, buf = cv2.imencode(".png", _photo(3))
-    _ingest_refused(capfd, tmp_path, {"cut.png": buf.tobytes()[: len(buf) // 2]}, "only 2 usable", "cut.png (truncated")
-
-
-def test_truncated_jpeg(tmp_path, capfd):
-    ok, buf = cv2.imencode(".jpg", _photo(3))
-    _ingest_refused(capfd, tmp_path, {"cut.jpg": buf.tobytes()[: len(buf) // 2]}, "only 2 usable", "cut.jpg (truncated")
-
-
-def test_zero_byte_image(tmp_path, capfd):
-    _ingest_refused(capfd, tmp_path, {"empty.png": b""}, "only 2 usable", "empty.png (empty file)")
-
-
-def test_one_by_one_image(tmp_path, capfd):
-    _ingest_refused(capfd, tmp_path, {"dot.png": np.zeros((1, 1, 3), np.uint8)}, "only 2 usable",
-                    "dot.png (too small (1x1 px")
+@pytest.mark.parametrize("case", list(INGEST_CASES))
+def test_ingest_refused(tmp_path, capfd, case):
+    files, needles = INGEST_CASES[case]
+    _ingest_refused(capfd, tmp_path, files, *needles)
 
 
 def test_one_image(tmp_path, capfd):
@@ -551,6 +470,94 @@ def test_cameras_npz_missing_keys(tmp_path, capfd):
     _sfm_refused(capfd, tmp_path, "npz", "cameras.npz")
 
 
+# -- real stages: camera files (poses: import, gt_cameras) ------------------------------------------
+def _transforms(root: Path) -> dict:
+    """A valid transforms.json (nerfstudio, OpenGL camera-to-world) for the photos v0..v2 (128x96)."""
+    from stages.common.camera_formats import write_transforms_json
+    from stages.common.cameras import Camera, look_at
+    K = np.array([[150.0, 0, 64], [0, 150.0, 48], [0, 0, 1]])
+    cams = [Camera(f"v{i}", 128, 96, K, look_at(np.array([3 * np.sin(i), 0.3, 3 * np.cos(i)]), np.zeros(3),
+                                              np.array([0, 1.0, 0]))) for i in range(3)]
+    return write_transforms_json(root / "t.json", cams, {c.id: f"images/{c.id}.png" for c in cams})
+
+
+def _nan(M):
+    M[0][3] = float("nan")
+
+
+def _inf(M):
+    M[2][1] = float("inf")
+
+
+def _scaled(M):
+    M[0][0] *= 1.5
+
+
+def _bottom(M):
+    M[3][2] = 1.0
+
+
+TRANSFORMS_CASES = {  # name: (change to frames[1].transform_matrix, what the one error line must name)
+    "nan": (_nan, ("non-finite value(s) (NaN or inf)",)),
+    "3x4_matrix": (lambda M: M.pop(), ("must be 4x4, got 3x4",)),
+    "infinite_value": (_inf, ("non-finite value(s) (NaN or inf)",)),
+    "non_rigid_4x4": (_scaled, ("rotation is not orthonormal",)),
+    "bottom_row": (_bottom, ("bottom row must be [0, 0, 0, 1]",)),
+}
+
+
+@pytest.fixture(scope="module")
+def imported_base(tmp_path_factory):
+    """3 photos with ingest published; scene.yaml imports the poses of transforms.json."""
+    root = tmp_path_factory.mktemp("imported_base")
+    d = _scene(root, "imp", {f"v{i}.png": _photo(50 + i) for i in range(3)}, "poses: import\ncameras: transforms.json\n")
+    (d / "transforms.json").write_text(json.dumps(_transforms(root)))
+    assert _main(REPO, root, "run", "imp", "--until", "ingest") == 0
+    return root
+
+
+@pytest.mark.parametrize("case", list(TRANSFORMS_CASES))
+def test_transforms_json_refused(imported_base, tmp_path, capfd, case):
+    root = _copy(imported_base, tmp_path / "w")
+    change, needles = TRANSFORMS_CASES[case]
+    data = _transforms(tmp_path)
+    change(data["frames"][1]["transform_matrix"])
+    (root / "scenes/imp/transforms.json").write_text(json.dumps(data))
+    _refused(capfd, REPO, root, "run", "imp", "--only", "sfm",
+             needles=("stage sfm failed", "transforms.json: frames[1] (images/v1.png): transform_matrix") + needles)
+
+
+NPZ_CASES = {  # name: (change to the arrays of a valid cameras.npz, what the one error line must name)
+    "nan_in_world_mat": (lambda a: a["world_mat_1"].__setitem__((0, 1), np.nan), ("world_mat_1 has 1 non-finite",)),
+    "singular_world_mat": (lambda a: a["world_mat_2"].__setitem__((slice(0, 3), 0), 0.0), ("world_mat_2 is singular",)),
+    "scale_mat_bottom_row": (lambda a: a["scale_mat_0"].__setitem__((3, 0), 0.5),
+                             ("scale_mat_0 bottom row must be [0, 0, 0, 1]",)),
+}
+
+
+@pytest.mark.parametrize("case", list(NPZ_CASES))
+def test_cameras_npz_refused(imported_base, tmp_path, capfd, case):
+    from stages.common.camera_formats import read_camera_file, write_cameras_npz
+    root = _copy(imported_base, tmp_path / "w")
+    cams = read_camera_file(imported_base / "scenes/imp/transforms.json").cameras
+    write_cameras_npz(tmp_path / "c.npz", cams, np.diag([2.0, 2.0, 2.0, 1.0]))
+    arrays = dict(np.load(tmp_path / "c.npz"))
+    change, needles = NPZ_CASES[case]
+    change(arrays)
+    np.savez(root / "scenes/imp/cameras.npz", **arrays)
+    (root / "scenes/imp/scene.yaml").write_text("poses: import\ncameras: cameras.npz\n")
+    _refused(capfd, REPO, root, "run", "imp", "--only", "sfm", needles=("stage sfm failed", "cameras.npz: camera") + needles)
+
+
+def test_gt_cameras_with_nan_refused_by_ingest(tmp_path, capfd):
+    data = _transforms(tmp_path)
+    _nan(data["frames"][0]["transform_matrix"])
+    d = _scene(tmp_path, "ph", {f"v{i}.png": _photo(60 + i) for i in range(3)}, "gt_cameras: gt.json\n")
+    (d / "gt.json").write_text(json.dumps(data))
+    _refused(capfd, REPO, tmp_path, "run", "ph", "--until", "ingest",
+             needles=("stage ingest failed", "gt.json: frames[0] (images/v0.png): transform_matrix", "NaN"))
+
+
 # -- real stages: depth (onnx) and masks over a stub sfm -----------------------------------------
 FAKE_SFM = '''
 """Stub sfm for the bad-input suite: the ingest images, cameras on a circle looking at the origin."""
@@ -623,27 +630,26 @@ def _depth_refused(capfd, root: Path, model: Path, *needles: str) -> str:
     return _refused(capfd, REPO, root, "run", "posed", "--only", "depth", needles=("stage depth failed",) + needles)
 
 
-def test_onnx_file_that_is_not_onnx(posed, capfd):
-    m = posed / "models" / "junk.onnx"
-    m.parent.mkdir()
-    m.write_bytes(b"definitely not protobuf" * 10)
-    _depth_refused(capfd, posed, m, "model junk.onnx: not a loadable ONNX model", "export the depth network")
+def _junk_model(models: Path) -> Path:
+    (models / "junk.onnx").write_bytes(b"definitely not protobuf" * 10)
+    return models / "junk.onnx"
 
 
-def test_onnx_model_with_wrong_input_shape(posed, capfd):
+ONNX_CASES = {  # name: (model written into <scene root>/models, what the one error line must name)
+    "file_that_is_not_onnx": (_junk_model, ("model junk.onnx: not a loadable ONNX model", "export the depth network")),
+    "wrong_input_shape": (lambda d: _onnx_model(d / "rank3.onnx", [3, 32, 32]),
+                          ("model rank3.onnx: expected one image input [1, 3, H, W]",)),
+    "wrong_output_shape": (lambda d: _onnx_model(d / "cls.onnx", [1, 3, 28, 28], "ReduceMean", axes=[2, 3], keepdims=0),
+                           ("model cls.onnx: output shape [1, 3] is not a depth map",)),
+    "path_that_does_not_exist": (lambda d: d / "missing.onnx", ("depth.model:", "missing.onnx' not found")),
+}
+
+
+@pytest.mark.parametrize("case", list(ONNX_CASES))
+def test_onnx_depth_model_refused(posed, capfd, case):
+    make, needles = ONNX_CASES[case]
     (posed / "models").mkdir()
-    m = _onnx_model(posed / "models" / "rank3.onnx", [3, 32, 32])
-    _depth_refused(capfd, posed, m, "model rank3.onnx: expected one image input [1, 3, H, W]")
-
-
-def test_onnx_model_with_wrong_output_shape(posed, capfd):
-    (posed / "models").mkdir()
-    m = _onnx_model(posed / "models" / "cls.onnx", [1, 3, 28, 28], "ReduceMean", axes=[2, 3], keepdims=0)
-    _depth_refused(capfd, posed, m, "model cls.onnx: output shape [1, 3] is not a depth map")
-
-
-def test_onnx_model_path_that_does_not_exist(posed, capfd):
-    _depth_refused(capfd, posed, posed / "models" / "missing.onnx", "depth.model:", "missing.onnx' not found")
+    _depth_refused(capfd, posed, make(posed / "models"), *needles)
 
 
 def test_user_masks_missing_a_view(posed, capfd):
