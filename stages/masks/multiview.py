@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.common.cameras import Camera, cam_from_unit
+from stages.common.cameras import Camera, cam_from_unit, camera_rays
 
 
 def _small(rgb: np.ndarray, side: int, normalise: bool) -> tuple[np.ndarray, float]:
@@ -51,8 +51,8 @@ def _warp(f_j: np.ndarray, Kr: np.ndarray, Ks: np.ndarray, M: np.ndarray, q: flo
         H = Ks @ (R + np.outer(t, [0.0, 0.0, q])) @ np.linalg.inv(Kr)
         return cv2.warpPerspective(f_j, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=(-1, -1, -1))
-    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(Kr).T
+    K_centres = Kr + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])  # back to pixel centres at +0.5
+    ray = camera_rays(K_centres, w, h).reshape(h, w, 3)
     pc = (ray * dz[..., None]) @ R.T + t
     uv = pc @ Ks.T
     z = np.where(pc[..., 2] > 1e-6, uv[..., 2], np.nan)
