@@ -24,8 +24,7 @@ from typing import TYPE_CHECKING
 from data_schemas.payload import ArtifactError, check_artifact
 
 from . import __version__
-from .digest import fingerprint, folder_digest
-from .files import read_json, write_json
+from .files import fingerprint, folder_digest, read_json, write_json
 from .scene import Scene
 from .spec import SOURCE_STAGE, Pipeline
 from .worker import Job

@@ -1,12 +1,18 @@
-"""Writing files so that a reader or a kill never sees half of one: temp file, then rename.
+"""Files: written so that a reader or a kill never sees half of one, and digested cheaply on rerun.
 
 One rule for the runner and the stages: ``atomic_write`` opens ``<name>.tmp`` beside the target and
 renames it over the target when the block ends without an error (the temp file is removed when
 it does not). JSON is written with sorted keys, so equal data gives equal bytes (and digests).
+
+A folder's digest is sha256 over (relative path, sha256 of content) of every file, sorted. The
+fingerprint (relative path -> [size, mtime_ns]) detects unchanged folders without reading them: a
+receipt stores both, and a per-scene cache file does the same for the scene folder (it is only an
+optimisation: a corrupt or missing cache is ignored and rebuilt).
 """
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -43,3 +49,60 @@ def read_json(path: Path, default: Any = None) -> Any:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError):
         return default
+
+
+Fingerprint = dict[str, list[int]]
+
+
+def fingerprint(folder: Path) -> Fingerprint:
+    """rel path -> [size, mtime_ns] for every file under ``folder`` (empty if missing)."""
+    folder = Path(folder)
+    out: Fingerprint = {}
+    if not folder.exists():
+        return out
+    if folder.is_file():
+        st = folder.stat()
+        return {".": [st.st_size, st.st_mtime_ns]}
+    for root, dirs, files in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for f in files:
+            p = Path(root) / f
+            st = p.stat()
+            out[p.relative_to(folder).as_posix()] = [st.st_size, st.st_mtime_ns]
+    return out
+
+
+def file_sha(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def folder_digest(folder: Path, cache: dict[str, list] | None = None) -> tuple[str, Fingerprint, dict[str, list]]:
+    """(digest, fingerprint, new cache). ``cache`` maps rel -> [size, mtime_ns, sha] from a previous
+    call; files whose size and mtime match are not re-read."""
+    folder = Path(folder)
+    fp = fingerprint(folder)
+    cache = cache or {}
+    new_cache: dict[str, list] = {}
+    h = hashlib.sha256()
+    for rel in sorted(fp):
+        size, mt = fp[rel]
+        c = cache.get(rel)
+        if c and c[0] == size and c[1] == mt:
+            sha = c[2]
+        else:
+            sha = file_sha(folder if rel == "." else folder / rel)
+        new_cache[rel] = [size, mt, sha]
+        h.update(rel.encode() + b"\0" + sha.encode() + b"\n")
+    return h.hexdigest(), fp, new_cache
+
+
+def text_digest(*parts: str) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p.encode() + b"\n")
+    return h.hexdigest()
+
+
+def canonical_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)

@@ -12,9 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from .context import resolve_param_path
-from .digest import canonical_json, file_sha, folder_digest, text_digest
 from .errors import SpecError
-from .files import read_json, write_json
+from .files import canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
 from .execute import RunsFolder
 from .params import ParamError, build, check_overrides, defaults
 from .scene import Scene

@@ -41,22 +41,19 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
     root = scenes_root or repo / "scenes"
     sdir = root / name
     yml = sdir / "scene.yaml"
+    label, builtin = f"scenes/{name}/scene.yaml", False
     if yml.is_file():
-        label = f"scenes/{name}/scene.yaml"
         data, lines = load_yaml(yml, label)
-        data = data or {}
-        builtin = False
+        data = {} if data is None else data
     else:
         bpath = repo / "runner" / "builtin_scenes.yaml"
         builtins, blines = load_yaml(bpath, "runner/builtin_scenes.yaml") if bpath.is_file() else ({}, {})
         builtins = builtins or {}
         if name in builtins:
-            data = dict(builtins[name] or {})
+            data, label, builtin = dict(builtins[name] or {}), "runner/builtin_scenes.yaml", True
             lines = {k[1:]: v for k, v in blines.items() if k[:1] == (name,)}
-            label = "runner/builtin_scenes.yaml"
-            builtin = True
         elif (sdir / "images").is_dir():
-            data, lines, label, builtin = {}, {}, f"scenes/{name}/scene.yaml", False
+            data, lines = {}, {}
         else:
             known = sorted(list(builtins) + [p.name for p in root.glob("*") if p.is_dir()]) if root.is_dir() else sorted(builtins)
             raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
@@ -67,17 +64,15 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
         if k not in SCENE_KEYS:
             raise SpecError(f"{label}:{line_of(lines, (k,))}: unknown key {k!r}{did_you_mean(k, SCENE_KEYS)}")
     for k in PATH_KEYS:
-        if k in data and data[k] is not None:
-            rel = data[k]
-            if not isinstance(rel, str) or Path(rel).is_absolute() or not _inside(sdir, rel):
-                raise SpecError(f"{label}:{line_of(lines, (k,))}: {k}: {rel!r} points outside the scene folder; "
-                                f"use a path relative to scenes/{name}/ that stays inside it")
+        rel = data.get(k)
+        if rel is not None and (not isinstance(rel, str) or Path(rel).is_absolute() or not _inside(sdir, rel)):
+            raise SpecError(f"{label}:{line_of(lines, (k,))}: {k}: {rel!r} points outside the scene folder; "
+                            f"use a path relative to scenes/{name}/ that stays inside it")
     if "params" in data and not isinstance(data["params"], dict):
         raise SpecError(f"{label}:{line_of(lines, ('params',))}: params must map stage -> {{param: value}}")
     return Scene(name, sdir, data, lines, label, builtin)
 
 
 def _inside(root: Path, rel: str) -> bool:
-    p = (root / rel).resolve()
-    r = root.resolve()
+    p, r = (root / rel).resolve(), root.resolve()
     return p == r or r in p.parents
