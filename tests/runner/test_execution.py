@@ -176,3 +176,42 @@ def test_status_json_and_explain(tmp_path):
     assert 'param value: "C" -> "Q"' in r.stdout
     r = cli(tmp_path, "explain", "s1", "a")
     assert "up to date" in r.stdout
+
+
+def test_library_output_goes_to_the_log_not_the_console(tmp_path):
+    """What a stage's process writes to fds 1 and 2 (C/C++ libraries such as pycolmap's glog, print,
+    Python warnings, other loggers) lands in its log.txt; the console gets the stage lines and the
+    stage's own warnings."""
+    repo = make_repo(tmp_path)
+    (repo / "fake/b.py").write_text('''
+import json, logging, os, sys, warnings
+def run(ctx, params):
+    os.write(2, b"I20261215 12:00:00.000 timer.cc:1] a glog line from C++\\n")
+    os.write(1, b"Ceres report on fd 1\\n")
+    print("a print")
+    print("a print to stderr", file=sys.stderr)
+    warnings.warn("a Python warning")
+    logging.getLogger("somelib").warning("another library's logger")
+    ctx.log.info("an info line of the stage")
+    ctx.log.warning("a warning of the stage")
+    out = ctx.output("out")
+    (out / "x.txt").write_text("B")
+    (out / "index.json").write_text(json.dumps({"schema": "files", "files": ["x.txt"]}))
+''')
+    r = cli(tmp_path, "run", "s1")
+    assert r.returncode == 0, r.stderr
+    console = r.stdout + r.stderr
+    log = (tmp_path / "runs/s1/b/log.txt").read_text()
+    for line in ("a glog line from C++", "Ceres report on fd 1", "a print", "a print to stderr", "a Python warning",
+                 "another library's logger", "an info line of the stage"):
+        assert line in log and line not in console, line
+    assert "  [b] warning: a warning of the stage" in r.stderr
+    assert [ln.split(":")[0] for ln in r.stdout.splitlines()] == [
+        "[1/3] s1/a", "[1/3] s1/a", "[2/3] s1/b", "[2/3] s1/b", "[3/3] s1/c", "[3/3] s1/c", "s1"]
+
+
+def test_status_rows_are_typed_and_read_by_key(tmp_path):
+    make_repo(tmp_path)
+    run_all(tmp_path)
+    row = scene_run(tmp_path).states()[0]
+    assert (row.stage, row.state) == ("a", "done") and row["state"] == "done" and row.to_dict()["key"] == row.key

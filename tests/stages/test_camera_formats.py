@@ -1,4 +1,5 @@
-"""Camera file readers/writers: round-trips to 1e-9 and the real files in ../shared/data."""
+"""Camera file readers/writers: round-trips to 1e-9, the real files in ../shared/data, and the checks
+every reader applies (one CameraFileError line naming the file, the frame and the field)."""
 from __future__ import annotations
 
 import json
@@ -121,3 +122,26 @@ def test_unknown_format(tmp_path):
     (tmp_path / "x.json").write_text("{}")
     with pytest.raises(ValueError, match="unknown camera format"):
         cf.load_cameras(tmp_path / "x.json")
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda c: cf.Camera(c.id, c.width, c.height, c.K * np.nan, c.cam_from_world), "intrinsics must be finite"),
+    (lambda c: cf.Camera(c.id, 0, c.height, c.K, c.cam_from_world), "image size 0x480 must be positive"),
+    (lambda c: cf.Camera(c.id, c.width, c.height, c.K, np.diag([1.0, 2.0, 1.0, 1.0])), "rotation is not orthonormal"),
+])
+def test_every_format_checks_its_cameras(tmp_path, change, message):
+    """check_cameras runs on what every reader returns (COLMAP and Strecha included)."""
+    cams = _cams(2)
+    with pytest.raises(cf.CameraFileError, match=f"x.bin: camera im_01 \\(colmap\\): .*{message}"):
+        cf.check_cameras([cams[0], change(cams[1])], "x.bin", "colmap")
+
+
+def test_transforms_json_refused_in_one_line(tmp_path):
+    cams = _cams(3)
+    d = cf.write_transforms_json(tmp_path / "t.json", cams, {c.id: f"images/{c.id}.png" for c in cams})
+    d["frames"][2]["transform_matrix"][1][1] = float("nan")
+    (tmp_path / "t.json").write_text(json.dumps(d))
+    with pytest.raises(cf.CameraFileError, match=r"t.json: frames\[2\] \(images/im_02.png\): transform_matrix has 1 "
+                                                 r"non-finite") as e:
+        cf.load_cameras(tmp_path / "t.json")
+    assert "\n" not in str(e.value)

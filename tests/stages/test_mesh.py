@@ -120,3 +120,12 @@ def test_open_at_bound_drops_the_sphere_cap_under_a_plane(tmp_path):
     ball = lambda x: np.linalg.norm(x, axis=1) - 0.7
     vb, fb, ib = mesh(ball, "ball")
     assert ib["extraction"]["bound_cap_faces"] == 0 and ib["watertight"]
+
+
+def test_weld_merges_close_vertices_and_drops_degenerate_faces():
+    from stages.mesh.cleanup import weld
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1 + 1e-7, 0, 0], [1, 1, 0], [0, 1 + 1e-7, 0], [0.5, 0.5, 1e-8]])
+    f = np.array([[0, 1, 2], [3, 4, 5], [1, 3, 6]])              # two triangles sharing an edge; one sliver
+    v2, f2 = weld(v, f, tol=1e-5)
+    assert len(v2) == 5 and len(f2) == 2
+    assert np.allclose(v2[f2[1]], [[1, 0, 0], [1, 1, 0], [0, 1, 0]], atol=1e-6)   # order kept
