@@ -1,4 +1,8 @@
-"""Content digests of artifact folders, cheap on rerun.
+"""Files: written so that a reader or a kill never sees half of one, and digested cheaply on rerun.
+
+One rule for the runner and the stages: ``atomic_write`` opens ``<name>.tmp`` beside the target and
+renames it over the target when the block ends without an error (the temp file is removed when
+it does not). JSON is written with sorted keys, so equal data gives equal bytes (and digests).
 
 A folder's digest is sha256 over (relative path, sha256 of content) of every file, sorted. The
 fingerprint (relative path -> [size, mtime_ns]) detects unchanged folders without reading them: a
@@ -7,10 +11,45 @@ optimisation: a corrupt or missing cache is ignored and rebuilt).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 from pathlib import Path
+from typing import IO, Any, Callable, Iterator
+
+
+@contextlib.contextmanager
+def atomic_write(path: Path, mode: str = "w", fsync: bool = False) -> Iterator[IO]:
+    """``with atomic_write(p, "wb") as f: ...`` writes ``p`` all at once or not at all."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, mode) as f:
+            yield f
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, data: Any, default: Callable[[Any], Any] | None = None, fsync: bool = False) -> None:
+    """Atomic JSON (indent 1, sorted keys, trailing newline); ``default`` converts other types."""
+    with atomic_write(path, fsync=fsync) as f:
+        json.dump(data, f, indent=1, sort_keys=True, default=default)
+        f.write("\n")
+
+
+def read_json(path: Path, default: Any = None) -> Any:
+    """Parsed JSON, or ``default`` when the file is missing or not JSON (caches, receipts)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return default
+
 
 Fingerprint = dict[str, list[int]]
 
@@ -34,11 +73,8 @@ def fingerprint(folder: Path) -> Fingerprint:
 
 
 def file_sha(path: Path) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def folder_digest(folder: Path, cache: dict[str, list] | None = None) -> tuple[str, Fingerprint, dict[str, list]]:
@@ -70,15 +106,3 @@ def text_digest(*parts: str) -> str:
 
 def canonical_json(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-
-
-def files_digest(paths: list[Path], root: Path) -> str:
-    """Digest of source files (path relative to root + content)."""
-    h = hashlib.sha256()
-    for p in paths:
-        try:
-            rel = Path(p).resolve().relative_to(root.resolve()).as_posix()
-        except ValueError:
-            rel = str(p)
-        h.update(rel.encode() + b"\0" + file_sha(p).encode() + b"\n")
-    return h.hexdigest()
