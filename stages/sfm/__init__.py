@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from runner.context import StageContext, StageInputError
+from stages.common.io import ImageSet
 
 from .cascade import DEFAULT_CASCADE, STEPS, Plan, check_steps
 from .colmap import SfmOptions
@@ -89,12 +90,12 @@ def _intrinsics(cfg) -> np.ndarray | None:
     return K
 
 
-def _options(params: Params, index: dict, model: str) -> tuple[SfmOptions, Plan]:
+def _options(params: Params, index: ImageSet, model: str) -> tuple[SfmOptions, Plan]:
     """The first try's pycolmap options and the cascade plan, resolved for these images."""
-    n = len(index["images"])
+    n = len(index.images)
     matching = params.matching if params.matching != "auto" else (
         "exhaustive" if n <= params.exhaustive_max_images else "retrieval")
-    small = min(max(max(e["width"], e["height"]) for e in index["images"]), params.max_image_size) <= 640
+    small = min(max(max(e.width, e.height) for e in index.images), params.max_image_size) <= 640
     opts = SfmOptions(params.max_image_size, params.max_num_features, model, matching, params.sequential_overlap,
                       params.mapper, params.refine_principal_point, params.num_threads, params.seed,
                       peak_threshold=params.peak_threshold or (0.002 if small else 0.02 / 3),
@@ -118,7 +119,7 @@ def run(ctx: StageContext, params: Params) -> None:
         user = check_user_bounds(cfg["bounds"]) if cfg.get("bounds") is not None else None
     except ValueError as err:
         raise StageInputError(f"scene.yaml: {err}") from None
-    known = all("K" in e for e in index["images"]) or cfg.get("intrinsics") is not None
+    known = all("K" in e.fields for e in index.images) or cfg.get("intrinsics") is not None
     model = cfg.get("camera_model") or params.camera_model  # scene.yaml camera_model: wins
     if model not in ("auto", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"):
         raise StageInputError(f"scene.yaml: camera_model: {model!r} unknown; use SIMPLE_RADIAL, RADIAL, OPENCV, "

@@ -16,7 +16,7 @@ import numpy as np
 from runner.context import StageInputError
 from stages.common import camera_formats as cf
 from stages.common.cameras import Camera, write_camera_set
-from stages.common.io import read_index, write_image_set, write_json, write_ply
+from stages.common.io import ImageSet, write_image_set, write_json, write_ply
 
 from . import cascade, colmap
 from .figures import write_figures
@@ -54,16 +54,15 @@ class Posed:
     fixed_unit: np.ndarray | None = None
 
 
-def camera_groups(index: dict, intrinsics: np.ndarray | None = None) -> list[colmap.CameraGroup]:
+def camera_groups(images: ImageSet, intrinsics: np.ndarray | None = None) -> list[colmap.CameraGroup]:
     """One group per (size, EXIF camera key, focal prior); known K (index or scene.yaml) makes a fixed group."""
-    imgs = index["images"]
-    known = all("K" in e for e in imgs) or intrinsics is not None
+    known = all("K" in e.fields for e in images.images) or intrinsics is not None
     groups: dict[tuple, list] = {}
-    for e in imgs:
-        K = np.asarray(e["K"] if "K" in e else intrinsics, dtype=np.float64) if known else None
-        key = (e["width"], e["height"], str(e.get("camera", "")), e.get("focal_px"),
+    for e in images.images:
+        K = np.asarray(e.fields["K"] if "K" in e.fields else intrinsics, dtype=np.float64) if known else None
+        key = (e.width, e.height, str(e.fields.get("camera", "")), e.fields.get("focal_px"),
                None if K is None else tuple(np.round(K.ravel(), 9)))
-        groups.setdefault(key, []).append(e["file"])
+        groups.setdefault(key, []).append(e.file)
     return [colmap.CameraGroup(tuple(v), None if k[4] is None else np.array(k[4]).reshape(3, 3), k[3])
             for k, v in groups.items()]
 
@@ -78,24 +77,24 @@ def rigid(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_images(images: Path, min_images: int = 3) -> dict:
+def check_images(images: Path, min_images: int = 3) -> ImageSet:
     idx_path = Path(images) / "index.json"
     if not idx_path.exists():
         raise StageInputError(f"{idx_path}: missing; run the ingest stage first")
-    index = read_index(images)
-    n = len(index.get("images", []))
+    index = ImageSet.read(images)
+    n = len(index.images)
     if n < min_images:
         raise StageInputError(f"{idx_path}: only {n} image(s); SfM needs at least 3 overlapping photos "
                               "(add more views or give known poses with poses: import)")
     return index
 
 
-def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, min_fraction: float,
+def sfm_poses(images: Path, index: ImageSet, work: Path, opts: colmap.SfmOptions, min_fraction: float,
               intrinsics: np.ndarray | None = None, plan: cascade.Plan = cascade.Plan(),
               log: logging.Logger = log_) -> Posed:
     """pycolmap SfM through the cascade; raises StageInputError (one line) when too few images register."""
     res = cascade.run_cascade(Path(images), camera_groups(index, intrinsics), work, opts, plan, log)
-    n, k = len(index["images"]), len(res.registered)
+    n, k = len(index.images), len(res.registered)
     tried = f"after {len(res.attempts)} tries ({cascade.tries_summary(res)})"
     if k < 3 or k < min_fraction * n:
         raise StageInputError(
@@ -109,7 +108,7 @@ def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, mi
             f"{sizes} images; {cascade.failure_reason(res, opts.matching, opts.retrieval_neighbors)}; or set "
             "sfm.min_registered_fraction below 0.5 to keep the largest model")
     rec = res.reconstruction
-    by_name = {e["file"]: e["id"] for e in index["images"]}
+    by_name = {e.file: e.id for e in index.images}
     entries = {}
     for i in rec.reg_image_ids():
         im = rec.images[i]
@@ -127,12 +126,12 @@ def sfm_poses(images: Path, index: dict, work: Path, opts: colmap.SfmOptions, mi
                  np.array([p.track.length() for p in pts], np.int32), stats, "sfm")
 
 
-def import_poses(images: Path, index: dict, camera_file: Path, work: Path, opts: colmap.SfmOptions,
+def import_poses(images: Path, index: ImageSet, camera_file: Path, work: Path, opts: colmap.SfmOptions,
                  crop: str = "auto", points: str = "triangulate", log: logging.Logger = log_) -> Posed:
     """Known cameras from a transforms.json / COLMAP model / cameras.npz / Strecha cameras.json."""
-    ids = [e["id"] for e in index["images"]]
-    sizes = {e["id"]: (e["width"], e["height"]) for e in index["images"]}
-    native = {e["id"]: (e.get("orig_width", e["width"]), e.get("orig_height", e["height"])) for e in index["images"]}
+    ids = [e.id for e in index.images]
+    sizes = {e.id: (e.width, e.height) for e in index.images}
+    native = {e.id: (e.fields.get("orig_width", e.width), e.fields.get("orig_height", e.height)) for e in index.images}
     try:  # sizes before ingest's downscaling, for files that store none (cameras.npz)
         cfile = cf.read_camera_file(camera_file, image_ids=ids, image_sizes=native, crop=crop)
     except (ValueError, KeyError, OSError) as err:
@@ -152,7 +151,7 @@ def import_poses(images: Path, index: dict, camera_file: Path, work: Path, opts:
     how = "lookat"
     if points == "triangulate":
         try:
-            by_id = {e["id"]: e["file"] for e in index["images"]}
+            by_id = {e.id: e.file for e in index.images}
             rec = colmap.triangulate_known(Path(images), [by_id[i] for i in hit], [entries[i][0] for i in hit],
                                            [entries[i][1] for i in hit], work, opts)
             p3 = list(rec.points3D.values())
@@ -171,11 +170,11 @@ def import_poses(images: Path, index: dict, camera_file: Path, work: Path, opts:
     return Posed(entries, sorted(set(ids) - set(hit)), pts, col, trk, stats, f"import:{cfile.format}", cfile.world_from_unit)
 
 
-def write_outputs(images: Path, index: dict, posed: Posed, out: Outputs, bounds: BoundsOptions,
+def write_outputs(images: Path, index: ImageSet, posed: Posed, out: Outputs, bounds: BoundsOptions,
                   log: logging.Logger = log_) -> dict:
     """Undistort the registered images, normalise, write all four artifacts; returns the camera_set index."""
-    files = {e["id"]: e["file"] for e in index["images"]}
-    ids = [e["id"] for e in index["images"] if e["id"] in posed.entries]
+    files = {e.id: e.file for e in index.images}
+    ids = [e.id for e in index.images if e.id in posed.entries]
     rgbs, cams = [], []
     for i in ids:
         pcam, M = posed.entries[i]
