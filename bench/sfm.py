@@ -3,7 +3,7 @@
 ``python -m bench.sfm SET [--max-side N] [--bare] [--repeat R] [--param key=value ...]``, SET one of
 ``fox_instant_ngp``, ``strecha_fountain_p11`` (real photos from $BENCH_DATA, default ../shared/data)
 or ``demo`` (the built-in vase, 40 views at 256 px, rendered with its exact cameras). It builds an
-ingest-like image_set, runs the stage, aligns its cameras to the reference (Sim(3) on centres) and
+ingest-like image_set, runs the stage, aligns its cameras to the reference (the evaluate stage's Sim(3) on centres) and
 prints one JSON line: registered count, the cascade's tries, mean reprojection error, median
 rotation / centre error, stage wall time, and with ``--bare`` the wall time of plain pycolmap
 (extract + match + incremental map + undistort) on the same images and options. ``--repeat R`` runs
@@ -27,8 +27,9 @@ from bench.run import DATA
 REFERENCE = {"fox_instant_ngp": "transforms.json", "strecha_fountain_p11": "cameras.json", "demo": None}
 
 
-def make_image_set(folder: Path, files: list[Path], max_side: int | None = None) -> dict:
-    """An ingest-like image_set (8-bit RGB PNG, ids = file stems), longest side <= max_side."""
+def make_image_set(folder: Path, files: list[Path], max_side: int | None = None, ids: list[str] | None = None) -> dict:
+    """An ingest-like image_set (8-bit RGB PNG, ids = file stems, made unique when names repeat),
+    longest side <= max_side."""
     import cv2
     from stages.common.camera_formats import id_from_name
     from stages.common.io import write_image_set
@@ -39,7 +40,9 @@ def make_image_set(folder: Path, files: list[Path], max_side: int | None = None)
             s = max_side / max(im.shape[:2])
             im = cv2.resize(im, (round(im.shape[1] * s), round(im.shape[0] * s)), interpolation=cv2.INTER_AREA)
         ims.append(im)
-    return write_image_set(folder, [id_from_name(f.name) for f in files], ims)
+    ids = ids or [id_from_name(f.name) + (f"_{k}" if len({p.name for p in files}) < len(files) else "")
+                  for k, f in enumerate(files)]
+    return write_image_set(folder, ids, ims)
 
 
 def synthetic_image_set(folder: Path, obj: str = "vase", views: int = 40, resolution: int = 256, seed: int = 0,
@@ -55,17 +58,15 @@ def synthetic_image_set(folder: Path, obj: str = "vase", views: int = 40, resolu
     return idx, {i: Camera(i, resolution, resolution, sc.K, M) for i, M in zip(sc.ids, sc.cam_from_world)}
 
 
-def pose_errors(cams, gt: dict) -> dict:
-    """Median rotation (deg) and centre error (absolute and / camera spread) after Sim(3) alignment."""
-    from stages.common.align import robust_umeyama, rotation_error_deg
-    ce = np.array([c.center for c in cams])
-    cg = np.array([np.linalg.inv(gt[c.id].cam_from_world)[:3, 3] for c in cams])
-    s, R, t, _ = robust_umeyama(ce, cg)
-    rot = [rotation_error_deg(c.cam_from_world[:3, :3] @ R.T, gt[c.id].cam_from_world[:3, :3]) for c in cams]
-    cen = np.linalg.norm(s * ce @ R.T + t - cg, axis=1)
-    spread = float(np.linalg.norm(cg - cg.mean(0), axis=1).max())
-    return {"median_rot_deg": float(np.median(rot)), "max_rot_deg": float(np.max(rot)),
-            "median_centre_err": float(np.median(cen)), "median_centre_err_of_spread": float(np.median(cen) / spread)}
+def pose_summary(cams, gt: dict) -> dict:
+    """Rotation errors (deg) after the evaluate stage's Sim(3) alignment on centres: median, max and how
+    many images lie within 5 deg of their reference; median centre error / camera spread."""
+    from stages.evaluate.poses import camera_alignment, match_cameras, pose_errors
+    pairs = match_cameras(cams, list(gt.values()))
+    e = pose_errors(pairs, camera_alignment(pairs)[0], radius=1.0)
+    return {"median_rot_deg": e["rot_deg_median"], "max_rot_deg": e["rot_deg_max"],
+            "within_5deg": int(sum(v["rot_deg"] <= 5.0 for v in e["views"])),
+            "median_centre_err_of_spread": e["center_err_spread_median"]}
 
 
 def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p, K: np.ndarray | None = None) -> float:
@@ -156,7 +157,7 @@ def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_roo
                "tries": [(a["step"], a["registered"], a["seconds"]) for a in st["attempts"]],
                "mean_reprojection_error_px": st["mean_reprojection_error_px"], "points": st["points"],
                "bounds": cidx["bounds"], "stage_wall_s": walls, "step_s": {k: v for k, v in st.items() if k.endswith("_s")},
-               **pose_errors(cams, gt)}
+               **pose_summary(cams, gt)}
         if bare:
             out["bare_pycolmap_wall_s"] = bares
             out["time_vs_bare"] = statistics.median(walls) / statistics.median(bares)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .onnx_models import load_model, to_nchw
+from stages.common.onnx_models import load_model, to_nchw
 
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from runner.context import StageInputError
 
-from .onnx_models import OnnxModel, load_model
+from stages.common.onnx_models import OnnxModel, load_model
 
 #: COCO-80 class ids of the distractor groups a YOLO detector may report
 COCO_GROUPS = {"person": (0,), "vehicle": (1, 2, 3, 4, 5, 6, 7, 8),

@@ -13,7 +13,7 @@ import numpy as np
 
 from runner.context import StageInputError
 
-from .onnx_models import load_model
+from stages.common.onnx_models import load_model
 
 METHODS = ("telea", "ns", "fsr")
 

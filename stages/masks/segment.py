@@ -17,7 +17,7 @@ import numpy as np
 from runner.context import StageInputError
 
 from .detect import Detection
-from .onnx_models import load_model
+from stages.common.onnx_models import load_model
 
 SAM_MEAN = (123.675, 116.28, 103.53)
 SAM_STD = (58.395, 57.12, 57.375)

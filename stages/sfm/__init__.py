@@ -26,6 +26,8 @@ from stages.common.io import ImageSet
 
 from .cascade import DEFAULT_CASCADE, STEPS, Plan, check_steps
 from .colmap import SfmOptions
+from .learned import LearnedModels
+from .learned import load as load_learned
 from .core import BoundsOptions, Outputs, check_images, import_poses, sfm_poses, write_outputs
 from .normalize import check_user_bounds
 
@@ -47,9 +49,13 @@ class Params:
     sequential_overlap: int = 10
     """Neighbours matched per frame in sequential matching (plus 2^k-apart frames)."""
     cascade: tuple[str, ...] = DEFAULT_CASCADE
-    """SfM tries in order until one registers target_registered_fraction (first, wider, relaxed, tuned, tuned_relaxed, global, merge)."""
+    """SfM tries in order until one registers target_registered_fraction (see cascade.py; (first,): a single try)."""
     target_registered_fraction: float = 0.95
     """A try that registers this share of the images ends the cascade."""
+    features_onnx: str | None = None
+    """Optional learned feature model (ALIKED/SuperPoint ONNX, LightGlue-ONNX export) for the cascade's learned try."""
+    matcher_onnx: str | None = None
+    """Optional LightGlue ONNX matcher for those features (both or neither)."""
     mapper: Literal["incremental", "global"] = "incremental"
     """pycolmap incremental mapping, or its built-in global (GLOMAP) mapper."""
     refine_principal_point: bool = False
@@ -90,7 +96,22 @@ def _intrinsics(cfg) -> np.ndarray | None:
     return K
 
 
-def _options(params: Params, index: ImageSet, model: str) -> tuple[SfmOptions, Plan]:
+def _learned(ctx: StageContext, params: Params) -> LearnedModels | None:
+    """The learned try's ONNX files, resolved and opened once to check their inputs and outputs."""
+    if bool(params.features_onnx) != bool(params.matcher_onnx):
+        given, other = ("features_onnx", "matcher_onnx") if params.features_onnx else ("matcher_onnx", "features_onnx")
+        raise StageInputError(f"sfm.{given}: needs sfm.{other} too (learned features are matched by the learned "
+                              "matcher); give both ONNX files or neither")
+    if not params.features_onnx:
+        return None
+    models = LearnedModels(ctx.param_path(params.features_onnx, "sfm.features_onnx"),
+                           ctx.param_path(params.matcher_onnx, "sfm.matcher_onnx"))
+    load_learned(models)
+    return models
+
+
+def _options(params: Params, index: ImageSet, model: str, learned: LearnedModels | None = None
+             ) -> tuple[SfmOptions, Plan]:
     """The first try's pycolmap options and the cascade plan, resolved for these images."""
     n = len(index.images)
     matching = params.matching if params.matching != "auto" else (
@@ -101,7 +122,7 @@ def _options(params: Params, index: ImageSet, model: str) -> tuple[SfmOptions, P
                       peak_threshold=params.peak_threshold or (0.002 if small else 0.02 / 3),
                       retrieval_neighbors=params.retrieval_neighbors,
                       refine_outlier_factor=params.refine_outlier_factor, refine_rounds=params.refine_rounds)
-    return opts, Plan(params.cascade, params.target_registered_fraction, small)
+    return opts, Plan(params.cascade, params.target_registered_fraction, small, learned)
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -109,6 +130,7 @@ def run(ctx: StageContext, params: Params) -> None:
         check_steps(params.cascade)
     except ValueError as err:
         raise StageInputError(f"sfm.cascade: {err}; use steps from {', '.join(STEPS)}") from None
+    learned = _learned(ctx, params)
     cfg = ctx.scene.config
     images = ctx.input("images")
     mode = cfg.get("poses", "sfm")
@@ -128,7 +150,7 @@ def run(ctx: StageContext, params: Params) -> None:
     crop = {True: "monosdf_dtu", False: "none", None: params.npz_crop}.get(cfg.get("dtu_crop"), cfg.get("dtu_crop"))
     if crop not in ("auto", "none", "monosdf_dtu"):
         raise StageInputError(f"scene.yaml: dtu_crop: {crop!r} unknown; use true, false, auto or monosdf_dtu")
-    opts, plan = _options(params, index, model)
+    opts, plan = _options(params, index, model, learned)
     work = ctx.checkpoint_dir / "colmap"
     if mode == "import":
         if not cfg.get("cameras"):

@@ -10,13 +10,15 @@ Steps (``Params.cascade`` picks and orders them; each reuses what an earlier one
   domain-size pooling, affine shape, >= 8192 features) with guided matching and a 1.5 px
   verification threshold on small images, in a second database; ``tuned_relaxed``: the same with
   the relaxed thresholds;
+- ``learned``: only with ``features_onnx`` and ``matcher_onnx`` (the user's ALIKED/SuperPoint and
+  LightGlue ONNX files, learned.py), their keypoints and matches in a third database;
 - ``global``: pycolmap's global mapper (GLOMAP) on the latest database;
 - ``merge``: partial models of one try that share >= 3 images, joined into one (``colmap.merge_models``).
 
 A try that registers ``ceil(target_fraction x images)`` images ends the cascade; otherwise the try
 with the most registered images wins. The chosen model is then outlier-filtered and bundle-adjusted
-(``colmap.refine``), and images left observing fewer than 12 points are de-registered (a global-mapper
-or merged model can pose an image on a handful of matches). Every try is an ``Attempt`` record (registered count, model sizes, median
+(``colmap.refine``). Every try's models leave out images that observe fewer than 12 points (the global
+mapper or a merge can pose an image on a handful of matches), so a try's count is what it delivers. Every try is an ``Attempt`` record (registered count, model sizes, median
 reprojection error, seconds), logged as it finishes, stored in the camera_set's stats and named in
 the failure message. Tries and their models are checkpointed in the work folder, so a killed run
 resumes after the last finished try.
@@ -34,8 +36,9 @@ from typing import Sequence
 
 import pycolmap
 
-from . import colmap
+from . import colmap, learned
 from .colmap import RELAXED, CameraGroup, SfmOptions, SfmResult
+from .learned import LearnedModels
 
 log_ = logging.getLogger("stage.sfm")
 
@@ -44,7 +47,7 @@ log_ = logging.getLogger("stage.sfm")
 class Step:
     name: str
     what: str                          # one phrase for the log and the error message
-    database: str = "base"             # base | tuned: which feature/match database it maps
+    database: str = "base"             # base | tuned | learned | latest: which feature/match database it maps
     mapper: str | None = None          # None: the stage's mapper; incremental | global
     relaxed: bool = False              # relaxed incremental-mapper thresholds
     widen: bool = False                # twice the retrieval/sequential neighbours first
@@ -57,10 +60,11 @@ STEPS: dict[str, Step] = {s.name: s for s in (
     Step("relaxed", "relaxed init/abs-pose thresholds", mapper="incremental", relaxed=True),
     Step("tuned", "small-image SIFT + guided matching", database="tuned", mapper="incremental"),
     Step("tuned_relaxed", "small-image SIFT, relaxed thresholds", database="tuned", mapper="incremental", relaxed=True),
+    Step("learned", "learned features + matcher (ONNX)", database="learned", mapper="incremental"),
     Step("global", "global mapper (GLOMAP)", database="latest", mapper="global"),
     Step("merge", "partial models merged where they share images", merge=True),
 )}
-DEFAULT_CASCADE = ("first", "wider", "relaxed", "tuned", "tuned_relaxed", "global", "merge")
+DEFAULT_CASCADE = ("first", "wider", "relaxed", "tuned", "tuned_relaxed", "learned", "global", "merge")
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,7 @@ class Plan:
     steps: tuple[str, ...] = DEFAULT_CASCADE
     target_fraction: float = 0.95      # a try registering this share of the images ends the cascade
     small_images: bool = False         # images <= 640 px: the tuned SIFT upsamples 4x and verifies at 1.5 px
+    learned: LearnedModels | None = None  # the user's ONNX features + matcher for the ``learned`` try
 
 
 def check_steps(steps: Sequence[str]) -> tuple[str, ...]:
@@ -170,14 +175,55 @@ def _run_step(step: Step, opts: SfmOptions, db: Path, image_dir: Path, work: Pat
             return [], "no try left several partial models"
         a, ms, d = max(multi, key=lambda x: len({ms_.images[i].name for ms_ in x[1] for i in ms_.reg_image_ids()}))
         merged = colmap.merge_models([pycolmap.Reconstruction(m) for m in ms], d, image_dir, work / "merge", opts)
-        return ([merged], "") if merged is not None else ([], f"the models of try {a.step} share < 3 images")
-    if step.widen and opts.matching == "exhaustive":
-        return [], "matching is exhaustive already"
+        if merged is None:
+            return [], f"the models of try {a.step} share < 3 images"
+        colmap.drop_weak_images(merged)
+        return [merged], ""
     scratch = work / "mapping"
     shutil.rmtree(scratch, ignore_errors=True)
     models = colmap.map_images(db, image_dir, scratch, opts)
     shutil.rmtree(scratch, ignore_errors=True)
     return models, ""
+
+
+def _why_not(step: Step, opts: SfmOptions, plan: Plan) -> str:
+    """Why ``step`` cannot map anything here ("" when it can)."""
+    if step.widen and opts.matching == "exhaustive":
+        return "matching is exhaustive already"
+    if step.database == "learned" and plan.learned is None:
+        return "no sfm.features_onnx / sfm.matcher_onnx given"
+    return ""
+
+
+def _step_database(step: Step, opts: SfmOptions, plan: Plan, image_dir: Path, groups: Sequence[CameraGroup],
+                   work: Path, db: Path, timings: dict, log: logging.Logger) -> Path:
+    """The database ``step`` maps, built or extended first where it needs that."""
+    if step.database == "latest":
+        return _database(db.parent, image_dir, groups, opts, "", timings, log)
+    if step.database == "learned":
+        return _learned_database(work / "learned", image_dir, groups, opts, plan, work / "database.db", timings, log)
+    where = work / "tuned" if step.database == "tuned" else work
+    return _database(where, image_dir, groups, opts, "tuned_" if step.database == "tuned" else "", timings, log)
+
+
+def _learned_database(folder: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmOptions, plan: Plan,
+                      base: Path, timings: dict, log: logging.Logger) -> Path:
+    db = folder / "database.db"
+    if not colmap._done(folder, "learned"):
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        t = time.perf_counter()
+        pairs = None
+        if opts.matching != "exhaustive":  # the pairs the base database's matching chose
+            names, edges = colmap.verified_pairs(base, min_inliers=0)
+            pairs = [(names[i], names[j]) for i, j in edges]
+        readers = [(g.names, colmap.reader_options(g, opts, image_dir)) for g in groups]
+        n = learned.build_database(db, image_dir, [x for g in groups for x in g.names], readers, plan.learned,
+                                   pairs, opts.num_threads)
+        colmap._mark(folder, "learned")
+        timings["learned_s"] = time.perf_counter() - t
+        log.info("learned features and matches of %d pairs in %.1fs", n, timings["learned_s"])
+    return db
 
 
 def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: SfmOptions,
@@ -195,20 +241,20 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
         step = STEPS[name]
         folder = work / "tries" / f"{k:02d}_{name}"
         o = step_options(step, opts, plan.small_images, latest)
-        maps = not step.merge and not (step.widen and o.matching == "exhaustive")
+        why = "" if step.merge else _why_not(step, o, plan)
+        maps = not step.merge and not why
         if maps:
-            where = work / "tuned" if step.database == "tuned" else (db.parent if step.database == "latest" else work)
             latest = replace(o, mapper=opts.mapper, thresholds=opts.thresholds)
         done = _load(folder)
         if done is None:
             t = time.perf_counter()
             if maps:
-                db = _database(where, image_dir, groups, o, "tuned_" if where.name == "tuned" else "", timings, log)
-            models, skipped = _run_step(step, o, db, image_dir, work, tries)
+                db = _step_database(step, o, plan, image_dir, groups, work, db, timings, log)
+            models, why = ([], why) if why else _run_step(step, o, db, image_dir, work, tries)
             top = models[0] if models else None
             att = Attempt(name, step.what, top.num_reg_images() if top else 0, len(names),
                           tuple(m.num_reg_images() for m in models), colmap.median_error(top) if top else None,
-                          round(time.perf_counter() - t, 2), skipped)
+                          round(time.perf_counter() - t, 2), why)
             _save(folder, att, models, db)
             done = (att, models, db)
         db = done[2]
@@ -228,7 +274,6 @@ def _finish(work: Path, names: list[str], tries: list[tuple[Attempt, list, Path]
     if models:
         t = time.perf_counter()
         timings.update(colmap.refine(rec, opts, bool(colmap.known_camera_ids(db))))
-        timings["refine_dropped_images"] = colmap.drop_weak_images(rec)
         timings["refine_s"] = time.perf_counter() - t
     timings["cascade_s"] = sum(a.seconds for a, _, _ in tries)
     shutil.rmtree(work / "model", ignore_errors=True)

@@ -98,17 +98,23 @@ def extract(db: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmO
     eo.sift.estimate_affine_shape = opts.estimate_affine_shape
     eo.num_threads = opts.num_threads
     for g in groups:
-        ro = pycolmap.ImageReaderOptions()
-        if g.K is not None:
-            K = np.asarray(g.K, dtype=np.float64)
-            ro.camera_model = "PINHOLE"
-            ro.camera_params = ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-        else:
-            ro.camera_model = opts.camera_model
-            if g.focal_px:
-                ro.camera_params = _params_with_focal(opts.camera_model, float(g.focal_px), image_dir / g.names[0])
         pycolmap.extract_features(db, image_dir, image_names=list(g.names), camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=ro, extraction_options=eo, device=pycolmap.Device.auto)
+                                  reader_options=reader_options(g, opts, image_dir), extraction_options=eo,
+                                  device=pycolmap.Device.auto)
+
+
+def reader_options(g: CameraGroup, opts: SfmOptions, image_dir: Path) -> pycolmap.ImageReaderOptions:
+    """The group's camera: fixed PINHOLE with its known K, else ``opts.camera_model`` with its focal prior."""
+    ro = pycolmap.ImageReaderOptions()
+    if g.K is not None:
+        K = np.asarray(g.K, dtype=np.float64)
+        ro.camera_model = "PINHOLE"
+        ro.camera_params = ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    else:
+        ro.camera_model = opts.camera_model
+        if g.focal_px:
+            ro.camera_params = _params_with_focal(opts.camera_model, float(g.focal_px), image_dir / g.names[0])
+    return ro
 
 
 def _params_with_focal(model: str, f: float, sample: Path) -> str:
@@ -225,7 +231,8 @@ def known_camera_ids(db: Path) -> set[int]:
 
 
 def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> list[pycolmap.Reconstruction]:
-    """pycolmap's incremental (with ``opts.thresholds``) or global mapper; models largest first."""
+    """pycolmap's incremental (with ``opts.thresholds``) or global mapper; models largest first, each
+    without the images that observe fewer than 12 points (``drop_weak_images``)."""
     out.mkdir(parents=True, exist_ok=True)
     fixed = known_camera_ids(db)
     if opts.mapper == "global":
@@ -237,8 +244,6 @@ def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> list[p
             go.mapper.bundle_adjustment.refine_focal_length = False
             go.mapper.bundle_adjustment.refine_extra_params = False
         models = pycolmap.global_mapping(db, image_dir, out, go)
-        for m in models.values():
-            drop_weak_images(m)
     else:
         th = opts.thresholds
         io = pycolmap.IncrementalPipelineOptions()
@@ -253,6 +258,8 @@ def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> list[p
         io.mapper.abs_pose_min_num_inliers = th.abs_pose_min_num_inliers
         io.mapper.abs_pose_min_inlier_ratio = th.abs_pose_min_inlier_ratio
         models = pycolmap.incremental_mapping(db, image_dir, out, io)
+    for m in models.values():
+        drop_weak_images(m)
     return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
 
 
@@ -340,7 +347,6 @@ def merge_models(models: Sequence[pycolmap.Reconstruction], db: Path, image_dir:
     rec = posed_reconstruction(db, {n: np.vstack([p.matrix(), [0, 0, 0, 1]]) for n, p in poses.items()}, cams)
     rec = triangulate(rec, db, image_dir, work, opts)
     _bundle_adjust(rec, opts, bool(known_camera_ids(db)))
-    drop_weak_images(rec)
     return rec
 
 

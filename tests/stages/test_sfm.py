@@ -6,11 +6,11 @@ import shutil
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 import stages.sfm as sfm
+from bench.sfm import make_image_set
 from data_schemas.payload import check_artifact
 from runner.context import StageContext, StageInputError
 from stages.common import camera_formats as cf
@@ -21,20 +21,6 @@ from stages.sfm.normalize import compute_bounds
 
 OUTS = ["images", "cameras", "points", "figures"]
 KINDS = {"images": "image_set", "cameras": "camera_set", "points": "point_cloud", "figures": "figures"}
-
-
-def make_image_set(folder: Path, files: list[Path], max_side: int | None = None, ids: list[str] | None = None) -> dict:
-    """An ingest-like image_set of ``files`` (downscaled so the longest side is ``max_side``)."""
-    ims = []
-    for f in files:
-        im = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
-        if max_side and max(im.shape[:2]) > max_side:
-            s = max_side / max(im.shape[:2])
-            im = cv2.resize(im, (round(im.shape[1] * s), round(im.shape[0] * s)), interpolation=cv2.INTER_AREA)
-        ims.append(im)
-    ids = ids or [cf.id_from_name(f.name) + (f"_{k}" if len({p.name for p in files}) < len(files) else "")
-                  for k, f in enumerate(files)]
-    return write_image_set(folder, ids, ims)
 
 
 def run_stage(tmp: Path, images: Path, params: sfm.Params, config: dict | None = None, scene_dir: Path | None = None):

@@ -20,8 +20,9 @@ import stages.sfm as sfm
 from runner.context import StageInputError
 from stages.common.align import rotation_error_deg
 from stages.common.cameras import Camera
-from stages.sfm import cascade, colmap
-from tests.stages.test_sfm import pose_errors, run_stage
+from stages.sfm import cascade, colmap, learned
+from bench.sfm import pose_summary, synthetic_image_set
+from tests.stages.test_sfm import run_stage
 
 
 # -- fast: pycolmap's synthetic datasets (no images), one second each --------------------------
@@ -160,9 +161,99 @@ def test_everything_failing_is_one_line_naming_every_try(tmp_path):
     with pytest.raises(StageInputError) as e:
         run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=1))
     msg = str(e.value)
-    assert "\n" not in msg and "of 4 images registered after 7 tries" in msg, msg
+    assert "\n" not in msg and "of 4 images registered after 8 tries" in msg, msg
     for step in cascade.DEFAULT_CASCADE:
         assert step in msg, (step, msg)
+
+
+def tiny_learned_models(tmp: Path, gt: pycolmap.Reconstruction) -> tuple[Path, Path]:
+    """ONNX stand-ins in the LightGlue-ONNX layout. Features: image k (every pixel = k) -> the
+    ground-truth keypoints of synthetic image k, one-hot descriptors of their 3D point; matcher: the
+    best descriptor product per keypoint of the first image."""
+    import onnx
+    from onnx import TensorProto, helper
+    ims = [gt.images[i] for i in sorted(gt.reg_image_ids())]
+    pids = sorted(gt.point3D_ids())
+    kp = np.zeros((len(ims), len(pids), 2), np.float32)
+    for k, im in enumerate(ims):
+        for p2 in im.points2D:
+            if p2.has_point3D():
+                kp[k, pids.index(p2.point3D_id)] = p2.xy
+    n, d = len(pids), len(pids)
+    f = helper.make_graph([
+        helper.make_node("ReduceMean", ["image"], ["m"], keepdims=0),
+        helper.make_node("Mul", ["m", "c255"], ["m255"]), helper.make_node("Round", ["m255"], ["r"]),
+        helper.make_node("Cast", ["r"], ["k"], to=TensorProto.INT64),
+        helper.make_node("Unsqueeze", ["k", "ax0"], ["k1"]),
+        helper.make_node("Gather", ["table", "k1"], ["keypoints"], axis=0),
+        helper.make_node("Gather", ["scoretab", "k1"], ["scores"], axis=0),
+        helper.make_node("Gather", ["desctab", "k1"], ["descriptors"], axis=0)], "feats",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, "H", "W"])],
+        [helper.make_tensor_value_info("keypoints", TensorProto.FLOAT, [1, n, 2]),
+         helper.make_tensor_value_info("scores", TensorProto.FLOAT, [1, n]),
+         helper.make_tensor_value_info("descriptors", TensorProto.FLOAT, [1, n, d])],
+        initializer=[helper.make_tensor("c255", TensorProto.FLOAT, [], [255.0]),
+                     helper.make_tensor("ax0", TensorProto.INT64, [1], [0]),
+                     helper.make_tensor("table", TensorProto.FLOAT, list(kp.shape), kp.ravel().tolist()),
+                     helper.make_tensor("scoretab", TensorProto.FLOAT, [len(ims), n], [1.0] * (len(ims) * n)),
+                     helper.make_tensor("desctab", TensorProto.FLOAT, [len(ims), n, d],
+                                        np.tile(np.eye(n, dtype=np.float32), (len(ims), 1, 1)).ravel().tolist())])
+    m = helper.make_graph([
+        helper.make_node("Transpose", ["desc1"], ["d1t"], perm=[0, 2, 1]),
+        helper.make_node("MatMul", ["desc0", "d1t"], ["sim"]),
+        helper.make_node("ArgMax", ["sim"], ["best"], axis=2, keepdims=0),
+        helper.make_node("ReduceMax", ["sim"], ["sc"], axes=[2], keepdims=0),
+        helper.make_node("Shape", ["best"], ["shp"]),
+        helper.make_node("Gather", ["shp", "one"], ["len"], axis=0),
+        helper.make_node("Range", ["zero", "len", "one"], ["idx"]),
+        helper.make_node("Reshape", ["best", "col"], ["b2"]), helper.make_node("Reshape", ["idx", "col"], ["i2"]),
+        helper.make_node("Concat", ["i2", "b2"], ["matches"], axis=1),
+        helper.make_node("Reshape", ["sc", "flat"], ["mscores"])], "match",
+        [helper.make_tensor_value_info(nm, TensorProto.FLOAT, [1, None, w]) for nm, w in
+         (("kpts0", 2), ("kpts1", 2), ("desc0", d), ("desc1", d))],
+        [helper.make_tensor_value_info("matches", TensorProto.INT64, [None, 2]),
+         helper.make_tensor_value_info("mscores", TensorProto.FLOAT, [None])],
+        initializer=[helper.make_tensor("one", TensorProto.INT64, [], [1]),
+                     helper.make_tensor("zero", TensorProto.INT64, [], [0]),
+                     helper.make_tensor("col", TensorProto.INT64, [2], [-1, 1]),
+                     helper.make_tensor("flat", TensorProto.INT64, [1], [-1])])
+    paths = tmp / "feats.onnx", tmp / "match.onnx"
+    for g, path in zip((f, m), paths):
+        onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    return paths
+
+
+def test_learned_try_maps_with_the_users_onnx_features_and_matcher(tmp_path):
+    """The learned try: keypoints and matches from ONNX files go into a pycolmap database, pycolmap
+    verifies and maps them (here: the exact keypoints of a synthetic scene, so all 12 register)."""
+    import cv2
+    gt = synthetic_db(tmp_path / "gt.db", points=40)
+    names = _names(gt)
+    imgs = tmp_path / "images"
+    imgs.mkdir()
+    for k, nm in enumerate(names):  # image k is flat grey k: the stand-in feature model keys on it
+        cv2.imwrite(str(imgs / nm), np.full((480, 640, 3), k, np.uint8))
+    feats, matcher = tiny_learned_models(tmp_path, gt)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    plan = cascade.Plan(("learned",), 0.95, learned=learned.LearnedModels(feats, matcher))
+    res = cascade.run_cascade(imgs, [colmap.CameraGroup(names, K)], tmp_path / "colmap",
+                              colmap.SfmOptions(num_threads=1), plan)
+    att = res.attempts[0]
+    assert att.step == "learned" and not att.skipped and att.registered == 12, att
+    assert _max_rotation_error(res.reconstruction, gt) < 0.05
+    d = pycolmap.Database.open(tmp_path / "colmap" / "learned" / "database.db")
+    assert d.num_keypoints_for_image(1) == 40 and d.num_matched_image_pairs() == 66
+    d.close()
+
+
+def test_learned_models_are_checked_before_anything_runs(tmp_path):
+    from stages.common.io import write_image_set
+    write_image_set(tmp_path / "in", ["a", "b", "c"], [np.zeros((32, 32, 3), np.uint8)] * 3)
+    with pytest.raises(StageInputError, match=r"sfm.features_onnx: needs sfm.matcher_onnx too"):
+        run_stage(tmp_path, tmp_path / "in", sfm.Params(features_onnx="x.onnx"))
+    (tmp_path / "bad.onnx").write_text("not onnx")
+    with pytest.raises(StageInputError, match=r"sfm.features_onnx model .*bad.onnx: not a loadable ONNX model"):
+        run_stage(tmp_path, tmp_path / "in", sfm.Params(features_onnx="bad.onnx", matcher_onnx="bad.onnx"))
 
 
 def test_unknown_cascade_step_is_refused(tmp_path):
@@ -184,38 +275,41 @@ def test_even_area_orbit_spreads_views_over_the_sphere():
 
 # -- slow: the issue's targets on rendered objects ---------------------------------------------
 def synthetic_input(tmp: Path, obj: str, views: int, res: int, seed: int, **kw) -> dict[str, Camera]:
-    from bench.sfm import synthetic_image_set
     return synthetic_image_set(tmp / "in", obj, views, res, seed, **kw)[1]
 
 
-def report(name: str, tmp: Path, gt: dict[str, Camera], params: sfm.Params) -> tuple[int, float, dict, float]:
-    """Run the stage; print and return (registered, median rotation error deg, camera_set index, wall s)."""
+def _line(name: str, k: int, n: int, e: dict, stats: dict, tail: str) -> str:
+    tries = ", ".join(f"{a['step']} {a['registered']} ({a['seconds']:.0f} s)" for a in stats["attempts"])
+    return (f"\n[{name}] registered {k}/{n}, {e['within_5deg']} within 5 deg of GT, median rot "
+            f"{e['median_rot_deg']:.3f} deg (max {e['max_rot_deg']:.1f}), tries: {tries}; kept {stats['chosen_try']}, {tail}")
+
+
+def report(name: str, tmp: Path, gt: dict[str, Camera], params: sfm.Params) -> tuple[int, dict, dict, float]:
+    """Run the stage; print and return (registered, pose summary, camera_set index, wall s)."""
     cams, _, idx, wall = run_stage(tmp, tmp / "in", params)
-    rot = pose_errors(cams, gt)[0]
-    tries = ", ".join(f"{a['step']} {a['registered']} ({a['seconds']:.0f} s)" for a in idx["stats"]["attempts"])
-    print(f"\n[{name}] registered {len(cams)}/{len(gt)}, median rot {rot:.3f} deg, tries: {tries}; "
-          f"kept {idx['stats']['chosen_try']}, wall {wall:.0f} s")
-    return len(cams), rot, idx, wall
+    e = pose_summary(cams, gt)
+    print(_line(name, len(cams), len(gt), e, idx["stats"], f"wall {wall:.0f} s"))
+    return len(cams), e, idx, wall
 
 
 @pytest.mark.slow
 def test_demo_object_at_10_views(tmp_path):
     gt = synthetic_input(tmp_path, "vase", 10, 256, 0)
-    k, rot, _, _ = report("demo 10 views 256 px", tmp_path, gt, sfm.Params(num_threads=2))
-    assert k >= 9 and rot <= 1.0
+    k, e, _, _ = report("demo 10 views 256 px", tmp_path, gt, sfm.Params(num_threads=2))
+    assert k >= 9 and e["median_rot_deg"] <= 1.0
 
 
 @pytest.mark.slow
 def test_demo_object_at_128_px(tmp_path):
     gt = synthetic_input(tmp_path, "vase", 40, 128, 0)
-    k, rot, _, _ = report("demo 40 views 128 px", tmp_path, gt, sfm.Params(num_threads=2))
+    k, _, _, _ = report("demo 40 views 128 px", tmp_path, gt, sfm.Params(num_threads=2))
     assert k >= 38
 
 
 @pytest.mark.slow
 def test_demo_distractors(tmp_path):
     gt = synthetic_input(tmp_path, "vase", 40, 256, 0, distractors=True, background="sky")
-    k, rot, _, _ = report("demo_distractors 40 views", tmp_path, gt, sfm.Params(num_threads=2))
+    k, _, _, _ = report("demo_distractors 40 views", tmp_path, gt, sfm.Params(num_threads=2))
     assert k >= 38
 
 
@@ -223,7 +317,7 @@ def test_demo_distractors(tmp_path):
 @pytest.mark.parametrize("obj", ["vase", "column", "bust", "totem", "urn"])
 def test_every_object_at_20_views_over_the_sphere(tmp_path, obj):
     gt = synthetic_input(tmp_path, obj, 20, 256, 1, sphere=True)
-    k, rot, _, _ = report(f"{obj} 20 views sphere 256 px", tmp_path, gt, sfm.Params(num_threads=2))
+    k, _, _, _ = report(f"{obj} 20 views sphere 256 px", tmp_path, gt, sfm.Params(num_threads=2))
     assert k >= math.ceil(0.95 * 20)
 
 
@@ -249,9 +343,7 @@ def test_unordered_hundreds_of_views(tmp_path, views):
     p.join()
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     cams = [Camera(i, 256, 256, gt[i].K, np.array(M)) for i, M in cams]
-    rot = pose_errors(cams, gt)[0]
-    tries = ", ".join(f"{a['step']} {a['registered']}" for a in stats["attempts"])
-    print(f"\n[bust {views} unordered views 256 px] registered {len(cams)}/{views}, median rot {rot:.3f} deg, matching "
-          f"{stats['options']['matching']}, tries: {tries}; sfm wall {wall:.0f} s (extract {stats.get('extract_s', 0):.0f} s, "
-          f"match {stats.get('match_s', 0):.0f} s), peak memory {peak_mb:.0f} MB")
+    print(_line(f"bust {views} unordered views 256 px", len(cams), views, pose_summary(cams, gt), stats,
+                f"matching {stats['options']['matching']}; sfm wall {wall:.0f} s (extract {stats.get('extract_s', 0):.0f} s, "
+                f"match {stats.get('match_s', 0):.0f} s), peak memory {peak_mb:.0f} MB"))
     assert len(cams) >= 0.98 * views

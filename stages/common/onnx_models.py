@@ -1,8 +1,8 @@
 """Loading optional ONNX models by path and checking their declared I/O before anything runs.
 
-Every ONNX backend of the masks stage goes through ``load_model``: a missing file, a file that is not
-ONNX, or a model whose inputs/outputs do not have the declared rank fails with one
-``StageInputError`` line naming the model and what was expected. Sessions run on CPU with the
+The masks stage's ONNX backends and the sfm stage's learned features/matcher go through
+``load_model``: a missing file, a file that is not ONNX, or a model whose inputs/outputs do not have
+the declared rank fails with one ``StageInputError`` line naming the model and what was expected. Sessions run on CPU with the
 stage's thread budget (GPU when onnxruntime has CUDA and the stage was given one).
 """
 from __future__ import annotations
