@@ -49,7 +49,7 @@ class Params:
     sequential_overlap: int = 10
     """Neighbours matched per frame in sequential matching (plus 2^k-apart frames)."""
     cascade: tuple[str, ...] = DEFAULT_CASCADE
-    """SfM tries in order until one registers target_registered_fraction (see cascade.py; (first,): a single try)."""
+    """SfM tries in order until one registers target_registered_fraction (stages/sfm/cascade.py; [first]: one try)."""
     target_registered_fraction: float = 0.95
     """A try that registers this share of the images ends the cascade."""
     features_onnx: str | None = None

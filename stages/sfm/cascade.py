@@ -17,10 +17,11 @@ Steps (``Params.cascade`` picks and orders them; each reuses what an earlier one
 
 A try that registers ``ceil(target_fraction x images)`` images ends the cascade; otherwise the try
 with the most registered images wins. The chosen model is then outlier-filtered and bundle-adjusted
-(``colmap.refine``). Every try's models leave out images that observe fewer than 12 points (the global
-mapper or a merge can pose an image on a handful of matches), so a try's count is what it delivers. Every try is an ``Attempt`` record (registered count, model sizes, median
-reprojection error, seconds), logged as it finishes, stored in the camera_set's stats and named in
-the failure message. Tries and their models are checkpointed in the work folder, so a killed run
+(``colmap.refine``). Every try's models leave out images that observe fewer than 12 points (the
+global mapper or a merge can pose an image on a handful of matches), so a try's count is what it
+delivers. Every try is an ``Attempt`` record (registered count, model sizes, median reprojection
+error, seconds), logged as it finishes, stored in the camera_set's stats and named in the failure
+message. Tries and their models are checkpointed in the work folder, so a killed run
 resumes after the last finished try.
 """
 from __future__ import annotations
@@ -129,18 +130,18 @@ def _database(folder: Path, image_dir: Path, groups: Sequence[CameraGroup], opts
     """Features and matches in ``folder/database.db`` (resumable: ``*.done`` markers)."""
     folder.mkdir(parents=True, exist_ok=True)
     db = folder / "database.db"
-    if not colmap._done(folder, "extract"):
+    if not colmap.is_done(folder, "extract"):
         t = time.perf_counter()
         colmap.extract(db, image_dir, groups, opts)
-        colmap._mark(folder, "extract")
+        colmap.mark_done(folder, "extract")
         timings[f"{marker}extract_s"] = time.perf_counter() - t
         log.info("features of %d images in %.1fs", sum(len(g.names) for g in groups), timings[f"{marker}extract_s"])
     done = f"match_{opts.matching}_{opts.retrieval_neighbors}_{opts.sequential_overlap}"
-    if not colmap._done(folder, "match") or (opts.matching != "exhaustive" and not colmap._done(folder, done)):
+    if not colmap.is_done(folder, "match") or (opts.matching != "exhaustive" and not colmap.is_done(folder, done)):
         t = time.perf_counter()
         colmap.match(db, opts, folder)
-        colmap._mark(folder, "match")
-        colmap._mark(folder, done)
+        colmap.mark_done(folder, "match")
+        colmap.mark_done(folder, done)
         timings[f"{marker}match_s"] = timings.get(f"{marker}match_s", 0.0) + time.perf_counter() - t
         log.info("%s matching in %.1fs", opts.matching, time.perf_counter() - t)
     return db
@@ -198,8 +199,8 @@ def _why_not(step: Step, opts: SfmOptions, plan: Plan) -> str:
 def _step_database(step: Step, opts: SfmOptions, plan: Plan, image_dir: Path, groups: Sequence[CameraGroup],
                    work: Path, db: Path, timings: dict, log: logging.Logger) -> Path:
     """The database ``step`` maps, built or extended first where it needs that."""
-    if step.database == "latest":
-        return _database(db.parent, image_dir, groups, opts, "", timings, log)
+    if step.database == "latest" and db.exists():  # built (and matched) by an earlier try
+        return db
     if step.database == "learned":
         return _learned_database(work / "learned", image_dir, groups, opts, plan, work / "database.db", timings, log)
     where = work / "tuned" if step.database == "tuned" else work
@@ -209,7 +210,7 @@ def _step_database(step: Step, opts: SfmOptions, plan: Plan, image_dir: Path, gr
 def _learned_database(folder: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmOptions, plan: Plan,
                       base: Path, timings: dict, log: logging.Logger) -> Path:
     db = folder / "database.db"
-    if not colmap._done(folder, "learned"):
+    if not colmap.is_done(folder, "learned"):
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
         t = time.perf_counter()
@@ -220,7 +221,7 @@ def _learned_database(folder: Path, image_dir: Path, groups: Sequence[CameraGrou
         readers = [(g.names, colmap.reader_options(g, opts, image_dir)) for g in groups]
         n = learned.build_database(db, image_dir, [x for g in groups for x in g.names], readers, plan.learned,
                                    pairs, opts.num_threads)
-        colmap._mark(folder, "learned")
+        colmap.mark_done(folder, "learned")
         timings["learned_s"] = time.perf_counter() - t
         log.info("learned features and matches of %d pairs in %.1fs", n, timings["learned_s"])
     return db

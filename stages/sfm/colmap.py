@@ -79,11 +79,11 @@ class SfmResult:
     chosen: int = 0                   # index of the try whose model this is
 
 
-def _done(work: Path, step: str) -> bool:
+def is_done(work: Path, step: str) -> bool:
     return (work / f"{step}.done").exists()
 
 
-def _mark(work: Path, step: str) -> None:
+def mark_done(work: Path, step: str) -> None:
     (work / f"{step}.done").write_text("ok\n")
 
 
@@ -409,7 +409,7 @@ def triangulate_known(image_dir: Path, names: Sequence[str], cams: Sequence[pyco
     """Sparse points for known poses: features + matches into ``work``, then pycolmap's triangulator."""
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
-    if not _done(work, "extract"):
+    if not is_done(work, "extract"):
         eo = pycolmap.FeatureExtractionOptions()
         eo.max_image_size, eo.sift.max_num_features, eo.num_threads = opts.max_image_size, opts.max_num_features, opts.num_threads
         for n, c in zip(names, cams):
@@ -418,10 +418,10 @@ def triangulate_known(image_dir: Path, names: Sequence[str], cams: Sequence[pyco
             ro.camera_params = ",".join(repr(float(v)) for v in c.params)
             pycolmap.extract_features(db, image_dir, image_names=[n], camera_mode=pycolmap.CameraMode.SINGLE,
                                       reader_options=ro, extraction_options=eo, device=pycolmap.Device.auto)
-        _mark(work, "extract")
-    if not _done(work, "match"):
+        mark_done(work, "extract")
+    if not is_done(work, "match"):
         match(db, opts, work)
-        _mark(work, "match")
+        mark_done(work, "match")
     return triangulate(posed_reconstruction(db, dict(zip(names, cam_from_world))), db, image_dir, work, opts)
 
 

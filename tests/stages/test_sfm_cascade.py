@@ -60,7 +60,7 @@ def _prepared_work(tmp: Path, points: int = 25) -> tuple[Path, pycolmap.Reconstr
     work.mkdir()
     gt = synthetic_db(work / "database.db", points=points)
     for step in ("extract", "match"):  # features and matches are in place: the cascade only maps
-        colmap._mark(work, step)
+        colmap.mark_done(work, step)
     return work, gt
 
 
@@ -254,6 +254,17 @@ def test_learned_models_are_checked_before_anything_runs(tmp_path):
     (tmp_path / "bad.onnx").write_text("not onnx")
     with pytest.raises(StageInputError, match=r"sfm.features_onnx model .*bad.onnx: not a loadable ONNX model"):
         run_stage(tmp_path, tmp_path / "in", sfm.Params(features_onnx="bad.onnx", matcher_onnx="bad.onnx"))
+
+
+def test_auto_matching_is_exhaustive_up_to_the_limit_then_retrieval():
+    from stages.common.io import Entry, ImageSet
+    def opts(n: int) -> colmap.SfmOptions:
+        index = ImageSet(Path("."), tuple(Entry(f"i{k}", f"i{k}.png", 256, 256) for k in range(n)))
+        return sfm._options(sfm.Params(), index, "PINHOLE")[0]
+    assert opts(150).matching == "exhaustive" and opts(151).matching == "retrieval"
+    plan = sfm._options(sfm.Params(target_registered_fraction=0.9), ImageSet(Path("."), (Entry("a", "a.png", 256, 256),)),
+                        "PINHOLE")[1]
+    assert plan.small_images and plan.target_fraction == 0.9 and plan.steps == cascade.DEFAULT_CASCADE
 
 
 def test_unknown_cascade_step_is_refused(tmp_path):
