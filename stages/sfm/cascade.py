@@ -227,6 +227,12 @@ def _learned_database(folder: Path, image_dir: Path, groups: Sequence[CameraGrou
     return db
 
 
+def _static(db: Path) -> bool:
+    """True when every verified pair of ``db`` shows no camera movement (so no other features can help)."""
+    g = colmap.pair_graph(db) if db.exists() else colmap.PairGraph()
+    return g.pairs > 0 and g.static_pairs == g.pairs
+
+
 def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: SfmOptions,
                 plan: Plan = Plan(), log: logging.Logger = log_) -> SfmResult:
     """Run the plan's steps until one registers the target share; refine and return the best model."""
@@ -263,6 +269,9 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
         log.info(done[0].line())
         if done[0].registered >= need:
             break
+        if k == 0 and _static(db):
+            log.info("sfm: every matched pair shows no camera movement; no other try can help")
+            break
     return _finish(work, names, tries, opts, timings)
 
 
@@ -280,12 +289,10 @@ def _finish(work: Path, names: list[str], tries: list[tuple[Attempt, list, Path]
     shutil.rmtree(work / "model", ignore_errors=True)
     (work / "model").mkdir()
     rec.write_binary(str(work / "model"))
-    graph = []  # the verified pair graph's groups, for the failure message; not needed when all registered
-    if att.registered < len(names) and db.exists():
-        names_db, edges = colmap.verified_pairs(db)
-        graph = [len(g) for g in colmap.graph_groups(len(names_db), edges)]
+    # the verified pair graph, for the failure message; not needed when every image registered
+    graph = colmap.pair_graph(db) if att.registered < len(names) and db.exists() else colmap.PairGraph()
     (work / "cascade.json").write_text(json.dumps({"attempts": [asdict(a) for a, _, _ in tries], "chosen": best,
-                                                   "graph": graph, "timings": timings}) + "\n")
+                                                   "graph": asdict(graph), "timings": timings}) + "\n")
     return _result(rec, names, [a for a, _, _ in tries], best, graph, timings)
 
 
@@ -293,11 +300,12 @@ def _resume(work: Path, names: list[str]) -> SfmResult:
     d = json.loads((work / "cascade.json").read_text())
     atts = [Attempt(**{**a, "model_sizes": tuple(a["model_sizes"])}) for a in d["attempts"]]
     keep = {k: v for k, v in d["timings"].items() if not k.endswith(("extract_s", "match_s"))}
-    return _result(pycolmap.Reconstruction(str(work / "model")), names, atts, d["chosen"], d["graph"], keep)
+    graph = colmap.PairGraph(**{**d["graph"], "groups": tuple(d["graph"]["groups"])})
+    return _result(pycolmap.Reconstruction(str(work / "model")), names, atts, d["chosen"], graph, keep)
 
 
-def _result(rec: pycolmap.Reconstruction, names: list[str], atts: list[Attempt], chosen: int, graph: list[int],
-            timings: dict) -> SfmResult:
+def _result(rec: pycolmap.Reconstruction, names: list[str], atts: list[Attempt], chosen: int,
+            graph: colmap.PairGraph, timings: dict) -> SfmResult:
     reg = sorted(rec.images[i].name for i in rec.reg_image_ids())
     return SfmResult(rec, reg, sorted(set(names) - set(reg)), list(atts[chosen].model_sizes), timings, atts, graph,
                      chosen)
@@ -306,10 +314,13 @@ def _result(rec: pycolmap.Reconstruction, names: list[str], atts: list[Attempt],
 def failure_reason(res: SfmResult, matching: str, neighbors: int) -> str:
     """Why the images did not come together, from the verified pair graph: the photos (exhaustive
     matching found no link between the groups), the matching scheme (it never compared them), or the mapper."""
-    groups = [g for g in res.graph if g > 0]
+    groups = list(res.graph.groups)
     if groups and max(groups) == 1:
         return ("no image pair has 15 verified matches: take more overlapping photos of one textured scene from "
                 "varied viewpoints (not identical shots), or give a larger max_image_size")
+    if res.graph.pairs and res.graph.static_pairs == res.graph.pairs:
+        return ("every matched pair shows no camera movement (identical shots, or a camera turning on one spot): "
+                "take overlapping photos of one textured scene from varied viewpoints")
     if len(groups) > 1 and matching == "exhaustive":
         return (f"the matched pairs form {len(groups)} groups of {groups} images with no matches between them "
                 "(unrelated scenes, or groups without overlap); put one scene per scenes/NAME/images/ folder or add "

@@ -75,7 +75,7 @@ class SfmResult:
     model_sizes: list[int]            # registered images per model of the chosen try, largest first
     timings: dict[str, float]
     attempts: list = field(default_factory=list)   # cascade.Attempt per try, in order
-    graph: list[int] = field(default_factory=list)  # image counts of the verified pair graph's groups
+    graph: "PairGraph" = field(default_factory=lambda: PairGraph())  # of the chosen try's database
     chosen: int = 0                   # index of the try whose model this is
 
 
@@ -177,6 +177,33 @@ def build_vocab_tree(db: Path, path: Path, num_threads: int = -1, words_per_imag
     index.write(str(tmp))
     tmp.replace(path)
     return path
+
+
+@dataclass(frozen=True)
+class PairGraph:
+    """A database's verified pair graph: image counts of its connected groups (largest first), its pairs,
+    and how many of them show no camera movement (identical shots, or a camera turning on one spot)."""
+    groups: tuple[int, ...] = ()
+    pairs: int = 0
+    static_pairs: int = 0
+
+
+STATIC = (pycolmap.TwoViewGeometryConfiguration.PANORAMIC, pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC)
+
+
+def pair_graph(db: Path, min_inliers: int = 15) -> PairGraph:
+    """The verified pair graph of ``db`` (pairs with >= ``min_inliers`` inlier matches)."""
+    d = pycolmap.Database.open(db)
+    try:
+        ims = sorted(d.read_all_images(), key=lambda im: im.image_id)
+        pos = {im.image_id: k for k, im in enumerate(ims)}
+        pair_ids, geoms = d.read_two_view_geometries()
+    finally:
+        d.close()
+    kept = [(p, g) for p, g in zip(pair_ids, geoms) if len(g.inlier_matches) >= min_inliers]
+    edges = [tuple(pos[i] for i in pycolmap.pair_id_to_image_pair(p)) for p, _ in kept]
+    return PairGraph(tuple(len(g) for g in graph_groups(len(ims), edges)), len(kept),
+                     sum(g.config in STATIC for _, g in kept))
 
 
 def verified_pairs(db: Path, min_inliers: int = 15) -> tuple[list[str], list[tuple[int, int]]]:

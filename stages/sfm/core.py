@@ -95,7 +95,7 @@ def sfm_poses(images: Path, index: ImageSet, work: Path, opts: colmap.SfmOptions
     """pycolmap SfM through the cascade; raises StageInputError (one line) when too few images register."""
     res = cascade.run_cascade(Path(images), camera_groups(index, intrinsics), work, opts, plan, log)
     n, k = len(index.images), len(res.registered)
-    tried = f"after {len(res.attempts)} tries ({cascade.tries_summary(res)})"
+    tried = f"after {len(res.attempts)} tr{'y' if len(res.attempts) == 1 else 'ies'} ({cascade.tries_summary(res)})"
     if k < 3 or k < min_fraction * n:
         raise StageInputError(
             f"sfm: only {k} of {n} images registered {tried}, need at least 3 and {min_fraction:.0%}: "
@@ -120,7 +120,7 @@ def sfm_poses(images: Path, index: ImageSet, work: Path, opts: colmap.SfmOptions
              "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
              "mean_track_length": float(rec.compute_mean_track_length()) if pts else 0.0,
              "options": asdict(opts), "attempts": [asdict(a) for a in res.attempts],
-             "chosen_try": res.attempts[res.chosen].step, "pair_graph_groups": res.graph, **res.timings}
+             "chosen_try": res.attempts[res.chosen].step, "pair_graph": asdict(res.graph), **res.timings}
     return Posed(entries, sorted(by_name[nm] for nm in res.unregistered),
                  np.array([p.xyz for p in pts]).reshape(-1, 3), np.array([p.color for p in pts], np.uint8).reshape(-1, 3),
                  np.array([p.track.length() for p in pts], np.int32), stats, "sfm")

@@ -136,10 +136,11 @@ def test_graph_groups():
     assert colmap.graph_groups(3, []) == [[0], [1], [2]]
 
 
-def _result(graph: list[int]) -> colmap.SfmResult:
+def _result(groups: list[int], static: int = 0) -> colmap.SfmResult:
     atts = [cascade.Attempt("first", "x", 3, 9, (3, 3, 3), 0.4, 1.0), cascade.Attempt("wider", "x", 0, 9, (), None, 0.0,
                                                                                      "matching is exhaustive already")]
-    return colmap.SfmResult(pycolmap.Reconstruction(), [], [], [3, 3, 3], {}, atts, graph)
+    return colmap.SfmResult(pycolmap.Reconstruction(), [], [], [3, 3, 3], {}, atts,
+                            colmap.PairGraph(tuple(groups), 12, static))
 
 
 def test_failure_reason_blames_the_photos_only_after_exhaustive_matching():
@@ -150,6 +151,7 @@ def test_failure_reason_blames_the_photos_only_after_exhaustive_matching():
     assert "unrelated" not in cascade.failure_reason(res, "sequential", 30)
     assert "mapper could not chain them" in cascade.failure_reason(_result([9]), "exhaustive", 30)
     assert "no image pair has 15 verified matches" in cascade.failure_reason(_result([1, 1, 1]), "retrieval", 30)
+    assert "no camera movement" in cascade.failure_reason(_result([9], static=12), "exhaustive", 30)
     assert cascade.tries_summary(res) == "first 3, wider skipped"
 
 
