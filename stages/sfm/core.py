@@ -99,7 +99,8 @@ def sfm_poses(images: Path, index: ImageSet, work: Path, opts: colmap.SfmOptions
     if k < 3 or k < min_fraction * n:
         raise StageInputError(
             f"sfm: only {k} of {n} images registered {tried}, need at least 3 and {min_fraction:.0%}: "
-            f"{cascade.failure_reason(res, opts.matching, opts.retrieval_neighbors)}; or lower sfm.min_registered_fraction")
+            f"{cascade.failure_reason(res, opts.matching, opts.retrieval_neighbors)}"
+            + ("; or lower sfm.min_registered_fraction" if k >= 3 else ""))
     sizes = sorted(res.model_sizes, reverse=True)
     if len(sizes) > 1 and sizes[1] >= 3 and sizes[1] >= 0.5 * sizes[0] and min_fraction >= 0.5 and k < 0.9 * n:
         # e.g. [3, 3]: two unrelated photo sets; keeping one model would silently drop half the photos
