@@ -5,14 +5,16 @@ carries a known K (synthetic scenes, scene.yaml ``intrinsics``), else ``SIMPLE_R
 per size/EXIF group; exhaustive matching up to ``exhaustive_max_images`` images, above that retrieval
 (a vocabulary tree of the scene's own SIFT descriptors, no order assumed; ``sequential`` is for video);
 incremental mapping inside a cascade of logged tries (cascade.py: wider matching, relaxed thresholds,
-small-image SIFT with guided matching, the global mapper, merging of partial models) that stops at the
-first try registering ``target_registered_fraction`` of the images; the best model is kept and failed
-images are listed (``unregistered`` in the camera_set, and a figure); then points with reprojection error above 2x the
-median are dropped and the model bundle-adjusted again (COLMAP keeps up to 4 px). Principal-point refinement is off by default
-(it needs strong geometry; on Strecha-like sets it cuts rotation error ~5x). ``poses: import`` reads
-scene.yaml ``cameras:`` instead. The feature/match database and the model live in ctx.checkpoint_dir,
-so an interrupted run resumes without re-extracting. Bounds: percentile-trimmed sparse points seen by
->= 3 views (or scene.yaml ``bounds: {center, radius}``, or a cameras.npz scale_mat) -> world_from_unit.
+small-image SIFT with guided matching, optional learned features and matcher from the user's ONNX
+files, the global mapper, merging of partial models) that stops at the first try registering
+``target_registered_fraction`` of the images; the best model is kept and failed images are listed
+(``unregistered`` in the camera_set, and a figure); then points with reprojection error above 2x the
+median are dropped and the model bundle-adjusted again (COLMAP keeps up to 4 px). Principal-point
+refinement is off by default (it needs strong geometry; on Strecha-like sets it cuts rotation error
+~5x). ``poses: import`` reads scene.yaml ``cameras:`` instead. The feature/match databases, each
+try's models and the final model live in ctx.checkpoint_dir, so an interrupted run resumes without
+re-extracting. Bounds: percentile-trimmed sparse points seen by >= 3 views (or scene.yaml
+``bounds: {center, radius}``, or a cameras.npz scale_mat) -> world_from_unit.
 """
 from __future__ import annotations
 
