@@ -5,10 +5,11 @@
 or ``demo`` (the built-in vase, 40 views at 256 px, rendered with its exact cameras). It builds an
 ingest-like image_set, runs the stage, aligns its cameras to the reference (the evaluate stage's Sim(3) on centres) and
 prints one JSON line: registered count, the cascade's tries, mean reprojection error, median
-rotation / centre error, stage wall time, and with ``--bare`` the wall time of plain pycolmap
-(extract + match + incremental map + undistort) on the same images and options. ``--repeat R`` runs
-stage and bare R times each, alternating, and reports the ratio of the median times (the machine is
-shared, so single times are noisy).
+rotation / centre error, stage wall and CPU time, and with ``--bare`` those of plain pycolmap
+(extract + match + incremental map + undistort, each step timed) on the same images and options.
+``--repeat R`` runs stage and bare R times each, alternating, and reports the ratios of the median
+times. The machine is shared, so wall times are noisy; the process CPU seconds (all threads) of each
+run are much less so, and ``cpu_vs_bare`` is their ratio.
 """
 from __future__ import annotations
 
@@ -69,14 +70,30 @@ def pose_summary(cams, gt: dict) -> dict:
             "median_centre_err_of_spread": e["center_err_spread_median"]}
 
 
-def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p, K: np.ndarray | None = None) -> float:
-    """Wall seconds of plain pycolmap with the stage's SIFT options (size, features, DoG threshold; one
-    shared camera: PINHOLE fixed to ``K`` when given, as the stage does for known intrinsics; no stage
-    code): extract, exhaustive matching, incremental mapping, undistortion."""
+class Clock:
+    """Wall and process CPU seconds (all threads) since it started."""
+
+    def __init__(self) -> None:
+        self.wall0, self.cpu0 = time.perf_counter(), time.process_time()
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.wall0
+
+    def cpu(self) -> float:
+        return time.process_time() - self.cpu0
+
+
+def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p, K: np.ndarray | None = None) -> dict:
+    """Plain pycolmap with the stage's SIFT options (size, features, DoG threshold; one shared camera:
+    PINHOLE fixed to ``K`` when given, as the stage does for known intrinsics; no stage code): extract,
+    exhaustive matching, incremental mapping, undistortion. Returns wall_s, cpu_s, the wall seconds
+    of each step and the registered count."""
     import cv2
     import pycolmap
     work.mkdir(parents=True, exist_ok=True)
-    t = time.perf_counter()
+    clock = Clock()
+    t = clock.wall0
+    steps = {}
     db = work / "bare.db"
     small = min(max(cv2.imread(str(image_dir / names[0])).shape[:2]), p.max_image_size) <= 640
     eo = pycolmap.FeatureExtractionOptions()
@@ -88,9 +105,11 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p, K: np.ndarra
         ro.camera_model, ro.camera_params = "PINHOLE", ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=ro, extraction_options=eo)
+    steps["extract_s"] = time.perf_counter() - t
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = p.num_threads
     pycolmap.match_exhaustive(db, matching_options=mo)
+    steps["match_s"] = time.perf_counter() - t - sum(steps.values())
     io = pycolmap.IncrementalPipelineOptions()
     io.random_seed, io.num_threads, io.ba_refine_principal_point = p.seed, p.num_threads, p.refine_principal_point
     if K is not None:
@@ -100,8 +119,10 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, p, K: np.ndarra
     best = max(models.values(), key=lambda r: r.num_reg_images())
     (work / "bare_model").mkdir()
     best.write_binary(str(work / "bare_model"))
+    steps["map_s"] = time.perf_counter() - t - sum(steps.values())
     pycolmap.undistort_images(work / "bare_undistorted", work / "bare_model", image_dir)
-    return time.perf_counter() - t
+    steps["undistort_s"] = time.perf_counter() - t - sum(steps.values())
+    return {"wall_s": clock.wall(), "cpu_s": clock.cpu(), **steps, "registered": best.num_reg_images()}
 
 
 def _params(overrides: dict):
@@ -115,17 +136,17 @@ def _params(overrides: dict):
     return sfm.Params(**kw), kw
 
 
-def run_stage(tmp: Path, images: Path, params) -> tuple[float, list, dict]:
-    """(wall seconds, cameras, camera_set index) of the sfm stage on an image_set folder."""
+def run_stage(tmp: Path, images: Path, params) -> tuple[float, float, list, dict]:
+    """(wall seconds, process CPU seconds, cameras, camera_set index) of the sfm stage on an image_set folder."""
     import stages.sfm as sfm
     from runner.context import StageContext
     from stages.common.cameras import read_camera_set
     ctx = StageContext.for_test(tmp, inputs={"images": images, "scene": tmp}, outputs=["images", "cameras", "points", "figures"])
-    t = time.perf_counter()
+    clock = Clock()
     sfm.run(ctx, params)
-    wall = time.perf_counter() - t
+    wall, cpu = clock.wall(), clock.cpu()
     cams, _, cidx = read_camera_set(tmp / "out" / "cameras")
-    return wall, cams, cidx
+    return wall, cpu, cams, cidx
 
 
 def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_root: Path = DATA,
@@ -144,11 +165,12 @@ def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_roo
             gt = {c.id: c for c in load_cameras(root / REFERENCE[name])}
         names = [e["file"] for e in idx["images"]]
         if bare_only:
-            return {"set": name, "params": kw, "bare_pycolmap_wall_s": bare_pycolmap(tmp / "in", names, tmp / "b0", params, K)}
-        walls, bares = [], []
+            return {"set": name, "params": kw, "bare": [bare_pycolmap(tmp / "in", names, tmp / "b0", params, K)]}
+        walls, cpus, bares = [], [], []
         for r in range(repeat):
-            wall, cams, cidx = run_stage(tmp / f"s{r}", tmp / "in", params)
+            wall, cpu, cams, cidx = run_stage(tmp / f"s{r}", tmp / "in", params)
             walls.append(wall)
+            cpus.append(cpu)
             if bare:
                 bares.append(bare_pycolmap(tmp / "in", names, tmp / f"b{r}", params, K))
         st = cidx["stats"]
@@ -156,11 +178,13 @@ def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_roo
                "params": kw, "registered": len(cams), "unregistered": cidx["unregistered"],
                "tries": [(a["step"], a["registered"], a["seconds"]) for a in st["attempts"]],
                "mean_reprojection_error_px": st["mean_reprojection_error_px"], "points": st["points"],
-               "bounds": cidx["bounds"], "stage_wall_s": walls, "step_s": {k: v for k, v in st.items() if k.endswith("_s")},
+               "bounds": cidx["bounds"], "stage_wall_s": walls, "stage_cpu_s": cpus,
+               "step_s": {k: v for k, v in st.items() if k.endswith("_s")},
                **pose_summary(cams, gt)}
         if bare:
-            out["bare_pycolmap_wall_s"] = bares
-            out["time_vs_bare"] = statistics.median(walls) / statistics.median(bares)
+            out["bare_pycolmap"] = bares
+            out["time_vs_bare"] = statistics.median(walls) / statistics.median(b["wall_s"] for b in bares)
+            out["cpu_vs_bare"] = statistics.median(cpus) / statistics.median(b["cpu_s"] for b in bares)
     return out
 
 
