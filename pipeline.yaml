@@ -96,7 +96,8 @@ profiles:
                  adv_weight: 0.05, adv_start: 10000}
     sdf: {iterations: 50000, rays: 1024, n_coarse: 64, n_importance: 64, n_extra: 16, eik_points: 1024, hidden: 256,
           sdf_layers: 4, color_hidden: 256, color_layers: 3, feature_dim: 256, unet_base: 32, wavelet_stride: 1,
-          heldout_scale: 1.0, checkpoint_every: 1000, anneal_frac: 0.17, threads: 0}
-    mesh: {resolution: 512, coarse_resolution: 128}
+          fine_levels: [128, 256, 512, 1024], fine_channels: 8, warm_steps: 5000, warm_points: 65536,
+          tsdf_voxels: 512, patch_rays: 4096, heldout_scale: 1.0, checkpoint_every: 1000, threads: 0}
+    mesh: {resolution: 1024, coarse_resolution: 128}
     evaluate: {spacing_rel: 0.002, icp_points: 50000, icp_iters: 30}
     report: {render_size: 512, thumbnails: 24}

@@ -33,8 +33,8 @@ __all__ = ["Params", "run", "make_mesh", "load_sdf"]
 
 @dataclass(frozen=True)
 class Params:
-    resolution: int = 256
-    """Marching-cubes cells per axis over the bounding cube (paper 512; 1024 fits by chunking)."""
+    resolution: int = 512
+    """Marching-cubes cells per axis over the bounding cube (the sdf stage's finest plane level; 1024 fits by chunking)."""
     coarse_resolution: int = 64
     """Cells per axis of the coarse pass that finds where the surface may be."""
     chunk: int = 16

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from runner.context import StageContext, StageInputError
-from stages.common.io import read_index, write_json
+from stages.common.io import WaveletFeatures, write_json
 
 from .model import ExportedSDF, SDFNetwork
 from .params import Params
@@ -45,8 +45,7 @@ __all__ = ["Params", "run", "fit_sdf", "load_inputs", "build_wavelet_planes"]
 def run(ctx: StageContext, params: Params) -> None:
     """Unpack the context and fit."""
     fit_sdf(images=ctx.input("images"), cameras=ctx.input("cameras"), depth=ctx.input("depth"),
-            wavelet=ctx.input("wavelet"), masks=ctx.input("masks") if ctx.has_input("masks") else None,
-            inpainted=ctx.input("inpainted") if ctx.has_input("inpainted") else None,
+            wavelet=ctx.input("wavelet"), masks=ctx.optional_input("masks"), inpainted=ctx.optional_input("inpainted"),
             out_model=ctx.output("model"), out_figures=ctx.output("figures"), params=params,
             checkpoint_dir=ctx.checkpoint_dir, device=ctx.device, log=ctx.log.info, progress=ctx.progress)
 
@@ -57,24 +56,24 @@ def read_wavelet_features(wavelet: Path, single_scale: bool) -> tuple[dict[str, 
 
     With ``single_scale`` the entry's per-scale maps are used when the index carries them
     (``scales``: [{"file", "scale"}...], finest first); otherwise all-scale Z_wave (noted)."""
-    idx = read_index(wavelet)
-    sel = set(idx.get("selected") or [e["id"] for e in idx["features"]])
+    wf = WaveletFeatures.read(wavelet)
+    sel = set(wf.selected)
     out, note = {}, "multi-scale Z_wave"
-    for e in idx["features"]:
-        if e["id"] not in sel:
+    for e in wf.features:
+        if e.id not in sel:
             continue
-        f = Path(wavelet) / e["file"]
+        f = wf.folder / e.file
         if single_scale:
-            sc = e.get("scales")
+            sc = e.fields.get("scales")
             if sc:
-                f = Path(wavelet) / sc[0]["file"]
+                f = wf.folder / sc[0]["file"]
                 note = "single (finest) scale from the per-scale maps"
             else:
                 note = "single_scale_wavelet requested but the features carry no per-scale maps: used Z_wave"
         a = np.load(f).astype(np.float32)
         if a.ndim != 3:
             raise StageInputError(f"{f}: wavelet feature must be [C, h, w], got shape {a.shape}")
-        out[e["id"]] = a
+        out[e.id] = a
     return out, sorted(sel), note
 
 

@@ -1,11 +1,13 @@
 """Figures of the sdf stage: loss curves, held-out views (photo | RGB | normals | depth) with PSNR."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from stages.common.cameras import pixel_centers
+from stages.common.evaluation import psnr
 
 from .params import Params
 from .rays import RayData, camera_rays, view_pixels
@@ -38,20 +40,13 @@ def render_view(net, data: RayData, v: int, p: Params, scale: float, occ: Occupa
     K = data.K[v].clone()
     K[0] *= ws / w
     K[1] *= hs / h
-    u, vv = np.meshgrid(np.arange(ws) + 0.5, np.arange(hs) + 0.5)
-    uv = torch.tensor(np.stack([u.ravel(), vv.ravel()], 1), dtype=torch.float32)
+    uv = torch.tensor(pixel_centers(ws, hs), dtype=torch.float32)
     o, d, zc = camera_rays(K, data.cam[v], uv)
     r = render_image(net, o, d, p, occ)
     n_cam = r["normal"] @ data.cam[v, :3, :3].T
     return {"rgb": r["color"].reshape(hs, ws, 3).numpy(), "normal": n_cam.reshape(hs, ws, 3).numpy(),
             "depth": (r["depth_t"] * zc).reshape(hs, ws).numpy(),
             "opacity": r["opacity"].reshape(hs, ws).numpy(), "size": (hs, ws)}
-
-
-def psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray | None = None) -> float:
-    err = (a - b) ** 2
-    mse = float(err[m].mean()) if m is not None and m.any() else float(err.mean())
-    return -10 * math.log10(max(mse, 1e-10))
 
 
 def heldout_figures(net, data: RayData, p: Params, occ: OccupancyGrid | None, out: Path) -> tuple[dict, list[dict]]:
@@ -76,7 +71,7 @@ def heldout_figures(net, data: RayData, p: Params, occ: OccupancyGrid | None, ou
         m = None
         if data.mask is not None:
             m = cv2.resize(data.mask[sel].reshape(h, w).numpy(), (ws, hs), interpolation=cv2.INTER_NEAREST) > 0.5
-        val = psnr(np.clip(r["rgb"], 0, 1), photo, m)
+        val = psnr(photo, np.clip(r["rgb"], 0, 1), m)
         res["psnr"][data.ids[v]] = round(val, 3)
         rows.append((data.ids[v], photo, r, val, m))
     res["mean_psnr"] = round(float(np.mean(list(res["psnr"].values()))), 3)

@@ -128,8 +128,12 @@ def sample_gray(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return out.reshape(uv.shape[:-1])
 
 
-def ncc(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
-    """Normalised cross-correlation of patches a, b [..., P] -> [...] in [-1, 1]."""
+MIN_PATCH_VAR = 1e-5   # per-pixel grey variance below which a reference patch is textureless (8-bit noise ~1e-6)
+
+
+def ncc(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+    """Normalised cross-correlation of patches a, b [..., P] -> [...] in [-1, 1]. ``eps`` only guards
+    the division: a larger one (1e-4 here before) halves the score of low-contrast patches."""
     a = a - a.mean(-1, keepdim=True)
     b = b - b.mean(-1, keepdim=True)
     return (a * b).sum(-1) / torch.sqrt((a * a).sum(-1) * (b * b).sum(-1) + eps)
@@ -159,4 +163,7 @@ def patch_ncc_loss(uv_ref: torch.Tensor, q: torch.Tensor, n: torch.Tensor, ref: 
         scores.append(torch.where(inb, sc, torch.full_like(sc, -1.0)))
     sc = torch.stack(scores, -1)                                                       # [B, S]
     best = sc.topk(min(top, sc.shape[1]), -1).values
-    return (1.0 - best).mean()
+    textured = ref_patch.var(-1) > MIN_PATCH_VAR                                       # NCC is noise elsewhere
+    if not bool(textured.any()):
+        return sc.new_zeros(())
+    return (1.0 - best[textured]).mean()

@@ -22,7 +22,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .params import Params
-from .planes import FineLevels, lookup, sample_planes
+from .planes import FineLevels, sample_planes
 
 
 def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -35,8 +35,10 @@ def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
 
 
 def softplus100(x: torch.Tensor) -> torch.Tensor:
-    """softplus(100 x) / 100 with 100 x clamped at -30: no denormal tail (it made steps 2x slower here)."""
-    return F.softplus(torch.clamp(x, min=-0.3), beta=100.0)
+    """A sharp smooth ReLU, x sigmoid(100 x) (SiLU at slope 100: the shape of softplus(100 x) / 100,
+    at half its cost here; ``F.softplus(beta=100)`` is ~4x slower than SiLU on this CPU), with x
+    clamped at -0.3 so the tail never reaches denormals (they made steps 2x slower)."""
+    return F.silu(torch.clamp(x, min=-0.3) * 100.0) * 0.01
 
 
 class _Block(nn.Module):
@@ -153,7 +155,7 @@ class SDFNetwork(nn.Module):
             self.unet = None
             self.register_buffer("wavelet_planes", torch.zeros(3, 0, 1, 1))
             mask = torch.zeros(0)
-        self.fine = FineLevels(p.fine, p.fine_channels)
+        self.fine = FineLevels(p.fine, p.fine_channels, p.fine_combine == "product")
         self.register_buffer("level_weights", torch.ones(len(p.fine)))      # coarse-to-fine, set by the loop
         mask = torch.cat([mask, torch.ones(self.fine.out_dim)])
         feat_in = int(mask.numel())
@@ -174,11 +176,10 @@ class SDFNetwork(nn.Module):
         return fz
 
     def features(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
-        """x [N, 3] -> [N, 3 (C + Cw) + 3 C_fine L] (the coarse lookup by gathers, as the fine ones)."""
+        """x [N, 3] -> [N, 3 (C + Cw) + 3 C_fine L]."""
         parts = []
         if fused is not None:
-            r = fused.shape[-1]
-            parts.append(lookup(fused.permute(0, 2, 3, 1).reshape(3 * r * r, -1), r, x))
+            parts.append(sample_planes(fused, x))
         if self.fine.levels:
             parts.append(self.fine(x, self.level_weights))
         return torch.cat(parts, -1) if parts else x.new_zeros(x.shape[0], 0)
@@ -230,15 +231,23 @@ class ExportedSDF(nn.Module):
             fused = net.fused_planes()
         self.has_planes = fused is not None
         self.register_buffer("fused", fused.detach().clone() if fused is not None else torch.zeros(3, 1, 1, 1))
-        w = net.level_weights.detach()
-        self.fine = nn.ModuleList([_FrozenPlanes(pl * w[i]) for i, pl in enumerate(net.fine.planes())])
+        self.fine = nn.ModuleList([_FrozenPlanes(pl) for pl in net.fine.level_planes()])
+        self.register_buffer("level_weights", net.level_weights.detach().clone())
+        self.product = net.fine.product
+        self.channels = net.fine.channels
         self.decoder = net.sdf
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         feats = []
         if self.has_planes:
             feats.append(sample_planes(self.fused, x))
+        i = 0
         for lvl in self.fine:
-            feats.append(sample_planes(lvl.planes, x))
+            f = sample_planes(lvl.planes, x)
+            if self.product:
+                f3 = f.view(x.shape[0], 3, self.channels)
+                f = f3[:, 0] * f3[:, 1] * f3[:, 2] - 1.0
+            feats.append(f * self.level_weights[i])
+            i += 1
         feat = torch.cat(feats, -1) if len(feats) > 0 else x.new_zeros(x.shape[0], 0)
         return self.decoder(x, feat)[:, 0]

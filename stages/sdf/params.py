@@ -4,12 +4,13 @@ profile; pipeline.yaml's ``paper`` profile gives the paper's sizes."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True)
 class Params:
     # -- budget and batch -------------------------------------------------------------------------
-    iterations: int = 1200
+    iterations: int = 600
     """Volume-rendering steps after the warm start (the lr schedule is laid over them)."""
     rays: int = 512
     """Rays per step (a quarter from background pixels inside the sphere when masks exist)."""
@@ -43,10 +44,12 @@ class Params:
     """lambda_depth (Eq. 9), confidence-weighted MSE of z-depth in unit-frame units."""
     w_mask: float = 0.1
     """Weight of the mask BCE (only with masks)."""
-    w_patch: float = 0.0
-    """Weight of the SparseNeuS patch NCC loss (0 = off)."""
+    w_patch: float = 0.5
+    """Weight of the SparseNeuS patch NCC loss (0 = off): the multi-view photo-consistency that moves the surface past the fused depth."""
     patch_size: int = 5
     """k of the k x k patches of the patch loss."""
+    patch_rays: int = 1024
+    """Foreground rays per step for the patch loss, a batch of their own: their surface points come from gradient-free samples and one Newton step, so each costs one SDF evaluation with gradients."""
     # -- representation -----------------------------------------------------------------------------
     plane_res: int = 64
     """Resolution R of the paper's triplane (3 x R x R x C), the level fused with the wavelet planes by the U-Net."""
@@ -56,6 +59,8 @@ class Params:
     """Resolutions of the fine plane levels beside the triplane (empty = the paper's triplane only)."""
     fine_channels: int = 4
     """Channels per plane of each fine level."""
+    fine_combine: Literal["concat", "product"] = "concat"
+    """How a fine level's three plane features meet: concatenated, or multiplied channel by channel (K-Planes)."""
     unet_base: int = 12
     """Channels of the U-Net's first level (x2 per level, capped at x4)."""
     hidden: int = 64
@@ -79,7 +84,7 @@ class Params:
     # -- geometric warm start -----------------------------------------------------------------------
     warm_start: bool = True
     """Fit the SDF to a TSDF fused from the confident depth maps before volume rendering."""
-    warm_steps: int = 400
+    warm_steps: int = 1000
     """Steps of the warm-start regression."""
     warm_points: int = 16384
     """Points per warm-start step (near the fused surface, in free space and inside the visual hull)."""
@@ -115,6 +120,8 @@ class Params:
     """Seed of the init and of every random draw of the loop."""
     checkpoint_every: int = 100
     """Steps between checkpoints."""
+    normal_grad: bool = False
+    """Let the losses reach the geometry through the normals at every ray sample too (NeuS cosine, colour head): second derivatives everywhere, ~3x the cost of a step; off, the Eikonal points carry them."""
     bf16: bool = False
     """Run the SDF and colour MLPs under bfloat16 autocast (CPU AMX / CUDA); sums and the NeuS alpha stay fp32."""
     threads: int = 1

@@ -2,9 +2,9 @@
 
 Cell layout everywhere (``grid_sample`` with ``align_corners=False`` and border padding): plane k of
 resolution R covers [-1, 1]^2 of its two axes (xy, xz, yz; the first named axis is the width), cell
-i spans [-1 + 2i/R, -1 + 2(i+1)/R] and its value sits at the cell centre. ``lookup`` (gathers, used in
-training because its second derivative is cheap) and ``sample_planes`` (``grid_sample``, used by the
-TorchScript export and gradient-free passes) compute the same function.
+i spans [-1 + 2i/R, -1 + 2(i+1)/R] and its value sits at the cell centre. ``sample_planes`` is the
+one lookup (training, export, gradient-free passes); ``grid_sample``'s kernels, double backward
+included, measured 1.6-2x faster here than the same bilinear rule written as gathers.
 """
 from __future__ import annotations
 
@@ -26,28 +26,6 @@ def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     f = F.grid_sample(planes, plane_coords(x)[:, None], mode="bilinear", padding_mode="border",
                       align_corners=False)                                   # [3, C, 1, N]
     return f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], -1)
-
-
-def lookup(table: torch.Tensor, res: int, x: torch.Tensor) -> torch.Tensor:
-    """The same bilinear lookup as ``sample_planes`` on a table [3 R R, C] (plane k, row v, column u at
-    k R^2 + v R + u). x [N, 3] -> [N, 3C]. Differentiable in x and table, twice (Eikonal), and its
-    double backward costs a few gathers instead of ``grid_sample``'s generic second derivative."""
-    s = ((plane_coords(x).transpose(0, 1) + 1) * (0.5 * res) - 0.5).clamp(0, res - 1)   # [N, 3, 2]
-    i0 = torch.floor(s.detach()).clamp(max=res - 2)
-    frac = s - i0
-    i0 = i0.long()
-    base = torch.arange(3, device=x.device).view(1, 3) * (res * res) + i0[..., 1] * res + i0[..., 0]
-    idx = torch.stack([base, base + 1, base + res, base + res + 1], -1).reshape(-1)
-    g = table.index_select(0, idx).view(x.shape[0], 3, 4, -1)                # [N, 3, 4, C]
-    fu, fv = frac[..., 0:1], frac[..., 1:2]
-    top = g[:, :, 0] + fu * (g[:, :, 1] - g[:, :, 0])
-    bot = g[:, :, 2] + fu * (g[:, :, 3] - g[:, :, 2])
-    return (top + fv * (bot - top)).reshape(x.shape[0], -1)
-
-
-def table_to_planes(table: torch.Tensor, res: int) -> torch.Tensor:
-    """[3 R R, C] -> [3, C, R, R] (the layout ``sample_planes`` reads)."""
-    return table.reshape(3, res, res, -1).permute(0, 3, 1, 2).contiguous()
 
 
 def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, res: int,
@@ -83,30 +61,36 @@ def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tenso
 class FineLevels(nn.Module):
     """Multi-resolution learnable planes (K-Planes' multiscale planes) beside the paper's triplane.
 
-    Level l is a table [3 R_l^2, C] read by ``lookup``; its features are scaled by a coarse-to-fine
-    weight in [0, 1] (Neuralangelo's progressive levels: a level starts contributing when its weight
-    leaves 0). Features start near zero, so an untrained level changes nothing.
+    Level l is a [3, C, R_l, R_l] parameter read by ``sample_planes``; its features are scaled by a
+    coarse-to-fine weight in [0, 1] (Neuralangelo's progressive levels: a level starts contributing
+    when its weight leaves 0). Features start near zero, so an untrained level changes nothing.
     """
 
-    def __init__(self, levels: tuple[int, ...], channels: int):
+    def __init__(self, levels: tuple[int, ...], channels: int, product: bool = False):
         super().__init__()
         self.levels = tuple(int(r) for r in levels)
         self.channels = channels
-        self.tables = nn.ParameterList([nn.Parameter(torch.empty(3 * r * r, channels).uniform_(-1e-4, 1e-4))
+        self.product = product
+        base = 1.0 if product else 0.0
+        self.planes = nn.ParameterList([nn.Parameter(torch.empty(3, channels, r, r).uniform_(base - 1e-4, base + 1e-4))
                                         for r in self.levels])
 
     @property
     def out_dim(self) -> int:
-        return 3 * self.channels * len(self.levels)
+        return (1 if self.product else 3) * self.channels * len(self.levels)
 
     def forward(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
-        """x [N, 3] -> [N, 3 C L]; weights [L] (None = all 1)."""
+        """x [N, 3] -> [N, L 3 C] (level-major, then plane), or [N, L C] with ``product`` (K-Planes'
+        Hadamard product of the three planes, minus 1 so an untrained level reads ~0); weights [L]."""
         out = []
-        for i, (t, r) in enumerate(zip(self.tables, self.levels)):
-            f = lookup(t, r, x)
-            out.append(f if weights is None else f * weights[i])
+        for i, pl in enumerate(self.planes):
+            f = sample_planes(pl, x)
+            if self.product:
+                f3 = f.view(x.shape[0], 3, self.channels)
+                f = f3[:, 0] * f3[:, 1] * f3[:, 2] - 1.0
+            out.append(f if weights is None else f * weights[i].to(f.dtype))
         return torch.cat(out, -1) if out else x.new_zeros(x.shape[0], 0)
 
-    def planes(self) -> list[torch.Tensor]:
-        """The levels as [3, C, R, R] planes (for the export)."""
-        return [table_to_planes(t.detach(), r) for t, r in zip(self.tables, self.levels)]
+    def level_planes(self) -> list[torch.Tensor]:
+        """The levels as detached [3, C, R, R] tensors (for the export)."""
+        return [pl.detach() for pl in self.planes]

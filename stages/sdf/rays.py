@@ -13,8 +13,9 @@ import numpy as np
 import torch
 
 from runner.context import StageInputError
-from stages.common.cameras import cam_from_unit, read_camera_set
-from stages.common.io import read_exr, read_index, read_mask, read_rgb
+from stages.common.cameras import cam_from_unit, pixel_centers, read_camera_set
+from stages.common.evaluation import heldout_views
+from stages.common.io import DepthSet, Entry, ImageSet, MaskSet, read_exr, read_mask, read_rgb
 
 
 @dataclass
@@ -63,11 +64,6 @@ def rays_for(data: RayData, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     return camera_rays(data.K[v], data.cam[v], data.uv[idx])
 
 
-def heldout_views(n: int, every: int) -> list[int]:
-    """Held-out view indices: i % every == every // 2 (none when every <= 0)."""
-    return [i for i in range(n) if every > 0 and i % every == every // 2]
-
-
 def _resized(a: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     if a.shape[:2] == hw:
         return a
@@ -75,24 +71,26 @@ def _resized(a: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(a, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST)
 
 
-def _view_mask(masks: Path, mask_files: dict, distractor_files: dict, vid: str, hw: tuple[int, int]) -> np.ndarray:
+def _view_mask(masks: MaskSet, vid: str, hw: tuple[int, int]) -> np.ndarray:
     """[H*W] float: 1 foreground, 0 background, -1 distractor pixels outside the foreground."""
-    if vid not in mask_files:
-        raise StageInputError(f"{masks}/index.json: no mask for image {vid}")
-    mv = (_resized(read_mask(mask_files[vid]), hw).reshape(-1) > 127).astype(np.float32)
-    if vid in distractor_files:
-        dm = _resized(read_mask(distractor_files[vid]), hw).reshape(-1) > 127
+    files, distractors = masks.files(), masks.files(distractors=True)
+    if vid not in files:
+        raise StageInputError(f"{masks.folder}/index.json: no mask for image {vid}")
+    mv = (_resized(read_mask(files[vid]), hw).reshape(-1) > 127).astype(np.float32)
+    if vid in distractors:
+        dm = _resized(read_mask(distractors[vid]), hw).reshape(-1) > 127
         mv[dm & (mv < 0.5)] = -1.0
     return mv
 
 
-def _view_depth(depth: Path, entry: dict | None, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _view_depth(depth: DepthSet, entry: Entry | None, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """[H*W] z-depth (0 = unknown) and confidence in [0, 1] of one view's depth_set entry."""
     n = hw[0] * hw[1]
     if entry is None:
         return np.zeros(n, np.float32), np.zeros(n, np.float32)
-    z = read_exr(Path(depth) / entry["depth"])
-    cf = read_exr(Path(depth) / entry["confidence"]) if entry.get("confidence") else np.ones_like(z)
+    z = read_exr(depth.depth_path(entry))
+    cpath = depth.confidence_path(entry)
+    cf = read_exr(cpath) if cpath else np.ones_like(z)
     z = np.nan_to_num(_resized(z, hw), nan=0.0, posinf=0.0, neginf=0.0)
     cf = np.clip(np.nan_to_num(_resized(cf, hw)), 0, 1)
     return np.where(z > 0, z, 0).reshape(-1).astype(np.float32), cf.reshape(-1).astype(np.float32)
@@ -103,41 +101,40 @@ def load_inputs(images: Path, cameras: Path, depth: Path | None, masks: Path | N
     """Read the artifacts into flat per-pixel tensors in the unit frame -> (RayData, world_from_unit)."""
     cams, world_from_unit, _ = read_camera_set(cameras)
     cam_by_id = {c.id: c for c in cams}
-    entries = [e for e in read_index(images)["images"] if e["id"] in cam_by_id]
+    imgs = ImageSet.read(images)
+    entries = [e for e in imgs.images if e.id in cam_by_id]
     if not entries:
         raise StageInputError(f"{images}/index.json: no image has a camera in {cameras}; run sfm first")
-    paint = {e["id"]: Path(inpainted) / e["file"] for e in read_index(inpainted)["images"]} if inpainted else {}
-    mask_idx = read_index(masks) if masks else {}
-    mask_files = {e["id"]: Path(masks) / e["file"] for e in mask_idx.get("masks", [])}
-    # distractor pixels (255) hide the object: they are neither foreground nor background (mask -1)
-    distractor_files = {e["id"]: Path(masks) / e["file"] for e in mask_idx.get("distractors") or []}
-    dep = {e["id"]: e for e in read_index(depth)["depths"]} if depth else {}
+    painted = ImageSet.read(inpainted) if inpainted else None
+    paint = {e.id: painted.path(e) for e in painted.images} if painted else {}
+    mset = MaskSet.read(masks) if masks else None
+    dset = DepthSet.read(depth) if depth else None
+    dep = {e.id: e for e in dset.depths} if dset else {}
     K, C, uvs, rgbs, ms, ds, cs, sizes, offsets = [], [], [], [], [], [], [], [], [0]
     for e in entries:
-        cam = cam_by_id[e["id"]]
-        im = read_rgb(paint.get(e["id"], Path(images) / e["file"]))
+        cam = cam_by_id[e.id]
+        im = read_rgb(paint.get(e.id, imgs.path(e)))
         h, w = im.shape[:2]
         if (w, h) != (cam.width, cam.height):
-            raise StageInputError(f"{images}/{e['file']}: image is {w}x{h} but camera {e['id']} is "
+            raise StageInputError(f"{imgs.path(e)}: image is {w}x{h} but camera {e.id} is "
                                   f"{cam.width}x{cam.height}; use sfm's undistorted images")
         sizes.append((h, w))
         offsets.append(offsets[-1] + h * w)
         K.append(cam.K)
         C.append(cam_from_unit(cam.cam_from_world, world_from_unit))
-        u, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        uvs.append(np.stack([u.ravel(), vv.ravel()], 1))
+        uvs.append(pixel_centers(w, h))
         rgbs.append(im.reshape(-1, 3).astype(np.float32) / 255.0)
-        if masks is not None:
-            ms.append(_view_mask(masks, mask_files, distractor_files, e["id"], (h, w)))
-        if depth is not None:
-            z, cf = _view_depth(depth, dep.get(e["id"]), (h, w))
+        if mset is not None:
+            ms.append(_view_mask(mset, e.id, (h, w)))
+        if dset is not None:
+            z, cf = _view_depth(dset, dep.get(e.id), (h, w))
             ds.append(z)
             cs.append(cf)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(np.concatenate(a)))  # noqa: E731
     n = len(entries)
     ho = heldout_views(n, holdout_every)
     view = torch.cat([torch.full((offsets[i + 1] - offsets[i],), i, dtype=torch.long) for i in range(n)])
-    data = RayData(ids=[e["id"] for e in entries], sizes=sizes, offsets=offsets,
+    data = RayData(ids=[e.id for e in entries], sizes=sizes, offsets=offsets,
                    K=torch.tensor(np.stack(K), dtype=torch.float32), cam=torch.tensor(np.stack(C), dtype=torch.float32),
                    view=view, uv=t(uvs).float(), rgb=t(rgbs).float(), mask=t(ms).float() if ms else None,
                    depth=t(ds).float() if ds else None, conf=t(cs).float() if cs else None,

@@ -30,8 +30,9 @@ class RenderOut:
     opacity: torch.Tensor        # [N]
     depth_t: torch.Tensor        # [N] ray distance, opacity-normalised
     normal: torch.Tensor         # [N, 3] weighted, unit frame (not normalised)
-    grad: torch.Tensor           # [M, 3] SDF gradients at the samples, then at the extra points
-    inside: torch.Tensor         # [M] bool: inside the bounding sphere
+    grad: torch.Tensor           # [N S, 3] SDF gradients at the samples (detached unless Params.normal_grad)
+    eik_grad: torch.Tensor       # [K, 3] SDF gradients (second-order graph) at the Eikonal points
+    eik_inside: torch.Tensor     # [K] bool: Eikonal point inside the bounding sphere
     weights: torch.Tensor        # [N, S]
     t: torch.Tensor              # [N, S] sample mid-points
     sdf: torch.Tensor            # [N, S]
@@ -54,13 +55,26 @@ class OccupancyGrid:
         return torch.stack([xx, yy, zz], -1).reshape(-1, 3)
 
     @torch.no_grad()
-    def refresh(self, sdf_fn, band: float, chunk: int = 1 << 17) -> float:
-        """Re-mark from sdf_fn(x [N, 3]) -> [N]; returns the occupied share."""
+    def refresh(self, sdf_fn, band: float, gen: torch.Generator | None = None, chunk: int = 1 << 17,
+                recheck: float = 1 / 16) -> float:
+        """Re-mark from sdf_fn(x [N, 3]) -> [N]; returns the occupied share. Only cells within two of an
+        occupied cell, and a random ``recheck`` share of the others, are evaluated (all of them while
+        the grid is still all occupied, as it starts)."""
         x = self.centres()
-        f = torch.cat([sdf_fn(x[i:i + chunk]).float() for i in range(0, x.shape[0], chunk)])
+        occ = self.occ
+        if bool(occ.all()):
+            cand = torch.ones_like(occ)
+        else:
+            near = F.max_pool3d(occ[None, None].float(), 5, stride=1, padding=2)[0, 0] > 0
+            cand = near | (torch.rand(occ.shape, generator=gen) < recheck)
+        idx = torch.nonzero(cand.reshape(-1)).squeeze(1)
+        f = torch.cat([sdf_fn(x[idx[i:i + chunk]]).float() for i in range(0, idx.numel(), chunk)])
         half_diag = 3 ** 0.5 / self.res
-        self.occ = (f.abs() < band + half_diag).reshape(self.res, self.res, self.res) & \
-            (x.norm(dim=-1) < RADIUS + half_diag).reshape(self.res, self.res, self.res)
+        hit = (f.abs() < band + half_diag) & (x[idx].norm(dim=-1) < RADIUS + half_diag)
+        new = torch.zeros(occ.numel(), dtype=torch.bool)
+        new[idx[hit]] = True
+        self.occ = new.reshape(occ.shape)
+        self.evaluated = int(idx.numel())
         return float(self.occ.float().mean())
 
     def query(self, x: torch.Tensor) -> torch.Tensor:
@@ -164,21 +178,24 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
         tm = t + 0.5 * dists                                                          # mid-points
     # 2) fine, with gradients
     pts = (o[:, None] + d[:, None] * tm[..., None]).reshape(-1, 3)
-    pts_all = torch.cat([pts, extra_points], 0) if extra_points is not None else pts
+    second = need_graph and p.normal_grad
     with torch.enable_grad():
-        pts_all = pts_all.detach().requires_grad_(True)
+        x = pts.detach().requires_grad_(True)
         with amp:
-            out = net.sdf_and_feature(fused, pts_all)
+            out = net.sdf_and_feature(fused, x)
         out = out.float()                                     # fp32 for the sigmoid differences
-        sdf_all = out[:, 0]
-        grad_all = torch.autograd.grad(sdf_all, pts_all, torch.ones_like(sdf_all), create_graph=need_graph)[0].float()
-    m = pts.shape[0]
-    sdf = sdf_all[:m].reshape(n, -1)
-    grad = grad_all[:m]
+        sdf_flat = out[:, 0]
+        grad = torch.autograd.grad(sdf_flat, x, torch.ones_like(sdf_flat), create_graph=second,
+                                   retain_graph=need_graph)[0].float()
+        eik_grad, eik_inside = eikonal_gradients(net, fused, pts, grad if second else None, extra_points, gen,
+                                                 need_graph, amp)
+    if not second:
+        grad = grad.detach()
+    sdf = sdf_flat.reshape(n, -1)
     dirs = d[:, None].expand(n, tm.shape[1], 3).reshape(-1, 3)
     normal = F.normalize(grad, dim=-1)
     with amp:
-        rgb = net.color(pts_all[:m], dirs, normal, out[:m, 1:])
+        rgb = net.color(pts, dirs, normal, out[:, 1:])
     rgb = rgb.float().reshape(n, -1, 3)
     true_cos = (dirs * grad).sum(-1).reshape(n, -1)
     iter_cos = -(F.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal) + F.relu(-true_cos) * cos_anneal)
@@ -188,11 +205,62 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
     color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * torch.sigmoid(net.bg_color)
     depth_t = (w * tm).sum(-1) / opacity.clamp_min(1e-4)
     nrm = (w[..., None] * normal.reshape(n, -1, 3)).sum(1)
-    inside = pts_all.detach().norm(dim=-1) < RADIUS
-    if extra_points is not None:
-        inside[m:] = True
-    return RenderOut(color=color, opacity=opacity, depth_t=depth_t, normal=nrm, grad=grad_all, inside=inside,
-                     weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit)
+    return RenderOut(color=color, opacity=opacity, depth_t=depth_t, normal=nrm, grad=grad, eik_grad=eik_grad,
+                     eik_inside=eik_inside, weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit)
+
+
+def eikonal_gradients(net, fused, pts: torch.Tensor, sample_grad: torch.Tensor | None,
+                      extra_points: torch.Tensor | None, gen: torch.Generator | None, need_graph: bool,
+                      amp) -> tuple[torch.Tensor, torch.Tensor]:
+    """SDF gradients with a second-order graph at the Eikonal points -> (grad [K, 3], inside [K]).
+
+    With ``sample_grad`` (the ray samples' own second-order gradients) the points are every ray sample
+    plus ``extra_points``; without, ``extra_points`` and as many ray samples drawn at random."""
+    if extra_points is None:
+        g = sample_grad if sample_grad is not None else pts.new_zeros(0, 3)
+        return g, pts.norm(dim=-1)[:g.shape[0]] < RADIUS
+    k = extra_points.shape[0]
+    picked = pts if sample_grad is not None else \
+        pts[torch.randint(0, pts.shape[0], (min(k, pts.shape[0]),), generator=gen).to(pts.device)]
+    xs = extra_points if sample_grad is not None else torch.cat([extra_points, picked], 0)
+    xs = xs.detach().requires_grad_(True)
+    with amp:
+        f = net.sdf_only(fused, xs)
+    f = f.float()
+    g = torch.autograd.grad(f, xs, torch.ones_like(f), create_graph=need_graph)[0].float()
+    inside = torch.cat([torch.ones(k, dtype=torch.bool, device=pts.device),
+                        xs[k:].detach().norm(dim=-1) < RADIUS])
+    if sample_grad is not None:
+        g = torch.cat([g, sample_grad], 0)
+        inside = torch.cat([torch.ones(k, dtype=torch.bool, device=pts.device), pts.norm(dim=-1) < RADIUS])
+    return g, inside
+
+
+def surface_points(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tensor, p: Params,
+                   occ: OccupancyGrid | None, gen: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where rays o, d [B, 3] first enter the surface, differentiably (IDR-style): the first sign change
+    of gradient-free samples, linearly interpolated, then one Newton step t = t0 - f(q0) / (d . grad f(q0))
+    whose f carries the graph. Returns t [B] (ray distance), unit normals [B, 3] (detached) and a mask
+    [B] of rays that found a front-facing crossing."""
+    near, far, hit = near_far_sphere(o, d, RADIUS)
+    with torch.no_grad():
+        ts = coarse_samples(o, d, near, far, p.n_coarse, occ, gen, False)
+        f = net.sdf_only(fused.detach() if fused is not None else None, (o[:, None] + d[:, None] * ts[..., None]).reshape(-1, 3))
+        f = f.float().reshape(ts.shape)
+        change = (f[:, :-1] > 0) & (f[:, 1:] <= 0)
+        ok = change.any(-1) & hit
+        k = change.float().argmax(-1, keepdim=True)
+        fa, fb = f.gather(1, k)[:, 0], f.gather(1, k + 1)[:, 0]
+        ta, tb = ts.gather(1, k)[:, 0], ts.gather(1, k + 1)[:, 0]
+        t0 = ta + (tb - ta) * fa / (fa - fb).clamp_min(1e-9)
+    with torch.enable_grad():
+        x = (o + d * t0[:, None]).detach().requires_grad_(True)
+        fx = net.sdf_only(fused, x).float()
+        g = torch.autograd.grad(fx, x, torch.ones_like(fx), retain_graph=True)[0].float().detach()
+    cos = (g * d).sum(-1)
+    ok = ok & (cos < -0.05)
+    t = t0 - fx / torch.where(ok, cos, torch.full_like(cos, -1.0))
+    return t, F.normalize(g, dim=-1), ok
 
 
 def render_image(net, o: torch.Tensor, d: torch.Tensor, p: Params, occ: OccupancyGrid | None = None,

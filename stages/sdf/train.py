@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,15 +20,19 @@ from typing import Callable
 
 import torch
 
+from runner.files import atomic_write
+
 from . import losses as L
+from stages.common.evaluation import psnr
+
 from .model import SDFNetwork
 from .params import Params
 from .rays import RayData, rays_for
-from .render import RADIUS, OccupancyGrid, render_rays
+from .render import RADIUS, OccupancyGrid, render_rays, surface_points
 from .warmstart import TSDFVolume, warm_loss, warm_targets
 
 OCC_RES = 128                    # occupancy grid cells per axis
-OCC_EVERY = 50                   # steps between occupancy refreshes
+OCC_EVERY = 100                  # steps between occupancy refreshes
 BG_FRACTION = 0.25               # share of rays drawn from background pixels when masks exist
 
 
@@ -81,9 +84,8 @@ def config_digest(obj: dict) -> str:
 
 
 def save_checkpoint(path: Path, st: TrainState) -> None:
-    tmp = Path(str(path) + ".tmp")
-    torch.save(st.__dict__, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path, "wb") as f:
+        torch.save(st.__dict__, f)
 
 
 def load_checkpoint(path: Path) -> TrainState | None:
@@ -106,17 +108,22 @@ def snapshot(st: TrainState, net: SDFNetwork, opt: torch.optim.Optimizer, gen: t
 # -- one step of each phase -----------------------------------------------------------------------
 def warm_step(net: SDFNetwork, vol: TSDFVolume, p: Params, gen: torch.Generator, dev: torch.device,
               bf16: bool) -> dict[str, torch.Tensor]:
-    """Loss terms of one warm-start step: TSDF regression (+ hinge) and Eikonal on a subset."""
-    x, target = warm_targets(vol, p.warm_points, gen)
-    x, target = x.to(dev), target.to(dev)
-    ne = min(p.eik_points * 4, x.shape[0]) if p.w_eikonal > 0 and not p.no_eikonal else 0
-    xe = x[:ne].clone().requires_grad_(True)
+    """Loss terms of one warm-start step: TSDF regression (+ hinge), and the Eikonal term on points
+    near the surface and in the whole ball (beyond the truncation only the Eikonal term shapes f)."""
+    x, target, fused_target = warm_targets(vol, p.warm_points, gen)
+    x, target, fused_target = x.to(dev), target.to(dev), fused_target.to(dev)
+    n = x.shape[0]
+    ne = min(p.eik_points * 2, n // 2) if p.w_eikonal > 0 and not p.no_eikonal else 0
+    order = torch.cat([torch.arange(ne), torch.arange(n - ne, n), torch.arange(ne, n - ne)]).to(dev)
+    x, target, fused_target = x[order], target[order], fused_target[order]   # Eikonal points first
+    xe = x[:2 * ne].clone().requires_grad_(True)
     with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
         fused = net.fused_planes()
-        f = net.sdf_only(fused, torch.cat([xe, x[ne:]], 0)).float()
-    terms = {"tsdf": warm_loss(f, target, vol.trunc)}
+        fe = net.sdf_only(fused, xe).float()            # separate calls: only these get a second-order graph
+        f = torch.cat([fe, net.sdf_only(fused, x[2 * ne:]).float()])
+    terms = {"tsdf": warm_loss(f, target, fused_target, vol.trunc)}
     if ne:
-        g = torch.autograd.grad(f[:ne], xe, torch.ones_like(f[:ne]), create_graph=True)[0]
+        g = torch.autograd.grad(fe, xe, torch.ones_like(fe), create_graph=True)[0]
         terms["eikonal"] = L.eikonal(g.float())
     return terms
 
@@ -140,15 +147,26 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
     if data.mask is not None and p.w_mask > 0:
         terms["mask"] = (L.mask_l1 if p.no_ce else L.mask_bce)(r.opacity, data.mask[idx].to(dev))
     if p.w_eikonal > 0 and not p.no_eikonal:
-        terms["eikonal"] = L.eikonal(r.grad, r.inside)
+        terms["eikonal"] = L.eikonal(r.eik_grad, r.eik_inside)
     if data.depth is not None and p.w_depth > 0 and not p.no_depth:
         cf = data.conf[idx].to(dev) if data.conf is not None else torch.ones(idx.shape[0], device=dev)
         terms["depth"] = L.depth_mse((r.depth_t * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg])
     if p.w_patch > 0:
-        terms["patch"] = L.patch_term(r.depth_t[fg], r.normal[fg], idx[fg], o[fg], d[fg], data, patch, p.patch_size)
-    with torch.no_grad():
-        psnr = -10 * math.log10(max(float(((r.color[fg] - rgb[fg]) ** 2).mean()), 1e-10))
-    return terms, psnr, r.inv_s.detach()
+        terms["patch"] = patch_loss(net, fused, data, p, gen, dev, occ, patch)
+    return terms, psnr(rgb[fg].numpy(), r.color[fg].detach().float().cpu().numpy()), r.inv_s.detach()
+
+
+def patch_loss(net: SDFNetwork, fused: torch.Tensor | None, data: RayData, p: Params, gen: torch.Generator,
+               dev: torch.device, occ: OccupancyGrid, views: L.PatchViews) -> torch.Tensor:
+    """SparseNeuS patch NCC on a batch of ``patch_rays`` foreground rays of its own, at the surface
+    points ``surface_points`` finds (one SDF evaluation with gradients per ray)."""
+    idx = data.fg_pool[torch.randint(0, data.fg_pool.numel(), (p.patch_rays,), generator=gen)]
+    o, d, _ = (a.to(dev) for a in rays_for(data, idx))
+    t, n, ok = surface_points(net, fused, o, d, p, occ, gen)
+    if not bool(ok.any()):
+        return t.sum() * 0.0
+    k = ok.nonzero().squeeze(1)
+    return L.patch_term(t[k], n[k], idx[k.cpu()], o[k], d[k], data, views, p.patch_size, max_rays=k.numel())
 
 
 def weighted(terms: dict[str, torch.Tensor], p: Params) -> torch.Tensor:
@@ -158,10 +176,10 @@ def weighted(terms: dict[str, torch.Tensor], p: Params) -> torch.Tensor:
 
 
 @torch.no_grad()
-def refresh_occupancy(net: SDFNetwork, occ: OccupancyGrid, dev: torch.device) -> float:
+def refresh_occupancy(net: SDFNetwork, occ: OccupancyGrid, dev: torch.device, gen: torch.Generator) -> float:
     """Re-mark the occupancy grid from the current SDF, with a band that narrows as s grows."""
     fused = net.fused_planes()
-    return occ.refresh(lambda x: net.sdf_only(fused, x.to(dev)).cpu(), max(8.0 / float(net.inv_s()), 0.01))
+    return occ.refresh(lambda x: net.sdf_only(fused, x.to(dev)).cpu(), max(8.0 / float(net.inv_s()), 0.01), gen)
 
 
 # -- the loop -------------------------------------------------------------------------------------
@@ -200,7 +218,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             with torch.no_grad():
                 net.variance.fill_(math.log(p.warm_inv_s) / 10.0)
         if step >= warm and (step - warm) % OCC_EVERY == 0:
-            refresh_occupancy(net, occ, dev)
+            refresh_occupancy(net, occ, dev, gen)
         if step < warm:
             terms, psnr, s = warm_step(net, vol, p, gen, dev, p.bf16), float("nan"), net.inv_s().detach()
         else:

@@ -29,7 +29,9 @@ from .rays import RayData, view_pixels
 class TSDFVolume:
     """A fused volume over [-1, 1]^3 with voxel centres at -1 + (i + 0.5) * voxel, indexed [z, y, x]."""
     values: torch.Tensor          # [R, R, R] target in [-1, 1] (truncation units) everywhere
+    observed: torch.Tensor        # [R, R, R] 1.0 where some depth observed the voxel, else 0.0
     band: torch.Tensor            # [M, 3] long (x, y, z) voxel indices with |TSDF| < 1, observed
+    core: torch.Tensor            # [M', 3] the band voxels within ~1.5 voxels of the fused surface
     voxel: float                  # unit-frame voxel size
     trunc: float                  # unit-frame truncation distance
     views: int                    # views fused
@@ -79,8 +81,9 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
         unseen = torch.where(carved > 0, 1.0, -1.0)
     values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
     band_zyx = torch.nonzero(observed & (tsdf.abs() < 1.0))
-    return TSDFVolume(values=values, band=band_zyx.flip(1), voxel=voxel, trunc=trunc, views=used,
-                      observed_share=float(observed.float().mean()))
+    core_zyx = torch.nonzero(observed & (tsdf.abs() < 1.5 / p.tsdf_trunc_voxels))
+    return TSDFVolume(values=values, observed=observed.float(), band=band_zyx.flip(1), core=core_zyx.flip(1),
+                      voxel=voxel, trunc=trunc, views=used, observed_share=float(observed.float().mean()))
 
 
 def _fusion_depth(data: RayData, v: int, conf_min: float, carve: bool) -> np.ndarray | None:
@@ -104,28 +107,36 @@ def _fusion_depth(data: RayData, v: int, conf_min: float, carve: bool) -> np.nda
     return torch.where(keep, z, torch.zeros_like(z)).reshape(h, w).numpy().astype(np.float32)
 
 
-def sample_volume(vol: TSDFVolume, x: torch.Tensor) -> torch.Tensor:
-    """Trilinear values of the volume at x [N, 3] (unit frame) -> [N] in truncation units."""
+def sample_volume(vol: TSDFVolume, x: torch.Tensor, what: str = "values") -> torch.Tensor:
+    """Trilinear ``values`` (truncation units) or ``observed`` share of the volume at x [N, 3] -> [N]."""
     g = x.view(1, -1, 1, 1, 3)
-    out = F.grid_sample(vol.values[None, None], g, mode="bilinear", padding_mode="border", align_corners=False)
+    out = F.grid_sample(getattr(vol, what)[None, None], g, mode="bilinear", padding_mode="border",
+                        align_corners=False)
     return out.view(-1)
 
 
 def warm_targets(vol: TSDFVolume, n: int, gen: torch.Generator, band_share: float = 0.75
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Points [n, 3] (band voxels jittered within a voxel, and uniform in the unit ball) and their
-    targets [n] in unit-frame distance (TSDF x truncation, saturating at +-truncation)."""
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Points [n, 3] (voxels near the fused surface and across the band, jittered within a voxel, and
+    uniform in the unit ball), their targets [n] in unit-frame distance (TSDF x truncation, saturating
+    at +-truncation) and whether the target is a fused distance [n] bool (all 8 voxels around the
+    point observed) or only a sign. Two thirds of the band points come from the core voxels within
+    ~1.5 voxels of the surface: the zero crossing is what the mesh keeps."""
     nb = int(n * band_share) if vol.band.shape[0] else 0
-    pick = vol.band[torch.randint(0, max(vol.band.shape[0], 1), (nb,), generator=gen)].float()
+    nc = (2 * nb) // 3 if vol.core.shape[0] else 0
+    pick = torch.cat([vol.core[torch.randint(0, max(vol.core.shape[0], 1), (nc,), generator=gen)],
+                      vol.band[torch.randint(0, max(vol.band.shape[0], 1), (nb - nc,), generator=gen)]]).float()
     xb = (pick + torch.rand(nb, 3, generator=gen)) * vol.voxel - 1.0
     xu = torch.randn(n - nb, 3, generator=gen)
     xu = xu / xu.norm(dim=-1, keepdim=True) * torch.rand(n - nb, 1, generator=gen) ** (1 / 3)
     x = torch.cat([xb, xu], 0)
-    return x, sample_volume(vol, x) * vol.trunc
+    return x, sample_volume(vol, x) * vol.trunc, sample_volume(vol, x, "observed") > 0.999
 
 
-def warm_loss(f: torch.Tensor, target: torch.Tensor, trunc: float) -> torch.Tensor:
-    """L1 inside the band, one-sided hinge beyond it (f [N], target [N], unit-frame distances)."""
-    band = target.abs() < trunc * 0.999
+def warm_loss(f: torch.Tensor, target: torch.Tensor, fused: torch.Tensor, trunc: float) -> torch.Tensor:
+    """L1 to the fused distance inside the band, a one-sided hinge elsewhere (beyond the truncation, or
+    next to unobserved voxels: f >= trunc outside, f <= -trunc inside). f, target [N] unit-frame
+    distances; fused [N] bool."""
+    band = fused & (target.abs() < trunc * 0.999)
     err = torch.where(band, (f - target).abs(), F.relu(trunc - f * torch.sign(target)))
     return err.mean()

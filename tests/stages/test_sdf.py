@@ -16,7 +16,7 @@ from stages.common.io import read_index, write_exr, write_image_set, write_json,
 from stages.sdf import Params, fit_sdf, run
 from stages.sdf.losses import plane_homography
 from stages.sdf.model import ExportedSDF, SDFNetwork
-from stages.sdf.planes import lookup, project_wavelet, sample_planes, table_to_planes
+from stages.sdf.planes import project_wavelet, sample_planes
 from stages.sdf.rays import near_far_sphere
 from stages.sdf.render import OccupancyGrid, coarse_samples, render_rays
 from stages.sdf.train import level_weights
@@ -217,10 +217,12 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
 
 def _one_step_terms(data, p, net, vol=None):
     """Loss terms of the first rendering step of ``net`` under ``p`` (same draws for every p)."""
+    from stages.sdf.losses import PatchViews
     from stages.sdf.render import OccupancyGrid
     from stages.sdf.train import neus_step
     gen = torch.Generator().manual_seed(0)
-    terms, _, _ = neus_step(net, data, p, gen, torch.device("cpu"), 1.0, OccupancyGrid(16), False, None)
+    views = PatchViews.build(data) if p.w_patch > 0 else None
+    terms, _, _ = neus_step(net, data, p, gen, torch.device("cpu"), 1.0, OccupancyGrid(16), False, views)
     return {k: float(v) for k, v in terms.items()}
 
 
@@ -257,12 +259,13 @@ def test_each_ablation_switch_changes_the_model_or_the_loss(tmp_path):
     assert t_ce["depth"] == pytest.approx(t_full["depth"], rel=1e-6)     # same batch, same draws
     assert "depth" not in _one_step_terms(data, Params(**{**QUICK, "no_depth": True}), net_for(base)[0])
     assert "eikonal" not in _one_step_terms(data, Params(**{**QUICK, "no_eikonal": True}), net_for(base)[0])
+    assert "patch" in t_full and "patch" not in _one_step_terms(data, Params(**{**QUICK, "w_patch": 0.0}), net_for(base)[0])
 
 
 def _ablations(tmp_path, switches):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
     for sw in switches:
-        p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, sw: 0.1 if sw == "w_patch" else True})
+        p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, "w_patch": 0.0, sw: 0.1 if sw == "w_patch" else True})
         idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
                       masks=sc["masks"], inpainted=None, out_model=tmp_path / sw, out_figures=tmp_path / f"{sw}_f",
                       params=p, log=lambda s: None)
@@ -332,25 +335,36 @@ def test_distractor_pixels_are_neither_foreground_nor_background(tmp_path):
 
 
 # -- representation, warm start, sampling -------------------------------------------------------------
-def test_gather_lookup_equals_grid_sample_with_exact_gradients():
+def test_plane_lookup_gradients_are_exact_to_second_order():
     torch.manual_seed(0)
-    res, table = 8, torch.randn(3 * 8 * 8, 5, dtype=torch.float64)
-    x = (torch.rand(300, 3, dtype=torch.float64) * 2.4 - 1.2).requires_grad_(True)   # some outside: border
-    a = lookup(table, res, x)
-    b = sample_planes(table_to_planes(table, res), x)
-    assert torch.allclose(a, b, atol=1e-10)
-    # gradient in x against central differences, away from cell edges and the border
+    planes = torch.randn(3, 5, 8, 8, dtype=torch.float64)
+    x = (torch.rand(300, 3, dtype=torch.float64) * 1.6 - 0.8).requires_grad_(True)
+    a = sample_planes(planes, x)
     g = torch.autograd.grad(a.sum(), x, create_graph=True)[0]
     eps = 1e-6
     for k in range(3):
         e = torch.zeros(3, dtype=torch.float64); e[k] = eps
-        fd = (lookup(table, res, x + e).sum(-1) - lookup(table, res, x - e).sum(-1)) / (2 * eps)
+        fd = (sample_planes(planes, x + e).sum(-1) - sample_planes(planes, x - e).sum(-1)) / (2 * eps)
         assert torch.allclose(g[:, k], fd, atol=1e-5)
-    # second derivative reaches the table (the Eikonal path)
-    t2 = table.clone().requires_grad_(True)
-    g2 = torch.autograd.grad(lookup(t2, res, x).sum(), x, create_graph=True)[0]
+    p2 = planes.clone().requires_grad_(True)                  # the Eikonal path reaches the planes
+    g2 = torch.autograd.grad(sample_planes(p2, x).sum(), x, create_graph=True)[0]
     (g2 ** 2).sum().backward()
-    assert t2.grad is not None and float(t2.grad.abs().sum()) > 0
+    assert p2.grad is not None and float(p2.grad.abs().sum()) > 0
+
+
+def test_fine_levels_read_each_level_like_grid_sample():
+    from stages.sdf.planes import FineLevels
+    torch.manual_seed(0)
+    fl = FineLevels((4, 8, 16), 3)
+    with torch.no_grad():
+        for pl in fl.planes:
+            pl.normal_()
+    x = torch.rand(200, 3) * 2.2 - 1.1
+    w = torch.tensor([1.0, 0.5, 0.25])
+    got = fl(x, w).reshape(200, 3, 3, 3)                                   # [N, L, plane, C]
+    for i, pl in enumerate(fl.level_planes()):
+        want = sample_planes(pl, x).reshape(200, 3, 3) * w[i]
+        assert torch.allclose(got[:, i], want, atol=1e-5), i
 
 
 def test_export_equals_network_with_fine_levels(tmp_path):
@@ -358,8 +372,8 @@ def test_export_equals_network_with_fine_levels(tmp_path):
     p = Params(fine_levels=(16, 32), plane_res=16, unet_base=4)
     net = SDFNetwork(p, 4, torch.randn(3, 4, 16, 16))
     with torch.no_grad():
-        for t in net.fine.tables:
-            t.normal_(0, 0.3)
+        for pl in net.fine.planes:
+            pl.normal_(0, 0.3)
         net.planes.normal_(0, 0.3)
         net.sdf.last.weight.normal_(0, 0.1)
         net.level_weights.copy_(torch.tensor([1.0, 0.5]))
@@ -426,9 +440,73 @@ def test_tsdf_warm_start_targets_on_an_exact_sphere(tmp_path):
     assert float((cross - r).abs().median()) < 0.15 * vol.voxel, float((cross - r).abs().median())
     assert float((cross - r).abs().max()) < 1.0 * vol.voxel
     # warm-start targets: points near the fused surface, saturating at the truncation
-    x, t = warm_targets(vol, 2000, torch.Generator().manual_seed(0), band_share=1.0)
+    x, t, fused = warm_targets(vol, 2000, torch.Generator().manual_seed(0), band_share=1.0)
     assert float(((x.norm(dim=-1) - r).abs() < 1.5 * vol.trunc).float().mean()) > 0.99
-    assert float(t.abs().max()) <= vol.trunc + 1e-6
+    assert float(t.abs().max()) <= vol.trunc + 1e-6 and float(fused.float().mean()) > 0.9
     # carved outside (background rays), solid deep inside (never observed)
     vals = sample_volume(vol, torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.9], [0.75, 0.0, 0.0]]))
     assert float(vals[0]) == -1.0 and float(vals[1]) == 1.0 and float(vals[2]) == 1.0
+
+
+def test_occupancy_refresh_rechecks_only_near_the_surface():
+    occ = OccupancyGrid(32)
+    occ.refresh(_Ball(0.5), band=0.02)
+    first, full = occ.evaluated, occ.occ.clone()
+    assert first == 32 ** 3                                   # the first refresh sees every cell
+    occ.refresh(_Ball(0.5), band=0.02, gen=torch.Generator().manual_seed(0))
+    assert occ.evaluated < 0.5 * first and torch.equal(occ.occ, full)   # same shell, far fewer cells
+    occ.refresh(_Ball(0.55), band=0.02, gen=torch.Generator().manual_seed(0))
+    r = occ.centres()[occ.occ.reshape(-1)].norm(dim=-1)
+    assert float((r - 0.55).abs().max()) < 0.02 + 3 ** 0.5 / 32 + 1e-6   # it follows a moved surface
+
+
+def test_patch_ncc_is_near_one_on_the_true_surface_and_drops_off_it(tmp_path):
+    """SparseNeuS patch loss on an exact textured sphere: local planes on the true surface map the
+    reference patches onto the same texture in the sources; a surface moved along the rays does not."""
+    from stages.sdf.losses import PatchViews, patch_term
+    from stages.sdf.rays import load_inputs, rays_for
+    sc = make_sphere_scene(tmp_path, views=12, res=96)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    views = PatchViews.build(data, 4)
+    h, w = data.sizes[0]
+    sel = torch.arange(data.offsets[0], data.offsets[1])
+    sel = sel[(data.depth[sel] > 0)]
+    sel = sel[torch.randperm(sel.numel(), generator=torch.Generator().manual_seed(0))[:200]]
+    o, d, zc = rays_for(data, sel)
+    t_true = data.depth[sel] / zc
+    q = o + d * t_true[:, None]
+    n = q / q.norm(dim=-1, keepdim=True)
+    loss = {dt: float(patch_term(t_true + dt, n, sel, o, d, data, views, 5, max_rays=200))
+            for dt in (-0.1, -0.05, 0.0, 0.05, 0.1)}
+    assert loss[0.0] < 0.15, loss                                       # NCC ~0.9 on the true surface
+    assert min(loss[-0.05], loss[0.05]) > loss[0.0] and min(loss[-0.1], loss[0.1]) > loss[0.0] + 0.05, loss
+
+
+class _BallNet(torch.nn.Module):
+    """A stand-in for SDFNetwork: the SDF of a ball of radius r with one learnable offset (sdf - b)."""
+
+    def __init__(self, r):
+        super().__init__()
+        self.r = r
+        self.b = torch.nn.Parameter(torch.tensor(0.0))
+
+    def sdf_only(self, fused, x):
+        return x.norm(dim=-1) - self.r - self.b
+
+
+def test_surface_points_are_the_first_hit_and_carry_the_gradient():
+    from stages.sdf.render import surface_points
+    net = _BallNet(0.5)
+    o = torch.tensor([[0.0, -2.0, 0.0], [0.2, -2.0, 0.1], [0.0, -2.0, 0.9]])
+    d = torch.nn.functional.normalize(torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, 0.02], [0.0, 1.0, 0.0]]), dim=-1)
+    occ = OccupancyGrid(64)
+    occ.refresh(lambda x: net.sdf_only(None, x), band=0.05)
+    t, n, ok = surface_points(net, None, o, d, Params(n_coarse=32), occ, torch.Generator().manual_seed(0))
+    assert ok.tolist() == [True, True, False]                     # the third ray misses the ball
+    b = (o * d).sum(-1)
+    t_true = -b - torch.sqrt(b * b - (o * o).sum(-1) + 0.25)
+    assert torch.allclose(t[:2], t_true[:2], atol=1e-4)
+    q = o[:2] + d[:2] * t_true[:2, None]
+    assert torch.allclose(n[:2], q / q.norm(dim=-1, keepdim=True), atol=1e-4)
+    t[:2].sum().backward()                                         # d t / d b: a larger ball is met earlier
+    assert float(net.b.grad) < 0
