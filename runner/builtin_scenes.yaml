@@ -1,7 +1,10 @@
 # Built-in scenes: used when scenes/NAME/scene.yaml does not exist. Same keys as a scene.yaml.
-# source: synthetic renders with stages/ingest/synthetic.py: object (vase | column | bust | totem | urn),
-# views, resolution (px, square), seed, distractors (view-inconsistent people/horse clutter),
-# background (black | white | sky; default sky with distractors, else black).
+# source: synthetic renders with stages/ingest/synthetic.py: object (vase | column | bust | totem | urn,
+# solids of revolution and a head with carved relief; chair | creature | tower, with thin parts),
+# or mesh: FILE (your own PLY/OBJ in the scene folder; up: its up axis, default y),
+# views, resolution (px, square), seed, elevation ([lowest, highest] camera elevation in degrees,
+# default [-5, 55]; [-90, 90] for the whole sphere), distractors (view-inconsistent people/horse
+# clutter), background (black | white | sky; default sky with distractors, else black).
 demo:
   source: synthetic
   object: vase
@@ -37,6 +40,26 @@ synth_totem:
 synth_urn:
   source: synthetic
   object: urn
+  views: 40
+  resolution: 256
+  seed: 1
+
+# objects with thin parts (<= 2 % of the radius across): not solids of revolution
+synth_chair:
+  source: synthetic
+  object: chair
+  views: 40
+  resolution: 256
+  seed: 1
+synth_creature:
+  source: synthetic
+  object: creature
+  views: 40
+  resolution: 256
+  seed: 1
+synth_tower:
+  source: synthetic
+  object: tower
   views: 40
   resolution: 256
   seed: 1

@@ -14,10 +14,10 @@ NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 SCENE_KEYS = {
     "source", "poses", "cameras", "masks", "gt_mesh", "gt_cameras", "profile", "params", "stages",
     "bounds", "intrinsics", "camera_model", "gt_depth", "dtu_crop", "description",
-    # synthetic scenes
-    "object", "views", "resolution", "seed", "distractors", "background",
+    # synthetic scenes (the built-in renderer: a built-in object, or your own mesh file)
+    "object", "mesh", "up", "elevation", "views", "resolution", "seed", "distractors", "background",
 }
-PATH_KEYS = ("cameras", "masks", "gt_mesh", "gt_cameras", "gt_depth")
+PATH_KEYS = ("cameras", "masks", "gt_mesh", "gt_cameras", "gt_depth", "mesh")
 
 
 @dataclass

@@ -3,8 +3,10 @@
 ``source: photos`` (default) reads ``<scene>/images/`` (photos.py) and, when scene.yaml names them,
 validates ``gt_mesh`` (PLY/OBJ -> PLY) and ``gt_cameras`` (transforms.json / cameras.npz / COLMAP,
 via stages.common.camera_formats; K rescaled to the downscaled images). ``source: synthetic``
-renders ``object`` / ``views`` / ``resolution`` / ``seed`` / ``distractors`` / ``background``
-(synthetic.py) and writes its exact GT (gt.py). Both give the same three artifacts: ``images``
+renders ``object`` / ``views`` / ``resolution`` / ``seed`` / ``distractors`` / ``background`` /
+``elevation`` (synthetic.py) and writes its exact GT (gt.py); with ``mesh: FILE`` (PLY/OBJ in the
+scene folder; ``up``: its up axis, default y) it renders that mesh instead of a built-in object,
+moved to the renderer's world (bounding-box centre at the origin, bounding radius 0.95, up to +z). Both give the same three artifacts: ``images``
 (image_set, per-image ``K`` when known), ``gt`` and ``figures`` (contact sheet, GT sheet).
 """
 from __future__ import annotations
@@ -22,13 +24,14 @@ from stages.common.cameras import Camera
 from stages.common.io import write_json, write_rgb
 
 from .gt import contact_sheet, gt_sheet, thumbnail, write_no_gt, write_photo_gt, write_synthetic_gt
-from .objects import OBJECTS
+from .objects import BUILTIN_OBJECTS
 from .photos import read_photos
 
 BACKGROUNDS = ("black", "white", "sky")
-SYNTHETIC_KEYS = ("object", "views", "resolution", "seed", "distractors", "background")
+UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
+SYNTHETIC_KEYS = ("object", "mesh", "up", "views", "resolution", "seed", "elevation", "distractors", "background")
 # scene.yaml keys the runner accepts for synthetic scenes that this renderer does not use (yet)
-UNUSED_SYNTHETIC_KEYS = ("fov_deg", "distance", "elevation", "texture", "light", "supersample", "n_distractors")
+UNUSED_SYNTHETIC_KEYS = ("fov_deg", "distance", "texture", "light", "supersample", "n_distractors")
 
 
 @dataclass(frozen=True)
@@ -46,21 +49,54 @@ class Params:
 
 
 def synthetic_config(cfg: Mapping[str, Any]) -> dict:
-    """Checked renderer arguments from a scene config (keys: object, views, resolution, seed, ...)."""
+    """Checked renderer arguments from a scene config (keys: object or mesh, views, resolution, ...);
+    ``mesh`` stays the scene.yaml string (the caller resolves and reads it)."""
+    if cfg.get("mesh") is not None and cfg.get("object") is not None:
+        raise StageInputError("scene.yaml object and mesh: give one of them (mesh renders your own mesh file)")
     out = {"object": cfg.get("object", "vase"), "views": cfg.get("views", 40), "resolution": cfg.get("resolution", 256),
            "seed": cfg.get("seed", 0), "distractors": cfg.get("distractors", False)}
     out["background"] = cfg.get("background", "sky" if out["distractors"] else "black")
-    if out["object"] not in OBJECTS:
-        raise StageInputError(f"scene.yaml object: {out['object']!r} is not a built-in object; use one of {', '.join(OBJECTS)}")
+    if cfg.get("mesh") is not None:
+        if not isinstance(cfg["mesh"], str) or not cfg["mesh"]:
+            raise StageInputError(f"scene.yaml mesh: {cfg['mesh']!r} must be a PLY or OBJ file name inside the scene folder")
+        out["mesh"], out["object"] = cfg["mesh"], Path(cfg["mesh"]).stem
+        out["up"] = cfg.get("up", "y")
+        if out["up"] not in UP_AXES:
+            raise StageInputError(f"scene.yaml up: {out['up']!r} is not an axis; use one of {', '.join(UP_AXES)}")
+    elif out["object"] not in BUILTIN_OBJECTS:
+        raise StageInputError(f"scene.yaml object: {out['object']!r} is not a built-in object; "
+                              f"use one of {', '.join(BUILTIN_OBJECTS)}")
     for k, lo, hi in (("views", 3, 2000), ("resolution", 32, 4096), ("seed", 0, 2**31)):
         v = out[k]
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
             raise StageInputError(f"scene.yaml {k}: {v!r} must be an integer in [{lo}, {hi}]")
+    if cfg.get("elevation") is not None:   # absent: the renderer's default band (and index files as before)
+        out["elevation"] = _elevation(cfg["elevation"])
     if not isinstance(out["distractors"], bool):
         raise StageInputError(f"scene.yaml distractors: {out['distractors']!r} must be true or false")
     if out["background"] not in BACKGROUNDS:
         raise StageInputError(f"scene.yaml background: {out['background']!r}; use one of {', '.join(BACKGROUNDS)}")
     return out
+
+
+def _elevation(v: Any) -> list[float]:
+    """scene.yaml elevation: [lowest, highest] camera elevation in degrees, -90 <= lowest < highest <= 90."""
+    ok = (isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                              for x in v))
+    if not ok or not -90 <= v[0] < v[1] <= 90:
+        raise StageInputError(f"scene.yaml elevation: {v!r} must be [lowest, highest] in degrees with "
+                              "-90 <= lowest < highest <= 90 (e.g. [-90, 90] for the whole sphere)")
+    return [float(v[0]), float(v[1])]
+
+
+def synthetic_cameras(cfg: Mapping[str, Any]) -> list[Camera]:
+    """The cameras the built-in renderer uses for the synthetic scene config ``cfg`` (ids, K,
+    cam_from_world), without rendering: for importing exact cameras (``poses: import``)."""
+    from .synthetic import DEFAULT_ELEVATION, scene_cameras, view_ids
+    args = synthetic_config(cfg)
+    r = args["resolution"]
+    K, Ms = scene_cameras(args["views"], r, args["seed"], args.get("elevation", DEFAULT_ELEVATION))
+    return [Camera(i, r, r, K, M) for i, M in zip(view_ids(len(Ms)), Ms)]
 
 
 def _intrinsics(cfg: Mapping[str, Any]) -> np.ndarray | None:
@@ -77,18 +113,28 @@ def _intrinsics(cfg: Mapping[str, Any]) -> np.ndarray | None:
 
 
 def ingest_synthetic(cfg: Mapping[str, Any], images_out: Path, gt_out: Path, fig_out: Path, params: Params,
-                     log: logging.Logger) -> dict:
-    """Render the synthetic scene described by ``cfg`` and write images, GT and figures."""
+                     log: logging.Logger, mesh: Path | None = None) -> dict:
+    """Render the synthetic scene described by ``cfg`` (``mesh``: the resolved scene.yaml mesh file)
+    and write images, GT and figures."""
+    from .meshfile import load_mesh
     from .synthetic import render_synthetic
     args = synthetic_config(cfg)
     for k in UNUSED_SYNTHETIC_KEYS:
         if k in cfg:
             log.warning("scene.yaml %s: not used by the built-in renderer (it uses %s); ignored", k,
                         ", ".join(SYNTHETIC_KEYS))
+    kw = {k: v for k, v in args.items() if k != "mesh"}
+    if "mesh" in args:
+        if mesh is None:
+            raise StageInputError("scene.yaml mesh: the mesh file was not resolved; run the scene through the runner")
+        m = load_mesh(mesh, "mesh")
+        if m.faces is None:
+            raise StageInputError(f"scene.yaml mesh {mesh.name}: has no faces; the renderer needs a triangle mesh")
+        kw["mesh"] = m
     t0 = time.monotonic()
-    sc = render_synthetic(**args, threads=params.render_threads)
-    log.info("rendered %s: %d views at %d px in %.1f s", args["object"], args["views"], args["resolution"],
-             time.monotonic() - t0)
+    sc = render_synthetic(**kw, threads=params.render_threads)
+    log.info("rendered %s: %d views at %d px in %.1f s (GT mesh: %d faces)", args["object"], args["views"],
+             args["resolution"], time.monotonic() - t0, len(sc.faces))
     images_out.mkdir(parents=True, exist_ok=True)
     entries = []
     for i, im in zip(sc.ids, sc.images):
@@ -174,7 +220,8 @@ def run(ctx: StageContext, params: Params) -> None:
     source = cfg.get("source", "photos")
     outs = (ctx.output("images"), ctx.output("gt"), ctx.output("figures"))
     if source == "synthetic":
-        ingest_synthetic(cfg, *outs, params, ctx.log)
+        mesh = ctx.scene.path(cfg["mesh"], "mesh") if cfg.get("mesh") else None
+        ingest_synthetic(cfg, *outs, params, ctx.log, mesh=mesh)
     elif source == "photos":
         mesh = ctx.scene.path(cfg["gt_mesh"], "gt_mesh") if cfg.get("gt_mesh") else None
         cams = ctx.scene.path(cfg["gt_cameras"], "gt_cameras") if cfg.get("gt_cameras") else None
@@ -184,4 +231,4 @@ def run(ctx: StageContext, params: Params) -> None:
         raise StageInputError(f"scene.yaml source: {source!r}; use photos or synthetic")
 
 
-__all__ = ["Params", "run", "ingest_photos", "ingest_synthetic", "synthetic_config", "write_no_gt"]
+__all__ = ["Params", "run", "ingest_photos", "ingest_synthetic", "synthetic_cameras", "synthetic_config", "write_no_gt"]

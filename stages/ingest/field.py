@@ -11,6 +11,8 @@ import numpy as np
 import torch
 
 from .objects import ObjectMaps
+from .surface import central_gradient, sphere_sections, sphere_trace
+from .texture import albedo_map, bilinear
 
 MIN_STEP = 0.003       # world units; smaller than any relief feature
 BISECT = 5
@@ -108,28 +110,23 @@ class Field:
 
     def normal(self, P: torch.Tensor, h: float = 2e-4) -> torch.Tensor:
         """World unit normals [M, 3] by central differences (float64 for accuracy)."""
-        P = P.double()
-        g = torch.stack([self.f(P + h * e) - self.f(P - h * e) for e in torch.eye(3, dtype=P.dtype)], 1) / (2 * h)
+        g = central_gradient(self.f, P.double(), h)
         return (g / torch.clamp(g.norm(dim=1, keepdim=True), min=1e-12)).to(torch.float32)
 
     def sdf_np(self, pts: np.ndarray, h: float = 2e-4) -> np.ndarray:
         P = torch.as_tensor(np.asarray(pts, np.float64)).double()
-        g = torch.stack([self.f(P + h * e) - self.f(P - h * e) for e in torch.eye(3, dtype=P.dtype)], 1) / (2 * h)
-        return (self.f(P) / torch.clamp(g.norm(dim=1), min=1e-6)).numpy()
+        return (self.f(P) / torch.clamp(central_gradient(self.f, P, h).norm(dim=1), min=1e-6)).numpy()
 
-    def albedo(self, tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-        """Bilinear albedo [M, 3] from texture [Tv, Tu, 3] at map coordinates uv [M, 2]."""
+    def texture(self, resolution: int) -> torch.Tensor:
+        """The object's photo albedo over its (theta, v) map, ~2.5 texels per pixel of the render."""
+        return torch.from_numpy(albedo_map(self.maps.name, int(np.clip(2.5 * resolution, 256, 2048)) // 2 * 2))
+
+    def albedo(self, tex: torch.Tensor, uv: torch.Tensor, P: torch.Tensor | None = None,
+               n: torch.Tensor | None = None) -> torch.Tensor:
+        """Bilinear albedo [M, 3] from texture [Tv, Tu, 3] at map coordinates uv [M, 2] (the map's own
+        (theta, v) parameters, so the points P and normals n are not needed)."""
         tv, tu = tex.shape[:2]
-        x = uv[:, 0] / self.nu * tu - 0.5
-        y = uv[:, 1] / (self.nv - 1) * (tv - 1)
-        x0 = torch.floor(x)
-        y0 = torch.clamp(torch.floor(y), 0, tv - 2)
-        a, b = (x - x0)[:, None], torch.clamp(y - y0, 0, 1)[:, None]
-        xi0, xi1 = x0.long() % tu, (x0.long() + 1) % tu
-        yi0 = y0.long()
-        T = tex
-        return ((1 - a) * (1 - b) * T[yi0, xi0] + a * (1 - b) * T[yi0, xi1]
-                + (1 - a) * b * T[yi0 + 1, xi0] + a * b * T[yi0 + 1, xi1])
+        return bilinear(tex, uv[:, 0] / self.nu * tu - 0.5, uv[:, 1] / (self.nv - 1) * (tv - 1), wrap_x=True)
 
     # -- tracing ---------------------------------------------------------------------------
     def _entry_exit(self, O: torch.Tensor, D: torch.Tensor):
@@ -148,59 +145,20 @@ class Field:
             za, zb = (self.v0 - 1e-3 - O[:, 2]) / dz, (self.v1 + 1e-3 - O[:, 2]) / dz
             t0 = torch.maximum(t0, torch.minimum(za, zb))
             t1 = torch.minimum(t1, torch.maximum(za, zb))
-        else:
-            rb = float(self.maps.R.max()) * 1.01 + 1e-3
-            b = (O * D).sum(1)
-            disc = b * b - ((O * O).sum(1) - rb * rb)
-            sq = torch.sqrt(torch.clamp(disc, min=0))
-            t0 = -b - sq
-            t1 = torch.where(disc > 0, -b + sq, torch.full_like(b, -1.0))
-        return torch.clamp(t0, min=0), t1
+            return torch.clamp(t0, min=0), t1
+        return sphere_sections(O, D, float(self.maps.R.max()) * 1.01 + 1e-3)
 
-    def trace(self, O: torch.Tensor, D: torch.Tensor):
+    def _march(self, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fv, vv, rr = self._eval(P)
+        return fv, torch.clamp(self.safe_step(fv, vv, rr), min=MIN_STEP)
+
+    def trace(self, O: torch.Tensor, D: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """First hit of rays O + t D (D unit) [M, 3]: (t [M] (0 on miss), hit [M] bool, uv [M, 2])."""
-        t = torch.zeros(len(O), dtype=O.dtype)
-        hit = torch.zeros(len(O), dtype=torch.bool)
-        uv = torch.zeros(len(O), 2, dtype=O.dtype)
         tn, tf = self._entry_exit(O, D)
-        idx = torch.nonzero(tf > tn).squeeze(1)
-        # active state, compacted with one index_select per step: o (3), d (3), t_far, t_prev
-        S = torch.cat([O[idx], D[idx], tf[idx, None], tn[idx, None]], 1)
-        cur = tn[idx]
-        lo_list, hi_list, id_list = [], [], []
-        for _ in range(MAX_ITERS):
-            if len(idx) == 0:
-                break
-            fv, vv, rr = self._eval(S[:, 0:3] + cur[:, None] * S[:, 3:6])
-            crossed = fv <= 0
-            nc = int(crossed.sum())
-            if nc:
-                lo_list.append(S[crossed, 7]); hi_list.append(cur[crossed]); id_list.append(idx[crossed])
-            nxt = cur + torch.clamp(self.safe_step(fv, vv, rr), min=MIN_STEP)
-            keep = (~crossed) & (cur <= S[:, 6])
-            k = torch.nonzero(keep).squeeze(1)
-            S[:, 7] = cur
-            S, idx, cur = S.index_select(0, k), idx.index_select(0, k), nxt.index_select(0, k)
-        if not id_list:
-            return t, hit, uv
-        lo, hi, ids = torch.cat(lo_list), torch.cat(hi_list), torch.cat(id_list)
-        o, d = O[ids], D[ids]
-        flo, fhi = self.f(o + lo[:, None] * d), self.f(o + hi[:, None] * d)
-        for k in range(BISECT + SECANT):  # invariant: f(lo) > 0 >= f(hi); bisection, then secant steps
-            if k < BISECT:
-                mid = 0.5 * (lo + hi)
-            else:                          # false position, kept inside the bracket
-                w = torch.clamp(flo / torch.clamp(flo - fhi, min=1e-20), 0.02, 0.98)
-                mid = lo + w * (hi - lo)
-            fm = self.f(o + mid[:, None] * d)
-            inside = fm <= 0
-            hi, fhi = torch.where(inside, mid, hi), torch.where(inside, fm, fhi)
-            lo, flo = torch.where(inside, lo, mid), torch.where(inside, flo, fm)
-        w = torch.clamp(flo / torch.clamp(flo - fhi, min=1e-20), 0, 1)   # final secant step
-        th = lo + w * (hi - lo)
-        t[ids] = th
-        hit[ids] = True
-        uv[ids] = self.texcoords(o + th[:, None] * d)
+        t, hit = sphere_trace(O, D, tn, tf, self._march, self.f, MAX_ITERS, BISECT, SECANT)
+        uv = torch.zeros(len(O), 2, dtype=O.dtype)
+        if bool(hit.any()):
+            uv[hit] = self.texcoords(O[hit] + t[hit, None] * D[hit])
         return t, hit, uv
 
     def texcoords(self, P: torch.Tensor) -> torch.Tensor:

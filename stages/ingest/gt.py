@@ -15,9 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runner.context import StageInputError
 from stages.common.cameras import Camera
-from stages.common.io import read_ply, write_exr, write_json, write_mask, write_ply, write_rgb
+from stages.common.io import write_exr, write_json, write_mask, write_ply, write_rgb
+
+from .meshfile import load_mesh
 
 
 def _cameras_json(path: Path, cams: list[Camera]) -> None:
@@ -64,44 +65,6 @@ def write_synthetic_gt(out: Path, sc) -> dict:
     return idx
 
 
-def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices [N, 3] and fan-triangulated faces [F, 3] of a Wavefront OBJ (v / f lines only)."""
-    verts, faces = [], []
-    with open(path, errors="replace") as fh:
-        for line in fh:
-            t = line.split()
-            if not t:
-                continue
-            if t[0] == "v":
-                verts.append([float(x) for x in t[1:4]])
-            elif t[0] == "f":
-                idx = [int(x.split("/")[0]) for x in t[1:]]
-                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-                faces += [[idx[0], idx[j], idx[j + 1]] for j in range(1, len(idx) - 1)]
-    return np.array(verts, float).reshape(-1, 3), np.array(faces, np.int64).reshape(-1, 3)
-
-
-def load_gt_mesh(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read and validate a GT mesh (PLY or OBJ); a PLY point cloud (no faces) is accepted."""
-    what = f"scene.yaml gt_mesh {path.name}"
-    if not path.is_file():
-        raise StageInputError(f"{what}: file not found; put the GT mesh inside the scene folder")
-    try:
-        if path.suffix.lower() == ".obj":
-            V, F = read_obj(path)
-        elif path.suffix.lower() == ".ply":
-            V, F, _ = read_ply(path)
-        else:
-            raise StageInputError(f"{what}: unsupported format {path.suffix!r}; use .ply or .obj")
-    except (ValueError, IndexError, OSError) as e:
-        raise StageInputError(f"{what}: cannot be read ({e}); export it as binary or ASCII PLY") from None
-    if len(V) < 4 or not np.isfinite(V).all():
-        raise StageInputError(f"{what}: needs at least 4 finite vertices (has {len(V)}); check the export")
-    if F is not None and len(F) and (F.min() < 0 or F.max() >= len(V)):
-        raise StageInputError(f"{what}: face indices out of range; re-export the mesh")
-    return V, (F if F is not None and len(F) else None)
-
-
 def write_photo_gt(out: Path, mesh: Path | None, cameras: list[Camera] | None, log: logging.Logger) -> dict:
     """GT from scene.yaml ``gt_mesh`` / ``gt_cameras`` (already resolved and loaded by the caller)."""
     if mesh is None and not cameras:
@@ -111,7 +74,8 @@ def write_photo_gt(out: Path, mesh: Path | None, cameras: list[Camera] | None, l
     idx = {"schema": "gt", "available": True, "source": "scene.yaml", "mesh": None, "cameras": None,
            "depths": None, "masks": None, "radius": None, "center": None}
     if mesh is not None:
-        V, F = load_gt_mesh(mesh)
+        m = load_mesh(mesh, "gt_mesh")
+        V, F = m.vertices, m.faces
         write_ply(out / "mesh.ply", V, F)
         idx.update(mesh="mesh.ply", mesh_faces=int(0 if F is None else len(F)), mesh_vertices=len(V))
         idx["center"], idx["radius"] = bounding(V)

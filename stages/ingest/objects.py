@@ -19,6 +19,8 @@ from scipy.interpolate import PchipInterpolator
 from scipy.ndimage import gaussian_filter
 
 OBJECTS = ("vase", "column", "bust", "totem", "urn")
+THIN_OBJECTS = ("chair", "creature", "tower")       # CSG solids with thin parts: csg_objects.py
+BUILTIN_OBJECTS = OBJECTS + THIN_OBJECTS
 
 
 @dataclass(frozen=True)
@@ -30,8 +32,8 @@ class ObjectMaps:
     lipschitz: float       # bound on |grad f| of the implicit f (for sphere tracing)
 
 
-def _carve_text(shape: tuple[int, int], text: str, row: float, height_px: int, thick: int,
-                blur: float, flip: bool = True) -> np.ndarray:
+def carve_text(shape: tuple[int, int], text: str, row: float, height_px: int, thick: int,
+               blur: float, flip: bool = True) -> np.ndarray:
     """[Nv, Nu] in [0, 1]: letters (1) rasterised along u, centred on map row ``row``. ``flip``: map
     rows grow upwards (cyl: v along +z), so draw upside down to read upright on the surface."""
     nv, nu = shape
@@ -71,7 +73,7 @@ def _vase(rng) -> tuple[np.ndarray, tuple]:
     R = prof(Z)
     rows = np.linspace(z0, z1, nv)
     text_row = np.searchsorted(rows, -0.2)
-    letters = _carve_text((nv, nu), "FINE DETAIL  3D  VASE", text_row, 40, 5, 1.2)
+    letters = carve_text((nv, nu), "FINE DETAIL  3D  VASE", text_row, 40, 5, 1.2)
     R -= 0.018 * letters
     for zc in (0.12, 0.17):  # two thin grooves
         R -= 0.010 * np.exp(-0.5 * ((Z - zc) / 0.006) ** 2)
@@ -92,7 +94,7 @@ def _column(rng) -> tuple[np.ndarray, tuple]:
     shaft = _band(Z, -0.62, 0.38, 0.015)
     R -= 0.025 * shaft * np.clip(np.cos(20 * TH), 0, None) ** 2          # flutes
     rows = np.linspace(z0, z1, nv)
-    letters = _carve_text((nv, nu), "COLVMNA  SPQR  MMXXVI", np.searchsorted(rows, 0.56), 34, 4, 1.0)
+    letters = carve_text((nv, nu), "COLVMNA  SPQR  MMXXVI", np.searchsorted(rows, 0.56), 34, 4, 1.0)
     R -= 0.015 * letters
     for zc in (-0.8, -0.7, 0.75, 0.87):
         R += 0.012 * np.exp(-0.5 * ((Z - zc) / 0.012) ** 2)              # torus rings
@@ -113,7 +115,7 @@ def _totem(rng) -> tuple[np.ndarray, tuple]:
         R -= 0.012 * np.exp(-0.5 * ((Z - zc + 0.12) / 0.01) ** 2) * (np.abs(face_th) < 0.35)  # mouth
         R -= 0.02 * np.exp(-0.5 * ((Z - zc - 0.28) / 0.012) ** 2)                  # tier groove
     rows = np.linspace(z0, z1, nv)
-    R -= 0.015 * _carve_text((nv, nu), "TOTEM  42  TOTEM  42", np.searchsorted(rows, -0.87), 30, 4, 1.0)
+    R -= 0.015 * carve_text((nv, nu), "TOTEM  42  TOTEM  42", np.searchsorted(rows, -0.87), 30, 4, 1.0)
     R += 0.01 * _noise(rng, (nv, nu), 20) + 0.003 * _noise(rng, (nv, nu), 5) + 0.0015 * _noise(rng, (nv, nu), 1.5)
     return R, (z0, z1)
 
@@ -125,7 +127,7 @@ def _urn(rng) -> tuple[np.ndarray, tuple]:
     R = prof(Z)
     R -= 0.02 * _band(Z, -0.5, 0.45, 0.02) * np.clip(np.cos(12 * TH + 9 * Z), 0, None) ** 3   # spiral grooves
     rows = np.linspace(z0, z1, nv)
-    R -= 0.014 * _carve_text((nv, nu), "URN  OF  FINE  RELIEF", np.searchsorted(rows, 0.6), 30, 4, 1.0)
+    R -= 0.014 * carve_text((nv, nu), "URN  OF  FINE  RELIEF", np.searchsorted(rows, 0.6), 30, 4, 1.0)
     R += 0.008 * _noise(rng, (nv, nu), 30) + 0.004 * _noise(rng, (nv, nu), 8) + 0.0015 * _noise(rng, (nv, nu), 2)
     return R, (z0, z1)
 
@@ -154,7 +156,7 @@ def _bust(rng) -> tuple[np.ndarray, tuple]:
     hair = np.clip(-(d @ front) + 0.35, 0, None) * (d[..., 2] > -0.2)
     R += env * gaussian_filter(hair, 6, mode=("nearest", "wrap")) * (
         0.02 * _noise(rng, (nv, nu), 10) + 0.008 * _noise(rng, (nv, nu), 3.5) + 0.003 * _noise(rng, (nv, nu), 1.5))
-    text = _carve_text((nv, nu), "BUST  OF  A  SYNTHETIC  MIND", nv / 2 + 20, 28, 4, 1.0, flip=False)
+    text = carve_text((nv, nu), "BUST  OF  A  SYNTHETIC  MIND", nv / 2 + 20, 28, 4, 1.0, flip=False)
     R -= env * 0.015 * np.roll(text, nu // 2, axis=1)           # on the back of the head
     R += env * 0.0015 * _noise(rng, (nv, nu), 2)
     return R, (0.0, np.pi)

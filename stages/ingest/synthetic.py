@@ -1,6 +1,7 @@
 """Built-in synthetic scenes: procedural objects with fine relief, rendered with exact GT.
 
-Usage (other stages' tests may import this; it needs only numpy/torch/cv2/scipy/skimage)::
+Usage (other stages' tests may import this; it needs only numpy/torch/cv2/scipy/skimage, and
+Open3D for ``mesh`` scenes)::
 
     from stages.ingest.synthetic import render_synthetic, OBJECTS
     sc = render_synthetic("vase", views=8, resolution=96, seed=0)      # ~1-2 s on 2 cores
@@ -12,18 +13,24 @@ Usage (other stages' tests may import this; it needs only numpy/torch/cv2/scipy/
     sc.normals           # [N, H, W, 3] float32 world unit normals (0 on background)
     sc.coverage          # [N, H, W] float32 share of the 2x2 colour sub-samples that hit the object
     sc.distractor_masks  # [N, H, W] bool distractor alpha >= 0.5 (all False without distractors)
-    sc.vertices, sc.faces  # GT mesh (world), watertight; sc.center [3], sc.radius (bounding, world)
+    sc.vertices, sc.faces  # GT mesh (world), watertight (a mesh scene: the mesh as given); sc.center, sc.radius
     sc.implicit(pts)     # [M] f(x): 0 on the surface, > 0 outside, |f| <= lipschitz * distance
     sc.sdf(pts)          # [M] first-order signed distance f / |grad f| (exact to ~1e-4 near the surface)
-    render_synthetic(obj, views, resolution, seed, distractors=False, background="black")
+    render_synthetic(obj, views, resolution, seed, distractors=False, background="black",
+                     mesh=None, up="y", elevation=(-5, 55), gt_resolution=None)
     background: "black" (DTU-like) | "white" | "sky" (a sky/ground backdrop at infinity).
+    mesh: a MeshFile (meshfile.py) to render instead of a built-in object (``obj`` then only names
+    it and picks its photo tiles); up: its up axis; elevation: the camera orbit's range, degrees.
 
-Choices: the surface is an analytic star-shaped implicit (objects.py); rays are sphere-traced with
-the map's Lipschitz bound, a minimum step and 24 bisection steps, so depth is exact to float32
-precision. Colour: photo albedo x (ambient + Lambert with a fixed world light) in linear light, 2x2
-supersampled; depth/mask/normals come from an extra ray through each pixel centre. World: z up,
-object within a sphere of radius ~1 about the origin, cameras at 2.6-3.0 on an orbit with
-elevations -5..55 degrees. Everything is deterministic given (object, views, resolution, seed).
+Three kinds of surface (surface.py): the radius-map objects (objects.py, field.py: solids of
+revolution and a head, with carved relief), the thin-part objects (csg_objects.py, csg.py: CSG of
+exact SDF primitives) and any triangle mesh (mesh_field.py, ray-cast with Open3D). All are
+sphere-traced or ray-cast to float32 precision, so depth is exact. Colour: albedo (photo textures,
+texture.py) x (ambient + Lambert with a fixed world light) in linear light, 2x2 supersampled;
+depth/mask/normals come from an extra ray through each pixel centre. World: z up, object within a
+sphere of radius ~1 about the origin, cameras at 2.6-3.0 on a golden-angle orbit with elevations
+rising through ``elevation`` (default -5..55 degrees). Everything is deterministic given (object,
+views, resolution, seed, elevation).
 """
 from __future__ import annotations
 
@@ -36,11 +43,18 @@ import torch
 
 from stages.common.cameras import look_at, pixel_rays
 
-from .objects import OBJECTS, ObjectMaps, build_object
+from .csg import GT_RESOLUTION, CSGField
+from .csg_objects import build_csg_object
 from .field import Field
-from .texture import add_distractors, albedo_map, linear_to_srgb, sky_colour
+from .meshfile import MeshFile
+from .objects import BUILTIN_OBJECTS, THIN_OBJECTS, build_object
+from .surface import SurfaceField
+from .texture import add_distractors, linear_to_srgb, sky_colour
 
-__all__ = ["OBJECTS", "SyntheticScene", "render_synthetic", "orbit_cameras", "object_mesh"]
+__all__ = ["OBJECTS", "SyntheticScene", "render_synthetic", "orbit_cameras", "object_mesh", "scene_cameras",
+           "make_field", "view_ids"]
+OBJECTS = BUILTIN_OBJECTS
+DEFAULT_ELEVATION = (-5.0, 55.0)
 LIGHT = np.array([0.55, -0.35, 0.76]) / np.linalg.norm([0.55, -0.35, 0.76])  # world, towards the light
 AMBIENT = 0.3
 
@@ -63,7 +77,7 @@ class SyntheticScene:
     center: np.ndarray
     radius: float
     background: str = "black"
-    field: Field | None = field(default=None, repr=False)
+    field: SurfaceField | None = field(default=None, repr=False)
 
     def implicit(self, pts: np.ndarray) -> np.ndarray:
         return self.field.f_np(pts)
@@ -72,7 +86,7 @@ class SyntheticScene:
         return self.field.sdf_np(pts)
 
 
-def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = (-5.0, 55.0)) -> np.ndarray:
+def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = DEFAULT_ELEVATION) -> np.ndarray:
     """[n, 4, 4] cam_from_world on a golden-angle orbit with rising elevation, looking at ~origin."""
     rng = np.random.default_rng([seed, 1])
     golden = np.pi * (3 - np.sqrt(5))
@@ -92,7 +106,30 @@ def _intrinsics(res: int) -> np.ndarray:
     return np.array([[f, 0, res / 2], [0, f, res / 2], [0, 0, 1.0]])
 
 
-def _render_views(fld: Field, tex: torch.Tensor, K: np.ndarray, Ms: np.ndarray, res: int,
+def view_ids(views: int) -> list[str]:
+    """Image ids of a rendered scene: view_000, view_001, ..."""
+    return [f"view_{i:03d}" for i in range(views)]
+
+
+def scene_cameras(views: int, resolution: int, seed: int, elevation: tuple = DEFAULT_ELEVATION
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The renderer's cameras: K [3, 3] (pixels, shared by all views) and cam_from_world [views, 4, 4]."""
+    return _intrinsics(resolution), orbit_cameras(views, seed, elev_deg=tuple(elevation))
+
+
+def make_field(object: str, seed: int = 0, mesh: MeshFile | None = None, up: str = "y",
+               gt_resolution: int | None = None) -> SurfaceField:
+    """The surface of a built-in ``object`` (one of OBJECTS), or of ``mesh`` (then named ``object``);
+    ``gt_resolution``: marching-cubes cells per axis of a thin object's GT mesh (None: 768)."""
+    if mesh is not None:
+        from .mesh_field import MeshField
+        return MeshField(mesh, up, name=object)
+    if object in THIN_OBJECTS:
+        return CSGField(build_csg_object(object, seed), gt_resolution or GT_RESOLUTION)
+    return Field(build_object(object, seed))
+
+
+def _render_views(fld: SurfaceField, tex: torch.Tensor, K: np.ndarray, Ms: np.ndarray, res: int,
                   background: str, seed: int):
     """A batch of views (one trace call, so per-op overhead is shared): lists of rgb linear
     [H,W,3], depth [H,W], normal [H,W,3], coverage [H,W]."""
@@ -114,7 +151,7 @@ def _render_views(fld: Field, tex: torch.Tensor, K: np.ndarray, Ms: np.ndarray, 
     n[hit] = fld.normal(P[hit])
     col = torch.zeros_like(P)
     shade = AMBIENT + (1 - AMBIENT) * torch.clamp(n[hit] @ torch.from_numpy(LIGHT).float(), min=0)
-    col[hit] = fld.albedo(tex, uv[hit]) * shade[:, None]
+    col[hit] = fld.albedo(tex, uv[hit], P[hit], n[hit]) * shade[:, None]
     miss = ~hit
     if background == "sky":
         col[miss] = torch.from_numpy(sky_colour(D[miss].numpy(), seed))
@@ -134,12 +171,15 @@ def _render_views(fld: Field, tex: torch.Tensor, K: np.ndarray, Ms: np.ndarray, 
 
 def object_mesh(obj: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """GT mesh (vertices [V, 3] float64 world, faces [F, 3] int64) of a built-in object."""
-    return Field(build_object(obj, seed)).mesh()
+    return make_field(obj, seed).mesh()
 
 
 def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, distractors: bool = False,
-                     background: str = "black", threads: int | None = None) -> SyntheticScene:
-    """Render ``views`` images of ``object`` (one of OBJECTS) at ``resolution`` px square, with GT."""
+                     background: str = "black", threads: int | None = None, mesh: MeshFile | None = None,
+                     up: str = "y", elevation: tuple = DEFAULT_ELEVATION, gt_resolution: int | None = None
+                     ) -> SyntheticScene:
+    """Render ``views`` images of ``object`` (one of OBJECTS, or the name of ``mesh``) at
+    ``resolution`` px square, with GT (``gt_resolution``: see make_field)."""
     if background not in ("black", "white", "sky"):
         raise ValueError(f"background {background!r}: choose black, white or sky")
     if views < 1 or resolution < 8:
@@ -148,11 +188,9 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
     old = torch.get_num_threads()
     torch.set_num_threads(1)  # one intra-op thread per worker: OpenMP spinning on shared cores is ~15x slower
     try:
-        maps: ObjectMaps = build_object(object, seed)
-        fld = Field(maps)
-        tex = torch.from_numpy(albedo_map(object, int(np.clip(2.5 * resolution, 256, 2048)) // 2 * 2))
-        K = _intrinsics(resolution)
-        Ms = orbit_cameras(views, seed)
+        fld = make_field(object, seed, mesh, up, gt_resolution)
+        tex = fld.texture(resolution)
+        K, Ms = scene_cameras(views, resolution, seed, elevation)
         batch = int(np.clip(1_200_000 // (5 * resolution * resolution), 1, max(1, -(-views // workers))))
         starts = list(range(0, views, batch))
         job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed)  # noqa: E731
@@ -171,7 +209,7 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
     center = (lo + hi) / 2
     depth = np.stack(deps).astype(np.float32)
     return SyntheticScene(
-        object=object, ids=[f"view_{i:03d}" for i in range(views)], images=images, K=K, cam_from_world=Ms,
+        object=object, ids=view_ids(views), images=images, K=K, cam_from_world=Ms,
         depth=depth, masks=depth > 0, normals=np.stack(nors).astype(np.float32),
         coverage=np.stack(covs).astype(np.float32), distractor_masks=dalpha >= 0.5, distractor_alpha=dalpha,
         vertices=V, faces=F, center=center, radius=float(np.linalg.norm(V - center, axis=1).max()),

@@ -1,7 +1,10 @@
 """Appearance for the synthetic scenes: photo textures, sky backdrop and distractor sprites.
 
-Albedo comes from scikit-image's bundled sample photos (no download), two photos side by side
-around the object (no mirrored repeats, so SfM features stay unique). Colours are handled in linear
+Albedo comes from scikit-image's bundled sample photos (no download): for radius maps two photos
+side by side around the object (no mirrored repeats, so SfM features stay unique); for CSG solids
+and untextured meshes six tiles (three photos, each cut in two) projected along +-x, +-y, +-z and
+blended by the normal (``hexaplanar_albedo``), so every face, thin parts included, carries texture
+and no two sides repeat the same photo. Colours are handled in linear
 light: ``srgb_to_linear`` / ``linear_to_srgb`` (IEC 61966-2-1).
 Distractors are people-like (ellipses + limbs) and animal-like (scikit-image's horse silhouette)
 sprites with their own photo texture, drawn at 2x and area-downsampled into a soft alpha;
@@ -14,11 +17,15 @@ import functools
 
 import cv2
 import numpy as np
+import torch
 from scipy.ndimage import gaussian_filter
 
 # object -> (left photo, right photo); all bundled with scikit-image
 _PHOTOS = {"vase": ("astronaut", "coffee"), "column": ("rocket", "immunohistochemistry"),
            "bust": ("chelsea", "astronaut"), "totem": ("coffee", "rocket"), "urn": ("immunohistochemistry", "chelsea")}
+# object -> three photos for the six hexaplanar tiles (+x, -x, +y, -y, +z, -z)
+_TILE_PHOTOS = {"chair": ("coffee", "astronaut", "rocket"), "creature": ("chelsea", "immunohistochemistry", "coffee"),
+                "tower": ("rocket", "chelsea", "astronaut")}
 _SPRITE_PHOTOS = ("cat", "coffee", "rocket", "immunohistochemistry", "astronaut")
 
 
@@ -47,8 +54,69 @@ def albedo_map(obj: str, width: int) -> np.ndarray:
     h = width // 2
     halves = [cv2.resize(_photo(n), (width // 2, h), interpolation=cv2.INTER_AREA) for n in (a, b)]
     tex = np.concatenate(halves, 1)[::-1]  # row 0 = bottom (cyl v grows with z)
-    lin = srgb_to_linear(tex.astype(np.float32) / 255.0)
-    return (0.12 + 0.83 * lin).astype(np.float32)  # keep away from pure black so shading stays visible
+    return albedo_from_srgb8(tex)
+
+
+def albedo_from_srgb8(img: np.ndarray) -> np.ndarray:
+    """[..., 3] uint8 sRGB -> float32 linear albedo in [0.12, 0.95] (never pure black, so shading
+    stays visible)."""
+    lin = srgb_to_linear(img.astype(np.float32) / 255.0)
+    return (0.12 + 0.83 * lin).astype(np.float32)
+
+
+def hexaplanar_tiles(obj: str, size: int) -> np.ndarray:
+    """[6, size, size, 3] float32 linear albedo tiles for the +x, -x, +y, -y, +z, -z projections."""
+    names = _TILE_PHOTOS.get(obj, ("astronaut", "coffee", "rocket"))
+    tiles = []
+    for n in names:
+        im = cv2.resize(_photo(n), (2 * size, size), interpolation=cv2.INTER_AREA)
+        tiles += [im[:, :size], im[:, size:]]
+    return albedo_from_srgb8(np.stack(tiles))
+
+
+def bilinear(tex: torch.Tensor, x: torch.Tensor, y: torch.Tensor, wrap_x: bool = False) -> torch.Tensor:
+    """Sample tex [Tv, Tu, C] at texel coordinates x (columns) and y (rows) [M], texel centres at
+    integers -> [M, C]. Rows are clamped to the edge; columns wrap (periodic maps) or are clamped."""
+    tv, tu = tex.shape[:2]
+    if wrap_x:
+        x0 = torch.floor(x)
+        a = (x - x0)[:, None]
+        xi0, xi1 = x0.long() % tu, (x0.long() + 1) % tu
+    else:
+        x0 = torch.clamp(torch.floor(x), 0, tu - 2)
+        a = torch.clamp(x - x0, 0, 1)[:, None]
+        xi0 = x0.long()
+        xi1 = xi0 + 1
+    y0 = torch.clamp(torch.floor(y), 0, tv - 2)
+    b = torch.clamp(y - y0, 0, 1)[:, None]
+    yi0 = y0.long()
+    return ((1 - a) * (1 - b) * tex[yi0, xi0] + a * (1 - b) * tex[yi0, xi1]
+            + (1 - a) * b * tex[yi0 + 1, xi0] + a * b * tex[yi0 + 1, xi1])
+
+
+# per tile: the world axes along the tile's columns and rows (each seen upright-ish from its side)
+_TILE_AXES = ((1, 2, 1.0), (1, 2, -1.0), (0, 2, -1.0), (0, 2, 1.0), (0, 1, 1.0), (0, 1, -1.0))
+
+
+def hexaplanar_albedo(tiles: torch.Tensor, P: torch.Tensor, n: torch.Tensor, extent: float,
+                      sharpness: float = 4.0) -> torch.Tensor:
+    """Albedo [M, 3] at points P [M, 3] with unit normals n [M, 3] from tiles [6, S, S, 3] (see
+    ``hexaplanar_tiles``): tile k is projected along axis k // 2 (sign + for even k), covers world
+    coordinates [-extent, extent] on both of its axes, and weighs max(0, +-n_axis)^sharpness."""
+    size = tiles.shape[1]
+    out = torch.zeros(len(P), 3, dtype=tiles.dtype)
+    wsum = torch.zeros(len(P), dtype=tiles.dtype)
+    scale = (size - 1) / (2 * extent)
+    for k, (cu, cv, flip) in enumerate(_TILE_AXES):
+        w = torch.clamp(n[:, k // 2] * (1.0 if k % 2 == 0 else -1.0), min=0) ** sharpness
+        sel = torch.nonzero(w > 1e-4).squeeze(1)
+        if len(sel) == 0:
+            continue
+        x = (flip * P[sel, cu] + extent) * scale
+        y = (extent - P[sel, cv]) * scale                  # world up = image up
+        out[sel] += w[sel, None].to(tiles.dtype) * bilinear(tiles[k], x.to(tiles.dtype), y.to(tiles.dtype))
+        wsum[sel] += w[sel].to(tiles.dtype)
+    return out / torch.clamp(wsum, min=1e-12)[:, None]
 
 
 @functools.lru_cache(maxsize=4)
