@@ -3,10 +3,11 @@
 Sections: quality, ablation, peer, crosscheck, real, scale (see bench/README.md). Writes
 ``bench/results/<YYYY-MM-DD>.json`` (merged with an existing file of the same day, section by
 section) and prints markdown tables. Variant scenes (ablations, the gt depth backend, scale
-points, real photos) live in ``runs/_bench/scenes/<name>/scene.yaml`` and run in
-``runs/_bench/runs/<name>/``; variants that differ from their base only in downstream params get
-the base's upstream stage folders copied (shutil.copytree keeps mtimes, so the runner's
-fingerprints match and the copies count as cached: checked and recorded per variant).
+points, real photos, the ``rendered`` scenes of suites.yaml) live in
+``runs/_bench/scenes/<name>/scene.yaml`` and run in ``runs/_bench/runs/<name>/``; variants that
+differ from their base only in params adopt the base's published folders of every stage those
+params leave untouched (runner.api: the DAG and the cache layout are the runner's; the copies keep
+their mtimes, so they count as cached: checked and recorded per variant).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import shutil
 import sys
 import time
 import traceback
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,17 +29,20 @@ import numpy as np
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-UPSTREAM = ("ingest", "sfm", "masks", "depth", "wavelet_ae")
-STAGE_ORDER = ("ingest", "sfm", "masks", "depth", "wavelet_ae", "sdf", "mesh", "evaluate", "report")
 SECTIONS = ("quality", "ablation", "peer", "crosscheck", "masks", "real", "scale")
 DATA = Path(os.environ.get("BENCH_DATA", REPO.parent / "shared" / "data"))
+FITTED = "sdf"                 # the stage whose fit the bench measures; variants rerun from here
+CHAMFER_RATIO_TARGET = 0.7     # issue 15: our chamfer_rel <= 0.7 x TSDF's on every quality scene
+F1_GAIN_TARGET = 0.10          # issue 15: our F1 @ 0.5 % >= TSDF's + 0.10
 
 
 # -- paths and scenes --------------------------------------------------------------------------
 class Ctx:
     def __init__(self, repo: Path = REPO, runs_root: Path | None = None, scenes_root: Path | None = None,
-                 echo=print):
+                 echo=print, rendered: dict | None = None, data: Path | None = None):
         self.repo = Path(repo)
+        self.rendered = dict(rendered or {})     # suites.yaml ``rendered``: bench-only renderer scenes
+        self.data = Path(data) if data else DATA
         self.runs_root = Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs")
         self.scenes_root = Path(scenes_root) if scenes_root else (
             Path(os.environ["RUNNER_SCENES_DIR"]) if os.environ.get("RUNNER_SCENES_DIR") else None)
@@ -63,9 +68,10 @@ def _merge(a: dict, b: dict) -> dict:
 
 def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cfg_over: dict | None = None,
                  base_bench: bool = False) -> dict:
-    """Write runs/_bench/scenes/<vname>/scene.yaml = base scene's keys + params (+ cfg_over) and copy
-    the base's upstream stage folders the variant does not change. Returns what was copied and
-    whether the runner sees the copies as cached."""
+    """Write runs/_bench/scenes/<vname>/scene.yaml = base scene's keys + params (+ cfg_over) and
+    adopt the base's published stages that ``params`` leave untouched (none with ``cfg_over``).
+    Returns what was copied and whether the runner sees the copies as cached."""
+    from runner.api import adopt_stage, unaffected_stages
     from runner.scene import load_scene
     base_sr = ctx.scene_run(base, bench=base_bench)
     bscene = base_sr.scene
@@ -88,28 +94,9 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
                                      yaml.safe_dump(cfg, sort_keys=False))
     load_scene(ctx.repo, vname, ctx.bench_scenes)          # validates keys
     sr = ctx.scene_run(vname, bench=True)
-    pipe = sr.pipe
-    changed = {s for s in (params or {}) if s in pipe.stages}
-    rerun = set(changed)
-    for s in changed:
-        rerun |= pipe.downstream(s)
     copied = []
     if not cfg_over:                                       # a changed scene config reruns everything
-        for s in UPSTREAM:
-            if s in rerun or s not in pipe.stages:
-                continue
-            src = base_sr.runs / s
-            if not (src / "_stage.json").is_file():
-                continue
-            dst = sr.runs / s
-            if dst.exists():
-                if (dst / "_stage.json").is_file() and (dst / "_stage.json").read_bytes() == (src / "_stage.json").read_bytes():
-                    copied.append(s)
-                    continue
-                shutil.rmtree(dst)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copytree(src, dst, copy_function=shutil.copy2)
-            copied.append(s)
+        copied = [s for s in unaffected_stages(sr, params or {}) if adopt_stage(base_sr, sr, s)]
     states = {r["stage"]: r["state"] for r in sr.states()}
     ok = all(states.get(s) == "done" for s in copied)
     base_states = {r["stage"]: r["state"] for r in base_sr.states()} if copied else {}
@@ -128,13 +115,19 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
             "same_state_as_base": same, "keys_match_base": keys_match, "base_not_done": base_stale, "states_before": states}
 
 
-def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | None = None) -> dict:
-    """Run every stale stage of a scene (under its lock); returns states and wall time."""
+def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str] | None = None,
+                 before: str | None = None) -> dict:
+    """Run every stale stage of a scene (under its lock), or only ``until`` (a stage or several) and
+    their upstream, or only what ``before`` depends on; returns states and wall time."""
+    from runner.api import upstream_stages
     from runner.cli import run_scene_local
     from runner.errors import RunError
     from runner.lock import SceneLock
     sr = ctx.scene_run(name, bench=bench)
-    stages = sr.select(until=[until] if until else None)
+    if isinstance(until, str):
+        until = [until]
+    stages = upstream_stages(sr, before) if before else sr.select(until=until or None)
+    until = until or before
     sr.validate(stages)
     sr.runs.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -164,17 +157,18 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | None = N
 
 def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
     """Metrics (metrics.json) and per-stage time / peak memory (receipts) of a scene's runs."""
+    from runner.api import stage_order
     sr = ctx.scene_run(name, bench=bench)
     stages = {}
-    for s in sr.pipe.order:
+    for s in stage_order(sr):            # DAG order: the tables keep it
         rec = sr.receipt(s)
         if rec:
             stages[s] = {"duration_s": rec.get("duration_s"), "peak_mem_mb": rec.get("peak_mem_mb")}
     out: dict[str, Any] = {"scene": name, "stages": stages}
-    mpath = sr.runs / "evaluate" / "metrics" / "metrics.json"
+    mpath = sr.output_dir("evaluate", "metrics") / "metrics.json"
     if mpath.is_file():
         out.update(summarize_metrics(json.loads(mpath.read_text())))
-    cidx = sr.runs / "sfm" / "cameras" / "index.json"
+    cidx = sr.output_dir("sfm", "cameras") / "index.json"
     if cidx.is_file():
         ci = json.loads(cidx.read_text())
         st = ci.get("stats") or {}
@@ -183,14 +177,14 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
                       "mean_reprojection_error_px": st.get("mean_reprojection_error_px"),
                       "points": st.get("points"), "bound_radius": (ci.get("bounds") or {}).get("radius")}
     out["total_stage_s"] = round(sum((v.get("duration_s") or 0) for v in stages.values()), 1)
-    sidx = sr.runs / "sdf" / "model" / "index.json"
+    sidx = sr.output_dir("sdf", "model") / "index.json"
     if sidx.is_file():
         si = json.loads(sidx.read_text())
         thr = si.get("throughput") or {}
         out["sdf_samples_per_s"] = thr.get("samples_per_s_fwd_bwd")
         out["sdf_iterations_per_s"] = thr.get("iterations_per_s")
         out["sdf_iterations"] = sr.params("sdf").get("iterations") if sr.available("sdf") else None
-    midx = sr.runs / "mesh" / "mesh" / "index.json"
+    midx = sr.output_dir("mesh", "mesh") / "index.json"
     if midx.is_file():
         mi = json.loads(midx.read_text())
         out["mesh_stats"] = {k: mi[k] for k in ("vertices", "faces", "stats") if k in mi}
@@ -208,25 +202,79 @@ def summarize_metrics(m: dict) -> dict:
 
 
 # -- sections ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class VersusTSDF:
+    """Our mesh against TSDF fusion of the same depth maps (bench/tsdf.py as it stands: voxel 2/256
+    of the unit sphere, 4-voxel truncation, confidence >= 0.5), same evaluator and culling."""
+    chamfer_ratio: float | None     # our chamfer_rel / TSDF's (target <= CHAMFER_RATIO_TARGET)
+    f1_gain: float | None           # our F1 @ 0.5 % - TSDF's (target >= F1_GAIN_TARGET)
+    verdict: str                    # "pass", "FAIL (chamfer, F1)", or what was not measured
+
+    @classmethod
+    def of(cls, ours: dict, tsdf: dict) -> "VersusTSDF":
+        """From two summarize_metrics rows (keys chamfer_rel and f1_0.5pct)."""
+        if tsdf.get("chamfer_rel") is None:
+            return cls(None, None, "no TSDF")
+        if ours.get("chamfer_rel") is None:
+            return cls(None, None, "no SDF mesh")
+        ratio = ours["chamfer_rel"] / tsdf["chamfer_rel"] if tsdf["chamfer_rel"] > 0 else math.inf
+        gain = ours["f1_0.5pct"] - tsdf["f1_0.5pct"]
+        failed = [what for what, ok in (("chamfer", ratio <= CHAMFER_RATIO_TARGET), ("F1", gain >= F1_GAIN_TARGET))
+                  if not ok]
+        return cls(ratio, gain, "pass" if not failed else f"FAIL ({', '.join(failed)})")
+
+
+def tsdf_columns(ctx: Ctx, name: str, bench: bool, out_dir: Path) -> dict:
+    """The TSDF peer on a scene's own depth maps, as the quality row's ``tsdf`` column group."""
+    try:
+        t = tsdf_eval(ctx, name, bench, False, out_dir)
+    except Exception as e:  # noqa: BLE001 - the row keeps our figures
+        traceback.print_exc()
+        return {"error": f"{type(e).__name__}: {e}"}
+    return {k: t.get(k) for k in ("chamfer_rel", "f1_0.5pct", "f1_1pct", "fuse_mesh_s")}
+
+
+def _quality_row(ctx: Ctx, name: str, iters: int | None) -> dict:
+    bench = prepare_scene(ctx, name)
+    if not iters:
+        r = run_pipeline(ctx, name, bench=bench)
+        row, run_name, run_bench = {**collect(ctx, name, bench=bench), "run": r}, name, bench
+    else:
+        run_pipeline(ctx, name, bench=bench, before=FITTED)
+        v = make_variant(ctx, name, f"{name}__full__it{iters}", _iters_params(iters), base_bench=bench)
+        r = run_pipeline(ctx, v["name"], bench=True)
+        row = {**collect(ctx, v["name"], bench=True), "base": name, "run": r, "copied": v["copied"],
+               "upstream_cached": v["upstream_cached"]}
+        run_name, run_bench = v["name"], True
+    row["tsdf"] = tsdf_columns(ctx, run_name, run_bench, ctx.runs_root / "_bench" / "peer" / name / "tsdf")
+    row["vs_tsdf"] = asdict(VersusTSDF.of(row, row["tsdf"]))
+    if r.get("failed"):
+        row["error"] = _failures(r)
+    return row
+
+
+def _failures(run: dict) -> str:
+    """One line naming each failed stage and its cause, from a run_pipeline result."""
+    return "; ".join(f"{stage}: {msg}" for stage, msg in run["failed"].items())
+
+
 def section_quality(ctx: Ctx, cfg, scenes: list[str] | None) -> dict:
     """cfg: a list of scenes (profile sdf iterations) or {scenes: [...], sdf_iterations: N}; with N
-    each scene runs as the variant <scene>__full__itN (the same one the ablation's full row uses)."""
+    each scene runs as the variant <scene>__full__itN (the same one the ablation's full row uses).
+    Every row carries the TSDF peer on the same depth maps and issue 15's verdict."""
     if isinstance(cfg, list):
         cfg = {"scenes": cfg}
     iters = cfg.get("sdf_iterations")
     rows = []
     for name in scenes or cfg["scenes"]:
         ctx.echo(f"== quality: {name}" + (f" (sdf iterations {iters})" if iters else ""))
-        if not iters:
-            r = run_pipeline(ctx, name)
-            rows.append({**collect(ctx, name), "run": r})
-            continue
-        run_pipeline(ctx, name, until="wavelet_ae")
-        v = make_variant(ctx, name, f"{name}__full__it{iters}", _iters_params(iters))
-        r = run_pipeline(ctx, v["name"], bench=True)
-        rows.append({**collect(ctx, v["name"], bench=True), "base": name, "run": r, "copied": v["copied"],
-                     "upstream_cached": v["upstream_cached"]})
-    return {"rows": rows, "profile": "quick", "sdf_iterations": iters}
+        try:
+            rows.append(_quality_row(ctx, name, iters))
+        except Exception as e:  # noqa: BLE001 - keep the other scenes (e.g. a rendered scene's data is absent)
+            traceback.print_exc()
+            rows.append({"scene": name, "error": f"{type(e).__name__}: {e}"})
+    return {"rows": rows, "profile": "quick", "sdf_iterations": iters,
+            "targets": {"chamfer_ratio_max": CHAMFER_RATIO_TARGET, "f1_gain_min": F1_GAIN_TARGET}}
 
 
 def _iters_params(iters) -> dict:
@@ -245,8 +293,8 @@ def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     iters = cfg.get("sdf_iterations")
     seeds = [int(x) for x in cfg.get("seeds") or [0]]
     for base in scenes or cfg["scenes"]:
-        ctx.echo(f"== ablation on {base}: upstream of sdf")
-        run_pipeline(ctx, base, until="wavelet_ae")
+        ctx.echo(f"== ablation on {base}: upstream of {FITTED}")
+        run_pipeline(ctx, base, before=FITTED)
         for row in ["full"] + list(cfg["rows"]):
             for seed in seeds:
                 p = _merge(_iters_params(iters), _row_params(row))
@@ -254,7 +302,7 @@ def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                     p = _merge(p, {"sdf": {"seed": seed}})
                 # re-establish the base before each copy (cheap when cached): code edited meanwhile
                 # in the shared tree would otherwise make every copy stale
-                run_pipeline(ctx, base, until="wavelet_ae")
+                run_pipeline(ctx, base, before=FITTED)
                 if row == "full" and not iters and not seed:
                     run_pipeline(ctx, base)
                     rows.append({"base": base, "row": "full", "seed": 0, "variant": base, **collect(ctx, base)})
@@ -321,28 +369,44 @@ def ablation_ordering(summary: list[dict]) -> list[dict]:
     return out
 
 
+PEER_INPUTS = ("images", "cameras", "depth", "masks")   # what TSDF fusion reads of the fitted stage's inputs
+
+
+def peer_stages(ctx: Ctx, name: str, bench: bool = False) -> list[str]:
+    """The stages that publish what the TSDF peer fuses (the fitted stage's images, cameras, depth
+    and masks), as wired in the scene's pipeline."""
+    ins = ctx.scene_run(name, bench=bench).pipe.stages[FITTED].inputs
+    return sorted({ins[k].stage for k in PEER_INPUTS if k in ins})
+
+
 def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -> dict:
+    """TSDF fusion of the depth maps (and images, cameras, masks) the fitted stage reads, or of the
+    GT depth, scored like our mesh."""
+    from runner.api import input_dir
     from runner.params import build
     from runner.spec import load_params_class
     from stages.evaluate import evaluate
     from .tsdf import fuse
     sr = ctx.scene_run(name, bench=bench)
-    R = sr.runs
-    masks = R / "masks" / "masks" if (R / "masks" / "_stage.json").is_file() else None
+    seen = {k: input_dir(sr, FITTED, k) for k in PEER_INPUTS}
+    gt = input_dir(sr, "evaluate", "gt")
+    missing = [k for k in ("images", "cameras", "depth") if seen[k] is None] + ([] if gt else ["gt"])
+    if missing:
+        raise RuntimeError(f"{name}: {', '.join(missing)} not published yet; run the scene until {FITTED}'s inputs")
     mesh_dir = out_dir / "mesh"
     if mesh_dir.exists():
         shutil.rmtree(mesh_dir)
     t0 = time.monotonic()
-    st = fuse(R / "sfm" / "images", R / "sfm" / "cameras", R / "ingest" / "gt" if gt_depth else R / "depth" / "depth",
-              masks, mesh_dir, gt_depth=gt_depth)
+    st = fuse(seen["images"], seen["cameras"], gt if gt_depth else seen["depth"], seen["masks"], mesh_dir,
+              gt_depth=gt_depth)
     t_fuse = time.monotonic() - t0
     P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
     t0 = time.monotonic()
     # a mesh fused from GT depth with GT cameras is in the GT frame already: no camera alignment
     # (cameras=None), and culling uses the GT masks; a depth_set mesh is in the sfm frame like ours
-    m = evaluate(R / "ingest" / "gt", out_dir / "metrics", out_dir / "figures", params=P, mesh=mesh_dir,
-                 cameras=None if gt_depth else R / "sfm" / "cameras", masks=masks,
-                 depth=None if gt_depth else R / "depth" / "depth")
+    m = evaluate(gt, out_dir / "metrics", out_dir / "figures", params=P, mesh=mesh_dir,
+                 cameras=None if gt_depth else seen["cameras"], masks=seen["masks"],
+                 depth=None if gt_depth else seen["depth"])
     return {"scene": name, "method": "tsdf(gt depth)" if gt_depth else "tsdf(depth_set)", "tsdf": st,
             "fuse_mesh_s": round(t_fuse, 2), "eval_s": round(time.monotonic() - t0, 2), **summarize_metrics(m),
             "mesh_dir": str(mesh_dir)}
@@ -351,21 +415,29 @@ def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -
 def section_peer(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     rows = []
     for name in scenes or cfg["scenes"]:
-        ctx.echo(f"== peer: {name} (upstream of sdf)")
-        run_pipeline(ctx, name, until="depth")
+        ctx.echo(f"== peer: {name} (what {FITTED} reads)")
+        try:
+            bench = prepare_scene(ctx, name)
+            r = run_pipeline(ctx, name, bench=bench, until=peer_stages(ctx, name, bench))
+        except Exception as e:  # noqa: BLE001 - keep the other scenes
+            traceback.print_exc()
+            r = {"failed": {"bench": f"{type(e).__name__}: {e}"}}
+        if r.get("failed"):
+            rows.append({"scene": name, "method": "tsdf(depth_set)", "error": _failures(r)})
+            continue
         base_dir = ctx.runs_root / "_bench" / "peer" / name
         for gt in (False, True):
             try:
-                rows.append(tsdf_eval(ctx, name, False, gt, base_dir / ("tsdf_gt" if gt else "tsdf")))
+                rows.append(tsdf_eval(ctx, name, bench, gt, base_dir / ("tsdf_gt" if gt else "tsdf")))
             except Exception as e:  # noqa: BLE001 - one failing peer row must not lose the others
                 rows.append({"scene": name, "method": "tsdf(gt depth)" if gt else "tsdf(depth_set)",
                              "error": f"{type(e).__name__}: {e}"})
                 traceback.print_exc()
-        ours = collect(ctx, name)
+        ours = collect(ctx, name, bench=bench)
         if ours.get("chamfer") is not None:
             rows.append({**ours, "method": "ours (pipeline)"})
         if cfg.get("gt_depth_variant"):
-            v = make_variant(ctx, name, f"{name}__depth_gt", {"depth": {"backend": "gt"}})
+            v = make_variant(ctx, name, f"{name}__depth_gt", {"depth": {"backend": "gt"}}, base_bench=bench)
             r = run_pipeline(ctx, v["name"], bench=True)
             rows.append({**collect(ctx, v["name"], bench=True), "method": "ours, gt depth backend",
                          "copied": v["copied"], "upstream_cached": v["upstream_cached"], "run": r})
@@ -377,19 +449,20 @@ def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics
     from runner.spec import load_params_class
     from stages.common.cameras import read_camera_set
     from stages.common.io import read_ply
+    from runner.api import input_dir
     from stages.evaluate import _cull_views, _gt_cameras  # noqa: PLC2701 - same culling as the evaluator
     from .crosscheck import crosscheck
     m = json.loads(metrics.read_text())
     P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
-    gt = sr.runs / "ingest" / "gt"
+    gt = sr.output_dir("ingest", "gt")
     gi = json.loads((gt / "index.json").read_text())
     gv, gf, _ = read_ply(gt / gi["mesh"])
     rv, rf, _ = read_ply(mesh_dir / "mesh.ply")
     T = np.array(m.get("gt_from_rec") or np.eye(4))
     rv = rv @ T[:3, :3].T + T[:3, 3]
     gt_cams = _gt_cameras(gt, gi.get("cameras"))
-    masks = sr.runs / "masks" / "masks" if (sr.runs / "masks" / "_stage.json").is_file() else None
-    est = read_camera_set(sr.runs / "sfm" / "cameras")[0]
+    masks = input_dir(sr, "evaluate", "masks")
+    est = read_camera_set(sr.output_dir("sfm", "cameras"))[0]
     cull = _cull_views(gi, gt, gt_cams, masks, est, T) if P.cull_masks else None
     size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
     ctx.echo(f"== crosscheck {name} on the {which} ({mesh_dir})")
@@ -411,7 +484,7 @@ def section_crosscheck(ctx: Ctx, cfg: list, scenes: list[str] | None) -> dict:
                 sr = ctx.scene_run(name, bench=bench)
             except Exception:  # noqa: BLE001 - not a scene in that root
                 continue
-            md, mj = sr.runs / "mesh" / "mesh", sr.runs / "evaluate" / "metrics" / "metrics.json"
+            md, mj = sr.output_dir("mesh", "mesh"), sr.output_dir("evaluate", "metrics") / "metrics.json"
             if (md / "mesh.ply").is_file() and mj.is_file():
                 cands.append(("pipeline mesh", sr, md, mj))
                 break
@@ -423,7 +496,7 @@ def section_crosscheck(ctx: Ctx, cfg: list, scenes: list[str] | None) -> dict:
             md = ctx.runs_root / "_bench" / "peer" / name / "tsdf" / "mesh"
             if not (md / "mesh.ply").is_file():
                 ctx.echo(f"== crosscheck {name}: no TSDF mesh yet, running the TSDF peer first")
-                run_pipeline(ctx, name, until="depth")
+                run_pipeline(ctx, name, until=peer_stages(ctx, name))
                 tsdf_eval(ctx, name, False, False, md.parent)
             cands.append(("tsdf mesh", main_sr, md, md.parent / "metrics" / "metrics.json"))
         for which, sr, mesh_dir, metrics in cands:
@@ -458,11 +531,12 @@ def section_masks(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     return {"rows": rows, "poses": "imported from the renderer's GT cameras"}
 
 
-def _copy_real(ctx: Ctx, name: str, spec: dict) -> Path:
-    src = DATA / name
-    dst = ctx.bench_scenes / name
+def _copy_data(src: Path, dst: Path, copy: dict) -> None:
+    """Copy ``copy`` = {pattern or name in src: target name in dst} (existing targets are kept)."""
+    if not src.is_dir():
+        raise FileNotFoundError(f"{src}: bench data folder not found; set BENCH_DATA to the shared data folder")
     dst.mkdir(parents=True, exist_ok=True)
-    for pattern, target in (spec.get("copy") or {}).items():
+    for pattern, target in (copy or {}).items():
         if "*" in pattern:
             (dst / target).mkdir(exist_ok=True)
             for p in sorted(src.glob(pattern)):
@@ -473,9 +547,44 @@ def _copy_real(ctx: Ctx, name: str, spec: dict) -> Path:
                 shutil.copytree(src / pattern, dst / target)
         elif not (dst / target).exists():
             shutil.copy2(src / pattern, dst / target)
-    (dst / "scene.yaml").write_text("# real-photo bench scene (written by bench/run.py)\n" +
-                                    yaml.safe_dump(spec.get("scene") or {}, sort_keys=False))
+
+
+def _write_scene_yaml(folder: Path, cfg: dict, what: str) -> None:
+    (folder / "scene.yaml").write_text(f"# {what} (written by bench/run.py)\n" + yaml.safe_dump(cfg, sort_keys=False))
+
+
+def _copy_real(ctx: Ctx, name: str, spec: dict) -> Path:
+    dst = ctx.bench_scenes / name
+    _copy_data(ctx.data / name, dst, spec.get("copy") or {})
+    _write_scene_yaml(dst, spec.get("scene") or {}, "real-photo bench scene")
     return dst
+
+
+def build_rendered(ctx: Ctx, name: str, spec: dict) -> Path:
+    """A bench-only scene of the built-in renderer (suites.yaml ``rendered``): scene keys ``scene``,
+    mesh files copied from ``$BENCH_DATA/<data>`` (``copy``), and with ``import_cameras: true`` the
+    renderer's own cameras written as transforms.json and imported (``poses: import``)."""
+    from stages.common.camera_formats import write_transforms_json
+    from stages.ingest import synthetic_cameras
+    dst = ctx.bench_scenes / name
+    dst.mkdir(parents=True, exist_ok=True)
+    if spec.get("copy"):
+        _copy_data(ctx.data / spec.get("data", name), dst, spec["copy"])
+    cfg = {"source": "synthetic", **(spec.get("scene") or {})}
+    if spec.get("import_cameras"):
+        write_transforms_json(dst / "transforms.json", synthetic_cameras(cfg))
+        cfg.update(poses="import", cameras="transforms.json")
+    _write_scene_yaml(dst, cfg, "rendered bench scene")
+    return dst
+
+
+def prepare_scene(ctx: Ctx, name: str) -> bool:
+    """Build ``name`` under runs/_bench/scenes when it is a suites.yaml ``rendered`` scene; returns
+    whether it runs as a bench scene (True) or as a scene of scenes/ or the built-ins (False)."""
+    if name in ctx.rendered:
+        build_rendered(ctx, name, ctx.rendered[name])
+        return True
+    return False
 
 
 def section_real(ctx: Ctx, cfg: list, scenes: list[str] | None, real: dict) -> dict:
@@ -507,7 +616,7 @@ def gt_poses_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None
     from stages.common.camera_formats import write_transforms_json
     from stages.common.cameras import read_camera_set
     sr = ctx.scene_run(base, bench=base_bench)
-    cams = read_camera_set(sr.runs / "ingest" / "gt", "cameras.json")[0]
+    cams = read_camera_set(sr.output_dir("ingest", "gt"), "cameras.json")[0]
     (ctx.bench_scenes / vname).mkdir(parents=True, exist_ok=True)
     write_transforms_json(ctx.bench_scenes / vname / "transforms.json", cams)
     cfg = {k: v for k, v in sr.scene.config.items() if k != "params"}
@@ -613,13 +722,24 @@ def md_table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
 QUAL_COLS = [("scene", "scene"), ("chamfer", "chamfer"), ("chamfer_rel", "chamfer_rel"), ("F1@0.5%", "f1_0.5pct"),
              ("F1@1%", "f1_1pct"), ("rot err deg", "rot_deg_mean"), ("centre err rel", "center_err_rel_mean"),
              ("depth AbsRel", "depth_absrel_median"), ("PSNR", "psnr")]
+# the quality table: ours and the TSDF peer on the same depth maps side by side, with issue 15's targets
+QUALITY_COLS = [("scene", "scene"), ("chamfer_rel", "chamfer_rel"), ("F1@0.5%", "f1_0.5pct"), ("F1@1%", "f1_1pct"),
+                ("TSDF chamfer_rel", "tsdf.chamfer_rel"), ("TSDF F1@0.5%", "tsdf.f1_0.5pct"),
+                ("TSDF F1@1%", "tsdf.f1_1pct"), (f"chamfer / TSDF (<= {CHAMFER_RATIO_TARGET})", "vs_tsdf.chamfer_ratio"),
+                (f"F1@0.5% - TSDF (>= +{F1_GAIN_TARGET})", "vs_tsdf.f1_gain"), ("targets", "vs_tsdf.verdict"),
+                ("rot err deg", "rot_deg_mean"), ("depth AbsRel", "depth_absrel_median"), ("PSNR", "psnr"),
+                ("error", "error")]
+
+
+def _stage_columns(rows: list[dict]) -> list[str]:
+    """Stage names in the order the rows' ``stages`` list them (collect writes DAG order)."""
+    return list(dict.fromkeys(st for r in rows for st in r.get("stages") or {}))
 
 
 def _stage_table(rows: list[dict]) -> str:
     """Markdown table of each row's per-stage 'time / peak memory' (rows without stages skipped)."""
     rows = [r for r in rows if r.get("stages")]
-    seen = {s for r in rows for s in r["stages"]}
-    stages = [s for s in STAGE_ORDER if s in seen] + sorted(seen - set(STAGE_ORDER))
+    stages = _stage_columns(rows)
     cells = [{"scene": r["scene"], **{s: f"{_fmt((r['stages'].get(s) or {}).get('duration_s'))} s / "
                                         f"{_fmt((r['stages'].get(s) or {}).get('peak_mem_mb'))} MB" for s in stages}}
              for r in rows]
@@ -629,7 +749,8 @@ def _stage_table(rows: list[dict]) -> str:
 def render(res: dict) -> str:
     out = [f"# bench {res.get('suite')} {res.get('date')}  ({res['machine']['cores']} cores, {res['machine']['cpu_model']})"]
     if "quality" in res:
-        out += ["", "## Quality (quick profile)", md_table(res["quality"]["rows"], QUAL_COLS)]
+        out += ["", "## Quality (quick profile), ours beside TSDF fusion of the same depth maps",
+                md_table(res["quality"]["rows"], QUALITY_COLS)]
         out += ["", "time / peak memory per stage", _stage_table(res["quality"]["rows"])]
     if "ablation" in res:
         a = res["ablation"]
@@ -680,8 +801,7 @@ def render(res: dict) -> str:
         out += ["", "time / peak memory per stage", _stage_table(res["real"]["rows"])]
     if "scale" in res:
         s = res["scale"]
-        seen = {k for p in s["points"] for k in p["stages"]}
-        stg = [k for k in STAGE_ORDER if k in seen]
+        stg = _stage_columns(s["points"])
         rows = [{"views": p["views"], "px": p["resolution"],
                  **{k: f"{_fmt(p['stages'][k]['duration_s'])} s / {_fmt(p['stages'][k]['peak_mem_mb'])} MB"
                     for k in stg if k in p["stages"]}, "sps": p.get("sdf_samples_per_s"),
@@ -727,7 +847,7 @@ def _save_section(out_path: Path, res: dict, sec: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run")
     suites = yaml.safe_load((Path(__file__).parent / "suites.yaml").read_text())
-    ap.add_argument("--suite", choices=[k for k in suites if k != "real"], default="quick")
+    ap.add_argument("--suite", choices=[k for k in suites if k not in ("real", "rendered")], default="quick")
     ap.add_argument("--only", action="append", choices=SECTIONS, metavar="SECTION",
                     help=f"run only these sections ({', '.join(SECTIONS)}); repeatable")
     ap.add_argument("--scenes", help="comma-separated scenes replacing the suite's scenes in every selected section")
@@ -743,7 +863,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.seeds:
             cfg["ablation"]["seeds"] = [int(x) for x in args.seeds.split(",") if x]
     scenes = [s for s in args.scenes.split(",") if s] if args.scenes else None
-    ctx = Ctx()
+    ctx = Ctx(rendered=suites.get("rendered") or {})
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
     out_path = Path(args.out) if args.out else Path(__file__).parent / "results" / f"{date}.json"
     res: dict[str, Any] = {}

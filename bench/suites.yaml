@@ -23,13 +23,16 @@ quick:                             # ~20-25 min on 2 idle cores
     sdf_iterations: 100
     cached_rerun: true
 full:
-  quality: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo, demo_distractors]
+  quality: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo, demo_distractors,
+            synth_chair_gtposes, synth_creature_gtposes, synth_tower_gtposes, synth_creature_sphere,
+            mesh_armadillo, mesh_bunny, mesh_spot, mesh_armadillo_band]
   ablation:
     scenes: [synth_vase, synth_column, synth_bust, synth_totem]
     rows: [no_triplane, no_wavelet, single_scale_wavelet, no_unet, no_ce, no_depth, no_eikonal]
     sdf_iterations: null
   peer:
-    scenes: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo_distractors]
+    scenes: [synth_vase, synth_column, synth_bust, synth_totem, synth_urn, demo_distractors,
+             synth_chair_gtposes, synth_creature_gtposes, synth_tower_gtposes, mesh_armadillo, mesh_bunny, mesh_spot]
     gt_depth_variant: true
   crosscheck: [synth_vase, synth_column, synth_bust, synth_totem]
   masks: {scenes: [demo_distractors]}
@@ -54,6 +57,45 @@ wavelet:
 # issue 8: clean vs masked vs unmasked reconstruction of the distractor scene (GT poses), ~25 min
 masks:
   masks: {scenes: [demo_distractors]}
+
+# bench-only scenes of the built-in renderer, written at run time into runs/_bench/scenes/NAME/:
+# `scene` keys (source: synthetic implied), mesh files copied from BENCH_DATA/<data> (`copy`; never
+# into the repository), and with import_cameras the renderer's exact cameras as transforms.json
+# (poses: import). Two layouts like the held-out scenes: 40 views over the whole sphere at 320 px
+# with exact cameras, and 80 views at 512 px on an elevation band with SfM poses. The thin objects
+# import their cameras: at 40 views of 256 px SfM registered 2 of 40 views of the chair (2026-12-15).
+rendered:
+  synth_chair_gtposes:
+    scene: {object: chair, views: 40, resolution: 256, seed: 1}
+    import_cameras: true
+  synth_creature_gtposes:
+    scene: {object: creature, views: 40, resolution: 256, seed: 1}
+    import_cameras: true
+  synth_tower_gtposes:
+    scene: {object: tower, views: 40, resolution: 256, seed: 1}
+    import_cameras: true
+  synth_creature_sphere:
+    scene: {object: creature, views: 40, resolution: 320, elevation: [-90, 90], seed: 1}
+    import_cameras: true
+  mesh_armadillo:
+    data: mesh_armadillo
+    copy: {armadillo.obj: armadillo.obj}
+    scene: {mesh: armadillo.obj, up: y, views: 40, resolution: 320, elevation: [-90, 90], seed: 1}
+    import_cameras: true
+  mesh_bunny:
+    data: mesh_stanford_bunny
+    copy: {stanford-bunny.obj: bunny.obj}
+    scene: {mesh: bunny.obj, up: y, views: 40, resolution: 320, elevation: [-90, 90], seed: 1}
+    import_cameras: true
+  mesh_spot:
+    data: mesh_spot_textured
+    copy: {cow.obj: cow.obj, cow.mtl: cow.mtl, cow_texture.png: cow_texture.png}
+    scene: {mesh: cow.obj, up: y, views: 40, resolution: 320, elevation: [-90, 90], seed: 1}
+    import_cameras: true
+  mesh_armadillo_band:
+    data: mesh_armadillo
+    copy: {armadillo.obj: armadillo.obj}
+    scene: {mesh: armadillo.obj, up: y, views: 80, resolution: 512, elevation: [-20, 75], seed: 1}
 
 # real photos: copied at run time from /work/shared/data (BENCH_DATA) into runs/_bench/scenes/NAME/
 real:

@@ -198,6 +198,10 @@ class SceneRun:
     def stage_dir(self, stage: str) -> Path:
         return self.runs / stage
 
+    def output_dir(self, stage: str, output: str) -> Path:
+        """Where ``stage`` publishes its output ``output`` (whether or not it has run)."""
+        return self.stage_dir(stage) / output
+
     def receipt(self, stage: str) -> dict | None:
         r = _read_json(self.stage_dir(stage) / RECEIPT)
         return r if isinstance(r, dict) and r.get("key") else None
@@ -375,7 +379,7 @@ class SceneRun:
             elif kp.inputs.get(iname) is None:
                 out[iname] = None
             else:
-                out[iname] = str(self.stage_dir(ref.stage) / ref.output)
+                out[iname] = str(self.output_dir(ref.stage, ref.output))
         return out
 
     def _execute(self, stage: str, kp: KeyParts) -> StageResult:

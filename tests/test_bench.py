@@ -24,13 +24,7 @@ def _ctx(tmp_path):
     return Ctx(repo, runs_root=tmp_path / "runs", scenes_root=tmp_path / "scenes", echo=lambda *a: None)
 
 
-def _patch_upstream(monkeypatch):
-    import bench.run as br
-    monkeypatch.setattr(br, "UPSTREAM", ("a", "b"))
-
-
 def test_variant_of_builtin_reuses_upstream(tmp_path, monkeypatch):
-    _patch_upstream(monkeypatch)
     ctx = _ctx(tmp_path)
     r = run_pipeline(ctx, "base")
     assert r["states"] == {"a": "ran", "b": "ran", "c": "ran"}
@@ -53,7 +47,6 @@ def test_variant_of_builtin_reuses_upstream(tmp_path, monkeypatch):
 
 
 def test_variant_of_scene_folder_copies_files(tmp_path, monkeypatch):
-    _patch_upstream(monkeypatch)
     ctx = _ctx(tmp_path)
     run_pipeline(ctx, "s1")
     v = make_variant(ctx, "s1", "s1__z", {"c": {"value": "Z"}})
@@ -168,3 +161,101 @@ def test_scale_point_falls_back_to_gt_cameras_when_sfm_fails(tmp_path, monkeypat
     assert res["cached_rerun"]["scene"] == "base__v20_r64"
     table = br.render({"scale": res, "machine": {"cores": 2, "cpu_model": "x"}})
     assert "gt cameras imported" in table and "c: boom" in table
+
+
+# -- the quality table: ours beside the TSDF peer ---------------------------------------------------
+def test_versus_tsdf_targets():
+    from bench.run import VersusTSDF
+    ok = VersusTSDF.of({"chamfer_rel": 0.0030, "f1_0.5pct": 0.80}, {"chamfer_rel": 0.0050, "f1_0.5pct": 0.65})
+    assert ok.chamfer_ratio == pytest.approx(0.6) and ok.f1_gain == pytest.approx(0.15) and ok.verdict == "pass"
+    bad = VersusTSDF.of({"chamfer_rel": 0.0126, "f1_0.5pct": 0.28}, {"chamfer_rel": 0.0049, "f1_0.5pct": 0.67})
+    assert bad.chamfer_ratio == pytest.approx(0.0126 / 0.0049) and bad.f1_gain == pytest.approx(-0.39)
+    assert bad.verdict == "FAIL (chamfer, F1)"
+    edge = VersusTSDF.of({"chamfer_rel": 0.0035, "f1_0.5pct": 0.70}, {"chamfer_rel": 0.005, "f1_0.5pct": 0.65})
+    assert edge.verdict == "FAIL (F1)"                       # ratio 0.7 passes, a +0.05 gain does not
+    assert VersusTSDF.of({}, {"chamfer_rel": 0.005, "f1_0.5pct": 0.6}).verdict == "no SDF mesh"
+    assert VersusTSDF.of({"chamfer_rel": 0.005, "f1_0.5pct": 0.6}, {"error": "x"}).verdict == "no TSDF"
+
+
+def test_quality_rows_carry_the_peer_and_the_verdict(tmp_path, monkeypatch):
+    """Each quality row holds our metrics and the TSDF peer's on the same run folder, the ratios and
+    the verdict; a scene that fails keeps its error and the other rows; the table shows it all."""
+    import bench.run as br
+    ctx = _ctx(tmp_path)
+    ours = {"base": {"chamfer_rel": 0.003, "f1_0.5pct": 0.85, "f1_1pct": 0.95},
+            "other": {"chamfer_rel": 0.012, "f1_0.5pct": 0.30, "f1_1pct": 0.50}}
+    fused = []
+    monkeypatch.setattr(br, "run_pipeline", lambda c, name, bench=False, until=None, before=None: {"states": {}})
+    monkeypatch.setattr(br, "collect", lambda c, name, bench=False: {"scene": name, **ours[name]})
+
+    def fake_tsdf(c, name, bench, gt_depth, out_dir):
+        fused.append((name, gt_depth, out_dir.name))
+        return {"chamfer_rel": 0.005, "f1_0.5pct": 0.70, "f1_1pct": 0.90, "fuse_mesh_s": 1.5}
+    monkeypatch.setattr(br, "tsdf_eval", fake_tsdf)
+
+    def prepare(c, name):
+        if name == "missing":
+            raise FileNotFoundError("data/mesh_x: bench data folder not found")
+        return False
+    monkeypatch.setattr(br, "prepare_scene", prepare)
+    res = br.section_quality(ctx, ["base", "missing", "other"], None)
+    rows = {r["scene"]: r for r in res["rows"]}
+    assert fused == [("base", False, "tsdf"), ("other", False, "tsdf")]
+    assert rows["base"]["vs_tsdf"]["verdict"] == "pass" and rows["base"]["vs_tsdf"]["chamfer_ratio"] == pytest.approx(0.6)
+    assert rows["other"]["vs_tsdf"]["verdict"] == "FAIL (chamfer, F1)"
+    assert rows["other"]["vs_tsdf"]["f1_gain"] == pytest.approx(-0.40)
+    assert "bench data folder not found" in rows["missing"]["error"]
+    assert res["targets"] == {"chamfer_ratio_max": 0.7, "f1_gain_min": 0.1}
+    table = br.render({"quality": res, "machine": {"cores": 2, "cpu_model": "x"}})
+    lines = [ln for ln in table.splitlines() if ln.startswith("| ")]
+    head = lines[0]
+    assert "TSDF chamfer_rel" in head and "chamfer / TSDF (<= 0.7)" in head and "F1@0.5% - TSDF (>= +0.1)" in head
+    base = next(ln for ln in lines if ln.startswith("| base "))
+    assert "| 0.6 |" in base and "| 0.15 |" in base and "| pass |" in base and "| 0.005 |" in base
+    assert "FAIL (chamfer, F1)" in next(ln for ln in lines if ln.startswith("| other "))
+
+
+def test_rendered_scene_is_built_with_its_data_and_exact_cameras(tmp_path):
+    """A suites.yaml ``rendered`` scene: the mesh copied from the data folder, scene.yaml keys the
+    runner accepts, and the renderer's own cameras as an imported transforms.json."""
+    import json
+
+    import numpy as np
+
+    from bench.run import Ctx, prepare_scene
+    from runner.scene import load_scene
+    from stages.common.camera_formats import read_transforms_json
+    from stages.common.io import write_ply
+    from stages.ingest import synthetic_cameras
+    data = tmp_path / "data" / "mesh_box"
+    data.mkdir(parents=True)
+    write_ply(data / "box.ply", np.eye(3), np.array([[0, 1, 2]]))
+    spec = {"data": "mesh_box", "copy": {"box.ply": "my_box.ply"}, "import_cameras": True,
+            "scene": {"mesh": "my_box.ply", "views": 5, "resolution": 64, "elevation": [-90, 90], "seed": 3}}
+    repo = make_repo(tmp_path)
+    ctx = Ctx(repo, runs_root=tmp_path / "runs", echo=lambda *a: None, rendered={"box_scene": spec},
+              data=tmp_path / "data")
+    assert prepare_scene(ctx, "box_scene") is True and prepare_scene(ctx, "base") is False
+    folder = tmp_path / "runs/_bench/scenes/box_scene"
+    assert (folder / "my_box.ply").read_bytes() == (data / "box.ply").read_bytes()
+    sc = load_scene(repo, "box_scene", tmp_path / "runs/_bench/scenes")
+    assert sc.config["poses"] == "import" and sc.config["source"] == "synthetic" and sc.config["elevation"] == [-90, 90]
+    cams = read_transforms_json(folder / sc.config["cameras"]).cameras
+    want = synthetic_cameras(sc.config)
+    assert [c.id for c in cams] == [c.id for c in want] == [f"view_{i:03d}" for i in range(5)]
+    assert np.allclose(cams[4].cam_from_world, want[4].cam_from_world, atol=1e-9)
+    assert np.allclose(cams[4].K, want[4].K)
+    ctx.data = tmp_path / "nowhere"
+    import shutil
+    shutil.rmtree(folder)
+    with pytest.raises(FileNotFoundError, match="BENCH_DATA"):
+        prepare_scene(ctx, "box_scene")
+    assert json.loads(json.dumps(spec)) == spec                # the spec itself is left alone
+
+
+def test_peer_runs_only_what_the_fitted_stage_reads(tmp_path):
+    """The TSDF peer needs the sdf stage's images, cameras, depth and masks: it runs their producers
+    as pipeline.yaml wires them (not the wavelet autoencoder, not a hard-coded stage list)."""
+    from bench.run import Ctx, peer_stages
+    ctx = Ctx(runs_root=tmp_path / "runs", echo=lambda *a: None)
+    assert peer_stages(ctx, "demo") == ["depth", "masks", "sfm"]

@@ -1,0 +1,59 @@
+"""What tools outside the runner (bench/run.py) may ask of a scene's runs, so they never rebuild the
+DAG order or the cache layout themselves: the stages in DAG order, where a stage's inputs are
+published, which stages a params change leaves untouched, and adopting another run's published
+stage (a bench variant reusing its base's upstream cache)."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Iterable
+
+from .engine import SceneRun
+from .spec import SOURCE_STAGE
+
+
+def stage_order(sr: SceneRun) -> list[str]:
+    """Every stage of the scene's pipeline in DAG (topological) order."""
+    return list(sr.pipe.order)
+
+
+def upstream_stages(sr: SceneRun, stage: str) -> list[str]:
+    """The stages ``stage`` depends on, directly or not, in DAG order (``stage`` itself excluded)."""
+    up = sr.pipe.upstream(stage)
+    return [s for s in sr.pipe.order if s in up]
+
+
+def unaffected_stages(sr: SceneRun, changed: Iterable[str]) -> list[str]:
+    """Stages, in DAG order, that neither are in ``changed`` nor read (directly or not) from one."""
+    hit = set()
+    for s in changed:
+        if s in sr.pipe.stages:
+            hit |= {s} | sr.pipe.downstream(s)
+    return [s for s in sr.pipe.order if s not in hit]
+
+
+def input_dir(sr: SceneRun, stage: str, name: str) -> Path | None:
+    """The published folder ``stage``'s input ``name`` is wired to (the scene folder for
+    ``scene.dir``); None while the producing stage has no published outputs."""
+    ref = sr.pipe.stages[stage].inputs[name]
+    if ref.stage == SOURCE_STAGE:
+        return sr.scene.dir
+    return sr.output_dir(ref.stage, ref.output) if sr.receipt(ref.stage) else None
+
+
+def adopt_stage(src: SceneRun, dst: SceneRun, stage: str) -> bool:
+    """Copy ``src``'s published ``stage`` folder (outputs + receipt, mtimes kept so the receipt's
+    fingerprints still match) into ``dst``'s runs, replacing a different one there. Returns False
+    when ``src`` has not published ``stage``. Whether ``dst`` then sees it as cached is for
+    ``dst.states()`` to say (it is when ``dst`` computes the same key)."""
+    rec = src.receipt(stage)
+    if rec is None:
+        return False
+    target = dst.stage_dir(stage)
+    if target.exists():
+        if dst.receipt(stage) == rec:
+            return True
+        shutil.rmtree(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src.stage_dir(stage), target, copy_function=shutil.copy2)
+    return True
