@@ -196,6 +196,7 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
         job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed)  # noqa: E731
         with ThreadPoolExecutor(workers) as ex:   # torch ops release the GIL
             results = [r for rs in ex.map(job, starts) for r in rs]
+        V, F = fld.mesh()                          # a CSG solid's marching cubes: torch, one thread too
     finally:
         torch.set_num_threads(old)
     imgs, deps, nors, covs = (list(x) for x in zip(*results))
@@ -204,7 +205,6 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
     if distractors:
         lin, dalpha = add_distractors(lin, np.stack(covs), seed)
     images = np.round(linear_to_srgb(lin) * 255).astype(np.uint8)
-    V, F = fld.mesh()
     lo, hi = V.min(0), V.max(0)
     center = (lo + hi) / 2
     depth = np.stack(deps).astype(np.float32)
