@@ -71,6 +71,7 @@ class SceneRun:
         # the parts' answers, under the names the CLI, bench and tests use
         self.params, self.key_parts, self.explain_diff = self.keys.params, self.keys.key_parts, self.keys.explain_diff
         self.code_digest, self.stage_dir, self.receipt = self.keys.code_digest, self.folder.stage_dir, self.folder.receipt
+        self.output_dir = self.folder.output_dir
         self.outputs_intact, self.clean = self.folder.outputs_intact, self.folder.clean
 
     def available(self, stage: str) -> bool:

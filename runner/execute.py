@@ -66,6 +66,10 @@ class RunsFolder:
     def stage_dir(self, stage: str) -> Path:
         return self.root / stage
 
+    def output_dir(self, stage: str, output: str) -> Path:
+        """Where ``stage`` publishes its output ``output`` (whether or not it has run)."""
+        return self.stage_dir(stage) / output
+
     def scratch(self, stage: str) -> Path:
         return self.root / ".scratch" / stage
 
@@ -143,7 +147,7 @@ class Executor:
     def job(self, stage: str, kp: KeyParts, receipts: dict[str, dict]) -> Job:
         spec, scratch = self.pipe.stages[stage], self.runs.scratch(stage)
         inputs = {i: (str(self.scene.dir) if r.stage == SOURCE_STAGE else None if kp.inputs.get(i) is None
-                      else str(self.runs.stage_dir(r.stage) / r.output)) for i, r in spec.inputs.items()}
+                      else str(self.runs.output_dir(r.stage, r.output))) for i, r in spec.inputs.items()}
         return Job(repo=str(self.repo), stage=stage, kind=spec.kind,
                    target=str(spec.target) if spec.kind == "file" else spec.target, params=kp.params,
                    inputs=inputs, outputs={o: str(scratch / o) for o in spec.outputs},

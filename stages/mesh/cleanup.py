@@ -5,20 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stages.common.meshlab import arrays, meshset
 from stages.common.render import render_normals
-
-
-def meshset(v: np.ndarray, f: np.ndarray):
-    """A pymeshlab MeshSet holding the triangle mesh (v [V, 3], f [F, 3])."""
-    import pymeshlab
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(v, np.float64), face_matrix=np.asarray(f, np.int32)))
-    return ms
-
-
-def arrays(ms) -> tuple[np.ndarray, np.ndarray]:
-    m = ms.current_mesh()
-    return m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
 
 
 def cleanup(v: np.ndarray, f: np.ndarray, keep_largest: bool = False, min_component_diameter: float = 0.0,
@@ -48,17 +36,6 @@ def cleanup(v: np.ndarray, f: np.ndarray, keep_largest: bool = False, min_compon
     if taubin_steps > 0:
         ms.apply_coord_taubin_smoothing(stepsmoothnum=int(taubin_steps))
     ms.meshing_remove_unreferenced_vertices()
-    return arrays(ms)
-
-
-def weld(v: np.ndarray, f: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices closer than ``tol`` (vcglib's merge close vertices, which also drops the faces
-    that become degenerate); the original vertex and face order is kept."""
-    import pymeshlab
-    if len(f) == 0:
-        return v, f
-    ms = meshset(v, f)
-    ms.meshing_merge_close_vertices(threshold=pymeshlab.PureValue(float(tol)))
     return arrays(ms)
 
 
