@@ -1,14 +1,14 @@
 # Bench suites (python -m bench.run --suite quick|full). Scene names are built-in scenes
 # (runner/builtin_scenes.yaml) or real-photo scenes defined under `real:`.
 # sdf_iterations: null = the profile's default; a number = reduced budget, reported in the output.
-quick:                             # ~20-25 min on 2 idle cores
-  quality:
-    scenes: [demo, synth_column]
-    sdf_iterations: 300            # reduced (quick profile default: 1200); the same runs are the ablation's full row
+quick:                             # ~80-100 min on 2 idle cores
+  quality:                         # issue 15: six objects, three with thin parts, each beside the TSDF peer
+    scenes: [demo, synth_column, synth_bust, synth_chair_gtposes, synth_creature_gtposes, synth_tower_gtposes]
+    sdf_iterations: null           # the quick profile's default; the demo run is the ablation's full row
   ablation:
     scenes: [demo]
     rows: [no_wavelet, no_triplane]
-    sdf_iterations: 300
+    sdf_iterations: null
   peer:
     scenes: [demo]
     gt_depth_variant: false        # the gt-backend pipeline variant costs a full sdf fit; TSDF on GT depth is run
