@@ -123,7 +123,7 @@ def test_open_at_bound_drops_the_sphere_cap_under_a_plane(tmp_path):
 
 
 def test_weld_merges_close_vertices_and_drops_degenerate_faces():
-    from stages.mesh.cleanup import weld
+    from stages.common.meshlab import weld
     v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1 + 1e-7, 0, 0], [1, 1, 0], [0, 1 + 1e-7, 0], [0.5, 0.5, 1e-8]])
     f = np.array([[0, 1, 2], [3, 4, 5], [1, 3, 6]])              # two triangles sharing an edge; one sliver
     v2, f2 = weld(v, f, tol=1e-5)
