@@ -15,11 +15,12 @@ Steps (``Params.cascade`` picks and orders them; each reuses what an earlier one
 - ``global``: pycolmap's global mapper (GLOMAP) on the latest database;
 - ``merge``: partial models of one try that share >= 3 images, joined into one (``colmap.merge_models``).
 
-A try that registers ``ceil(target_fraction x images)`` images ends the cascade; otherwise the try
-with the most registered images wins. The chosen model is then outlier-filtered and bundle-adjusted
-(``colmap.refine``). Every try's models leave out images that observe fewer than 12 points (the
-global mapper or a merge can pose an image on a handful of matches), so a try's count is what it
-delivers. Every try is an ``Attempt`` record (registered count, model sizes, median reprojection
+Each try's largest model is outlier-filtered and bundle-adjusted (``colmap.refine``) before it is
+counted. A try that registers ``ceil(target_fraction x images)`` images ends the cascade; otherwise
+the try with the most registered images wins. Every try's models leave out images that observe
+fewer than 12 points, after mapping and again after each round of the outlier filter (the global
+mapper, a relaxed threshold or a merge can pose an image on a handful of matches, and the filter
+can leave it fewer), so a try's count is what it delivers. Every try is an ``Attempt`` record (registered count, model sizes, median reprojection
 error, seconds), logged as it finishes, stored in the camera_set's stats and named in the failure
 message. Tries and their models are checkpointed in the work folder, so a killed run
 resumes after the last finished try.
@@ -31,7 +32,7 @@ import logging
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -77,8 +78,9 @@ class Attempt:
     images: int
     model_sizes: tuple[int, ...]       # registered images per model, largest first
     median_error_px: float | None      # median reprojection error of that model's points
-    seconds: float
+    seconds: float                     # the try's own work, refinement of its largest model included
     skipped: str = ""                  # why the step did not run ("" when it ran)
+    refine: dict = field(default_factory=dict)  # colmap.refine's figures for the largest model, and refine_s
 
     def line(self) -> str:
         if self.skipped:
@@ -258,10 +260,11 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
             if maps:
                 db = _step_database(step, o, plan, image_dir, groups, work, db, timings, log)
             models, why = ([], why) if why else _run_step(step, o, db, image_dir, work, tries)
+            refined = _refine_largest(models, o, db) if models else {}
             top = models[0] if models else None
             att = Attempt(name, step.what, top.num_reg_images() if top else 0, len(names),
                           tuple(m.num_reg_images() for m in models), colmap.median_error(top) if top else None,
-                          round(time.perf_counter() - t, 2), why)
+                          round(time.perf_counter() - t, 2), why, refined)
             _save(folder, att, models, db)
             done = (att, models, db)
         db = done[2]
@@ -272,19 +275,23 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
         if k == 0 and _static(db):
             log.info("sfm: every matched pair shows no camera movement; no other try can help")
             break
-    return _finish(work, names, tries, opts, timings)
+    return _finish(work, names, tries, timings)
 
 
-def _finish(work: Path, names: list[str], tries: list[tuple[Attempt, list, Path]], opts: SfmOptions,
-            timings: dict) -> SfmResult:
-    """Refine the best try's model, checkpoint it as ``work/model`` and return the result."""
+def _refine_largest(models: list[pycolmap.Reconstruction], opts: SfmOptions, db: Path) -> dict:
+    """``colmap.refine`` on the largest model (in place; ``models`` re-sorted, largest first); its figures."""
+    t = time.perf_counter()
+    out = colmap.refine(models[0], opts, bool(colmap.known_camera_ids(db)))
+    models.sort(key=lambda r: r.num_reg_images(), reverse=True)
+    return {**out, "refine_s": round(time.perf_counter() - t, 2)}
+
+
+def _finish(work: Path, names: list[str], tries: list[tuple[Attempt, list, Path]], timings: dict) -> SfmResult:
+    """Checkpoint the best try's (refined) model as ``work/model`` and return the result."""
     best = max(range(len(tries)), key=lambda k: (tries[k][0].registered, -k))
     att, models, db = tries[best]
     rec = models[0] if models else pycolmap.Reconstruction()
-    if models:
-        t = time.perf_counter()
-        timings.update(colmap.refine(rec, opts, bool(colmap.known_camera_ids(db))))
-        timings["refine_s"] = time.perf_counter() - t
+    timings.update(att.refine)
     timings["cascade_s"] = sum(a.seconds for a, _, _ in tries)
     shutil.rmtree(work / "model", ignore_errors=True)
     (work / "model").mkdir()

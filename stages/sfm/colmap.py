@@ -299,11 +299,13 @@ def _bundle_adjust(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) 
 
 
 def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
-    """Drop points whose reprojection error exceeds ``refine_outlier_factor`` x the median, then a
-    global bundle adjustment; ``refine_rounds`` times. COLMAP keeps points up to 4 px, which on small
-    images biases the poses (synthetic 256 px demo: median rotation error 0.64 -> 0.19 deg)."""
+    """Drop points whose reprojection error exceeds ``refine_outlier_factor`` x the median, then the
+    images left observing fewer than ``drop_weak_images``' minimum of points (their poses would float
+    in the adjustment), then a global bundle adjustment; ``refine_rounds`` times. COLMAP keeps points
+    up to 4 px, which on small images biases the poses (synthetic 256 px demo: median rotation error
+    0.64 -> 0.19 deg)."""
     before = rec.compute_mean_reprojection_error()
-    removed = 0
+    removed = dropped = 0
     for _ in range(opts.refine_rounds if opts.refine_outlier_factor > 0 else 0):
         rec.update_point_3d_errors()
         errs = np.array([p.error for p in rec.points3D.values()])
@@ -313,10 +315,13 @@ def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
         for pid in [pid for pid, p in rec.points3D.items() if p.error > thr]:
             rec.delete_point3D(pid)
             removed += 1
+        dropped += drop_weak_images(rec)
+        if rec.num_reg_images() < 2:
+            break
         _bundle_adjust(rec, opts, fixed)
     rec.update_point_3d_errors()
-    return {"refine_removed_points": removed, "refine_error_before_px": float(before),
-            "refine_error_after_px": float(rec.compute_mean_reprojection_error())}
+    return {"refine_removed_points": removed, "refine_dropped_images": dropped,
+            "refine_error_before_px": float(before), "refine_error_after_px": float(rec.compute_mean_reprojection_error())}
 
 
 def drop_weak_images(rec: pycolmap.Reconstruction, min_points: int = 12) -> int:

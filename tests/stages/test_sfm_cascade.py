@@ -1,7 +1,9 @@
 """sfm cascade: logged retries, merging, retrieval matching, failure lines; slow tests print the issue's figures.
 
 The slow tests render built-in objects with exact cameras and print one ``[name]`` line each:
-registered count, median rotation error after Sim(3) alignment, the tries and the stage's wall time.
+registered count, how many of those lie within 5 deg of their true rotation, median rotation error
+after Sim(3) alignment, the tries and the stage's wall time. A registered image counts towards a
+target only when its pose is right (within 5 deg): a wrong pose is worse than none downstream.
 """
 from __future__ import annotations
 
@@ -112,6 +114,28 @@ def test_merge_joins_partial_models_that_share_images(tmp_path):
         if c.images[i].name not in names[10:]:
             c.deregister_frame(c.images[i].frame_id)
     assert colmap.merge_models([a, c], work / "database.db", tmp_path, tmp_path / "m2", colmap.SfmOptions()) is None
+
+
+def test_refine_drops_images_the_outlier_filter_leaves_with_too_few_points(tmp_path):
+    """One image observes only 14 of 60 points and 6 of those are gross outliers: the outlier filter
+    deletes them, and the image, left with fewer than 12 points, is de-registered instead of keeping
+    a pose that the bundle adjustment no longer constrains; every other image stays."""
+    rec = synthetic_db(tmp_path / "database.db", points=60)
+    noise = pycolmap.SyntheticNoiseOptions()
+    noise.point2D_stddev = 0.5
+    pycolmap.synthesize_noise(noise, rec)
+    weak = sorted(rec.reg_image_ids())[3]
+    seen = [k for k, p2 in enumerate(rec.images[weak].points2D) if p2.has_point3D()]
+    for k in seen[14:]:
+        rec.delete_observation(weak, k)
+    for k in seen[:6]:  # moved points: large errors in every image that sees them
+        pid = rec.images[weak].points2D[k].point3D_id
+        rec.points3D[pid].xyz = rec.points3D[pid].xyz + 0.5
+    assert rec.images[weak].num_points3D == 14
+    out = colmap.refine(rec, colmap.SfmOptions(num_threads=1), fixed=True)
+    assert weak not in set(rec.reg_image_ids()) and rec.num_reg_images() == 11, out
+    assert out["refine_dropped_images"] == 1 and out["refine_removed_points"] >= 6
+    assert min(rec.images[i].num_points3D for i in rec.reg_image_ids()) >= 12
 
 
 def test_retrieval_matches_a_subset_of_pairs_with_a_vocabulary_of_the_scenes_own_descriptors(tmp_path):
@@ -309,29 +333,29 @@ def report(name: str, tmp: Path, gt: dict[str, Camera], params: sfm.Params) -> t
 def test_demo_object_at_10_views(tmp_path):
     gt = synthetic_input(tmp_path, "vase", 10, 256, 0)
     k, e, _, _ = report("demo 10 views 256 px", tmp_path, gt, sfm.Params(num_threads=2))
-    assert k >= 9 and e["median_rot_deg"] <= 1.0
+    assert k >= 9 and e["within_5deg"] >= 9 and e["median_rot_deg"] <= 1.0
 
 
 @pytest.mark.slow
 def test_demo_object_at_128_px(tmp_path):
     gt = synthetic_input(tmp_path, "vase", 40, 128, 0)
-    k, _, _, _ = report("demo 40 views 128 px", tmp_path, gt, sfm.Params(num_threads=2))
-    assert k >= 38
+    k, e, _, _ = report("demo 40 views 128 px", tmp_path, gt, sfm.Params(num_threads=2))
+    assert k >= 38 and e["within_5deg"] >= 38
 
 
 @pytest.mark.slow
 def test_demo_distractors(tmp_path):
     gt = synthetic_input(tmp_path, "vase", 40, 256, 0, distractors=True, background="sky")
-    k, _, _, _ = report("demo_distractors 40 views", tmp_path, gt, sfm.Params(num_threads=2))
-    assert k >= 38
+    k, e, _, _ = report("demo_distractors 40 views", tmp_path, gt, sfm.Params(num_threads=2))
+    assert k >= 38 and e["within_5deg"] >= 38
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("obj", ["vase", "column", "bust", "totem", "urn"])
 def test_every_object_at_20_views_over_the_sphere(tmp_path, obj):
     gt = synthetic_input(tmp_path, obj, 20, 256, 1, sphere=True)
-    k, _, _, _ = report(f"{obj} 20 views sphere 256 px", tmp_path, gt, sfm.Params(num_threads=2))
-    assert k >= math.ceil(0.95 * 20)
+    k, e, _, _ = report(f"{obj} 20 views sphere 256 px", tmp_path, gt, sfm.Params(num_threads=2))
+    assert k >= math.ceil(0.95 * 20) and e["within_5deg"] >= math.ceil(0.95 * 20)
 
 
 def _stage_in_child(tmp: str, params: sfm.Params, q) -> None:
@@ -356,7 +380,8 @@ def test_unordered_hundreds_of_views(tmp_path, views):
     p.join()
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     cams = [Camera(i, 256, 256, gt[i].K, np.array(M)) for i, M in cams]
-    print(_line(f"bust {views} unordered views 256 px", len(cams), views, pose_summary(cams, gt), stats,
+    e = pose_summary(cams, gt)
+    print(_line(f"bust {views} unordered views 256 px", len(cams), views, e, stats,
                 f"matching {stats['options']['matching']}; sfm wall {wall:.0f} s (extract {stats.get('extract_s', 0):.0f} s, "
                 f"match {stats.get('match_s', 0):.0f} s), peak memory {peak_mb:.0f} MB"))
-    assert len(cams) >= 0.98 * views
+    assert len(cams) >= 0.98 * views and e["within_5deg"] >= 0.98 * views
