@@ -7,8 +7,8 @@ ingest-like image_set, runs the stage, aligns its cameras to the reference (the 
 prints one JSON line: registered count, the cascade's tries, mean reprojection error, median
 rotation / centre error, stage wall and CPU time, and with ``--bare`` those of plain pycolmap
 (extract + match + incremental map + undistort, each step timed) on the same images and options.
-``--repeat R`` runs stage and bare R times each, alternating, and reports the ratios of the median
-times. The machine is shared, so wall times are noisy; the process CPU seconds (all threads) of each
+``--repeat R`` runs stage and bare R times each in the order stage, bare, bare, stage, ... and
+reports the ratios of the median times. The machine is shared, so wall times are noisy; the process CPU seconds (all threads) of each
 run are much less so, and ``cpu_vs_bare`` is their ratio.
 """
 from __future__ import annotations
@@ -167,11 +167,13 @@ def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_roo
         if bare_only:
             return {"set": name, "params": kw, "bare": [bare_pycolmap(tmp / "in", names, tmp / "b0", params, K)]}
         walls, cpus, bares = [], [], []
-        for r in range(repeat):
+        for r in range(repeat):  # stage, bare, bare, stage, ...: a load that drifts hits both alike
+            if bare and r % 2:
+                bares.append(bare_pycolmap(tmp / "in", names, tmp / f"b{r}", params, K))
             wall, cpu, cams, cidx = run_stage(tmp / f"s{r}", tmp / "in", params)
             walls.append(wall)
             cpus.append(cpu)
-            if bare:
+            if bare and not r % 2:
                 bares.append(bare_pycolmap(tmp / "in", names, tmp / f"b{r}", params, K))
         st = cidx["stats"]
         out = {"set": name, "images": len(names), "image_size": [idx["images"][0]["width"], idx["images"][0]["height"]],
