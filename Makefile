@@ -54,15 +54,12 @@ test: $(VENV)                      ## the fast test suite (CPU only)
 test-all: $(VENV)                  ## including slow tests (real-data SfM, soak)
 	$(PY) -m pytest -q -m "" --durations=25
 
-BENCH_DEPS = $(PY) -m pip install -q --disable-pip-version-check -r bench/requirements.txt -c requirements.txt
 BENCH_ARGS ?=
 
 bench: $(VENV)                     ## make bench [BENCH_ARGS="--only peer --scenes demo"]
-	$(BENCH_DEPS)
 	$(PY) -m bench.run --suite full $(BENCH_ARGS)
 
 bench-quick: $(VENV)
-	$(BENCH_DEPS)
 	$(PY) -m bench.run --suite quick $(BENCH_ARGS)
 
 soak: $(VENV)

@@ -33,10 +33,12 @@ class Params:
     """none | dark (SparseNeuS DTU) | sky | backdrop (+ smooth border regions) | auto (dark / backdrop / sky)."""
     dark_threshold: int = 10
     """DTU recipe: grey intensity below this is background (0..255)."""
-    dark_kernel: int = 5
-    """DTU recipe: size of the dilation / erosion kernel, pixels."""
+    dark_kernel: int = 0
+    """DTU recipe: dilation / erosion kernel, pixels (0 = the recipe's 5 px per 1200 px of the shorter image side, odd, at least 1: 1 px at 256 px keeps 1-2 px legs and spindles)."""
     dark_min_area: float = 0.10
     """DTU recipe: keep background components larger than this share of the image."""
+    dark_hole_area: float = 0.002
+    """Dark holes (background components off the image border) at least this share of the image stay background: the gaps of chairs, handles, lattices (0 = the recipe: every small component is foreground)."""
     sky_bright: float = 0.55
     """Sky: minimum mean brightness in [0, 1] (blue pixels pass regardless)."""
     sky_texture: float = 0.035

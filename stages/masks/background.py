@@ -2,8 +2,9 @@
 
 All functions return a boolean [H, W] *background* mask (True = not the object).
 - ``dark_background``: SparseNeuS supplementary, "Data preparation": pixels with intensity < tau
-  (10) are background; the mask is closed (dilation then erosion) to drop isolated outliers; only
-  connected components larger than 10 % of the image are kept.
+  (10) are background; the mask is closed (dilation then erosion, 5 px at DTU's 1600 x 1200, scaled
+  with the image) to drop isolated outliers; only connected components larger than 10 % of the image
+  are kept, and holes in the silhouette of at least 0.2 % of the image (a chair's back, a handle).
 - ``sky_background``: sky = bright (or blue), low-texture pixels whose component touches the top
   border, found at ~320 px, holes smaller than 0.5 % of the image filled, then brought back to full
   resolution with a guided filter on the grey image so the skyline follows the real edge.
@@ -27,16 +28,35 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 5, min_area: float = 0.10) -> np.ndarray:
-    """SparseNeuS DTU recipe -> background [H, W] bool."""
+def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 0, min_area: float = 0.10,
+                    hole_area: float = 0.0) -> np.ndarray:
+    """SparseNeuS DTU recipe -> background [H, W] bool. ``kernel`` 0: 5 px per 1200 px of the shorter
+    side (the recipe's kernel at DTU's resolution), odd, at least 1. ``hole_area`` > 0: components that
+    do not touch the image border (holes in the silhouette) and cover at least that share of the image
+    stay background too."""
     import cv2
+    if kernel <= 0:
+        kernel = max(1, int(round(5 * min(rgb.shape[:2]) / 1200))) | 1
     bg = (_gray(rgb) < tau).astype(np.uint8)
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
-    bg = cv2.erode(cv2.dilate(bg, k), k)
+    if kernel > 1:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
+        bg = cv2.erode(cv2.dilate(bg, k), k)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(bg, connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA]
     keep = np.zeros(n, bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] > min_area * bg.size
-    return keep[lab]
+    keep[1:] = area[1:] > min_area * bg.size
+    if hole_area > 0:
+        x0, y0 = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+        x1, y1 = x0 + stats[:, cv2.CC_STAT_WIDTH], y0 + stats[:, cv2.CC_STAT_HEIGHT]
+        inner = (x0 > 0) & (y0 > 0) & (x1 < bg.shape[1]) & (y1 < bg.shape[0])
+        keep[1:] |= (inner & (area >= hole_area * bg.size))[1:]
+    out = keep[lab]
+    # isolated bright specks (what the closing removed at DTU's resolution): foreground components of
+    # a few pixels; a 1-px leg joined to the object is one component with it and stays
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~out).astype(np.uint8), connectivity=8)
+    speck = stats[:, cv2.CC_STAT_AREA] < max(4, int(1e-4 * out.size))
+    speck[0] = False
+    return out | speck[lab]
 
 
 def dark_fraction(rgb: np.ndarray, tau: int = 10) -> float:

@@ -54,6 +54,28 @@ def test_dark_recipe_keeps_object_drops_black_table():
     assert B.choose_background("auto", [im]) == "dark"
 
 
+def test_dark_recipe_keeps_thin_parts_and_the_holes_between_them():
+    h = w = 256
+    im = np.full((h, w, 3), 2, np.uint8)
+    tex = _textured(h, w, 4)
+    obj = np.zeros((h, w), bool)
+    obj[40:50, 80:180] = True                 # top rail
+    obj[150:160, 80:180] = True               # seat
+    for x in range(85, 180, 16):
+        obj[50:150, x] = True                 # 1-px spindles between them
+    obj[160:240, 82] = obj[160:240, 177] = True   # 1-px legs
+    im[obj] = np.maximum(tex[obj], 40)
+    im[152:156, 120:124] = 0                  # a dark spot inside the seat: stays object
+    bg = B.dark_background(im, hole_area=0.002)
+    assert not bg[obj].any()                  # spindles, legs and the dark spot are object
+    gaps = ~obj
+    gaps[:50] = gaps[150:] = False
+    gaps[:, :85] = gaps[:, 165:] = False         # the closed gaps, spindle to spindle
+    assert bg[gaps].mean() > 0.99             # the 15-px gaps between spindles are background
+    assert B.dark_background(im, hole_area=0.0)[gaps].mean() < 0.01   # the plain recipe fills them
+    assert not B.dark_background(im, kernel=5)[160:240, 82].all()      # DTU's 5 px at 256 px erases the legs
+
+
 def test_sky_is_the_bright_smooth_region_touching_the_top():
     h, w = 160, 200
     im = np.zeros((h, w, 3), np.uint8)
