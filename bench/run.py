@@ -710,9 +710,8 @@ def md_table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
     def get(r, k):
         if isinstance(r, dict) and k in r:
             return r[k]
-        for part in k.split("."):
-            r = r.get(part) if isinstance(r, dict) else None
-        return r
+        head, _, rest = k.partition(".")          # keys may hold dots themselves ("f1_0.5pct")
+        return get(r.get(head), rest) if rest and isinstance(r, dict) else None
     head = "| " + " | ".join(h for h, _ in cols) + " |"
     sep = "|" + "|".join("---" for _ in cols) + "|"
     body = ["| " + " | ".join(_fmt(get(r, k)) for _, k in cols) + " |" for r in rows]

@@ -259,3 +259,10 @@ def test_peer_runs_only_what_the_fitted_stage_reads(tmp_path):
     from bench.run import Ctx, peer_stages
     ctx = Ctx(runs_root=tmp_path / "runs", echo=lambda *a: None)
     assert peer_stages(ctx, "demo") == ["depth", "masks", "sfm"]
+
+
+def test_md_table_reads_nested_keys_that_hold_dots():
+    from bench.run import md_table
+    rows = [{"scene": "a", "tsdf": {"f1_0.5pct": 0.58, "x": {"y": 2}}}]
+    out = md_table(rows, [("scene", "scene"), ("TSDF F1@0.5%", "tsdf.f1_0.5pct"), ("deep", "tsdf.x.y"), ("none", "tsdf.q")])
+    assert out.splitlines()[2] == "| a | 0.58 | 2 | - |"
