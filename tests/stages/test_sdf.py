@@ -223,7 +223,7 @@ def _one_step_terms(data, p, net, vol=None):
     gen = torch.Generator().manual_seed(0)
     views = PatchViews.build(data) if p.w_patch > 0 else None
     terms, _, _ = neus_step(net, data, p, gen, torch.device("cpu"), 1.0, OccupancyGrid(16), False, views)
-    return {k: float(v) for k, v in terms.items()}
+    return {k: float(v.detach()) for k, v in terms.items()}
 
 
 def test_each_ablation_switch_changes_the_model_or_the_loss(tmp_path):
