@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from .engine import RunSummary, SceneRun, StageResult
+from .engine import DONE, KeyParts, RunSummary, SceneRun
 from .errors import RunError, SpecError
 from .lock import SceneLock
 from .params import did_you_mean, field_docs
@@ -23,29 +23,20 @@ def _scene_run(name: str, profile: str | None = None) -> SceneRun:
     return SceneRun(REPO, name, profile=profile, scenes_root=SCENES)
 
 
-def _resume_cmd(names: list[str], args) -> str:
-    extra = f" --profile {args.profile}" if getattr(args, "profile", None) else ""
-    return f"python -m runner run {' '.join(names)}{extra}   (or: make scene NAME={names[0]})"
-
-
 def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> RunSummary:
     """Run the stages in order; a stage whose required upstream did not complete is skipped, and the
     first failure stops the scene. Prints one line per stage (two when it runs)."""
-    summary, unavailable, fresh = RunSummary(), set(), {}
+    summary, incomplete = RunSummary(), set()
     for i, s in enumerate(stages, 1):
         tag = f"[{i}/{len(stages)}] {sr.scene.name}/{s}"
-        blocked = [r.stage for r in sr.pipe.stages[s].inputs.values() if r.stage in unavailable and not r.optional]
-        res = StageResult(s, "skipped", f"needs {blocked[0]}, which did not complete") if blocked \
-            else sr.plan_stage(s, force=s in force, fresh=fresh)
-        if not isinstance(res, StageResult):
+        res = sr.blocked(s, incomplete) or sr.plan_stage(s, force=s in force)
+        if isinstance(res, KeyParts):
             print(f"{tag}: running (log: {os.path.relpath(sr.folder.scratch(s) / 'log.txt')})", flush=True)
             res = sr.execute(s, res)
         summary.results.append(res)
         sr.this_run[s] = res.state
-        if res.state in ("ran", "cached") and (rec := sr.receipt(s)):
-            fresh[s] = rec
-        elif res.state not in ("ran", "cached"):
-            unavailable.add(s)
+        if res.state not in DONE:
+            incomplete.add(s)
         done = {"ran": f"ran in {res.duration_s:.1f} s", "cached": "cached", "failed": "FAILED"}
         print(f"{tag}: {done.get(res.state) or 'skipped, ' + res.message}", flush=True)
         if res.state == "failed":
@@ -90,8 +81,9 @@ def cmd_run(args) -> int:
         for f in summ.failed:
             log = os.path.relpath(sr.stage_dir(f.stage) / "log.txt")
             print(f"error: stage {f.stage} failed: {f.message} (log: {log})", file=sys.stderr)
-            print(f"  upstream stays cached; after fixing, resume with: {_resume_cmd([sr.scene.name], args)}",
-                  file=sys.stderr)
+            profile = f" --profile {args.profile}" if args.profile else ""
+            print(f"  upstream stays cached; after fixing, resume with: python -m runner run {sr.scene.name}{profile}"
+                  f"   (or: make scene NAME={sr.scene.name})", file=sys.stderr)
             rc = 1
         n = {k: sum(r.state == k for r in summ.results) for k in ("ran", "cached", "failed")}
         print(f"{sr.scene.name}: {n['ran']} stage(s) ran, {n['cached']} cached, {n['failed']} failed "
@@ -125,8 +117,8 @@ def cmd_explain(args) -> int:
     elif kp is None:
         print(f"{s}: will run after its upstream: {problem}")
     elif kp.key == rec["key"]:
-        ok, why = sr.outputs_intact(s, rec)
-        print(f"{s}: up to date (key {kp.key[:12]})" if ok else f"{s}: will run: {why}")
+        why = sr.why_stale(s, kp, rec)
+        print(f"{s}: will run: {why}" if why else f"{s}: up to date (key {kp.key[:12]})")
     else:
         print(f"{s}: will run (key {rec['key'][:12]} -> {kp.key[:12]}) because:")
         print("\n".join(f"  - {line}" for line in sr.explain_diff(s, kp, rec)))

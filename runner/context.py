@@ -7,6 +7,7 @@ space, and ``ctx.checkpoint_dir`` for a folder that survives an interrupted run 
 from __future__ import annotations
 
 import logging
+import operator
 import os
 import time
 from dataclasses import dataclass, field
@@ -19,6 +20,12 @@ T = TypeVar("T")
 
 class StageInputError(Exception):
     """Bad input for a stage: the message is one line that names the file or field and the fix."""
+
+
+def within(root: Path, rel: str | Path) -> Path | None:
+    """``root / rel`` resolved, or None when it leaves ``root``."""
+    p, r = (Path(root) / rel).resolve(), Path(root).resolve()
+    return p if p == r or r in p.parents else None
 
 
 def resolve_param_path(value: str, scene_dir: Path, repo: Path) -> Path | None:
@@ -52,9 +59,7 @@ class SceneInfo:
         """Resolve a scene.yaml path relative to the scene folder; refuse one that leaves it."""
         if not isinstance(rel, str) or not rel:
             raise StageInputError(f"scene.yaml: {what} must be a non-empty relative path, got {rel!r}")
-        p = (self.dir / rel).resolve()
-        root = self.dir.resolve()
-        if p != root and root not in p.parents:
+        if (p := within(self.dir, rel)) is None:
             raise StageInputError(
                 f"scene.yaml: {what} {rel!r} points outside the scene folder {self.dir}; "
                 "put the file inside the scene folder and use a relative path")
@@ -129,11 +134,7 @@ class StageContext:
     def progress(self, iterable: Iterable[T], desc: str = "", total: int | None = None) -> Iterator[T]:
         """Iterate with progress: one tqdm bar on a terminal console; otherwise a line in the log every
         ``progress_every_s`` and on the console every minute (only loops that long show there)."""
-        if total is None:
-            try:
-                total = len(iterable)  # type: ignore[arg-type]
-            except TypeError:
-                total = None
+        total = total if total is not None else (operator.length_hint(iterable) or None)
         con = self.console
         if con is not None and con.isatty() and os.environ.get("RUNNER_NO_TQDM") != "1":
             from tqdm import tqdm

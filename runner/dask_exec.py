@@ -10,18 +10,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .engine import RunSummary, SceneRun, StageResult
+from .engine import DONE, RunSummary, SceneRun, StageResult
 
 
 def _run_stage_task(repo: str, name: str, profile: str | None, stage: str, force: bool, runs_root: str,
                     scenes_root: str | None, *upstream: StageResult) -> StageResult:
     sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root),
                   scenes_root=Path(scenes_root) if scenes_root else None)
-    required = {r.stage for r in sr.pipe.stages[stage].inputs.values() if not r.optional}
-    for u in upstream:
-        if u.state not in ("ran", "cached") and u.stage in required:
-            return StageResult(stage, "skipped", f"needs {u.stage}, which did not complete")
-    return sr.run_stage(stage, force=force)
+    return sr.blocked(stage, {u.stage for u in upstream if u.state not in DONE}) or sr.run_stage(stage, force=force)
 
 
 def _client():

@@ -18,6 +18,8 @@ from .params import did_you_mean
 from .scene import Scene, load_scene
 from .spec import SOURCE_STAGE, Pipeline, load_pipeline, module_available
 
+DONE = ("ran", "cached")   # the results a downstream stage may build on
+
 __all__ = ["SceneRun", "StageResult", "StatusRow", "RunSummary", "KeyParts"]
 
 
@@ -50,14 +52,12 @@ class RunSummary:
 
 class SceneRun:
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
-                 scenes_root: Path | None = None, pipeline_path: Path | None = None, echo=print):
+                 scenes_root: Path | None = None, echo=print):
         self.repo = Path(repo).resolve()
         self.scenes_root = scenes_root
         self.scene: Scene = load_scene(self.repo, name, scenes_root)
-        cfg = self.scene.config
-        self.pipe: Pipeline = load_pipeline(self.repo, pipeline_path, cfg.get("stages"), self.scene.lines,
-                                            self.scene.label, self.scene.dir)
-        self.profile = profile or cfg.get("profile") or self.pipe.default_profile
+        self.pipe: Pipeline = load_pipeline(self.repo, self.scene)
+        self.profile = profile or self.scene.config.get("profile") or self.pipe.default_profile
         if self.profile not in self.pipe.profiles:
             raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
@@ -70,8 +70,7 @@ class SceneRun:
         self.this_run: dict[str, str] = {}   # stage -> ran / cached, for the report's stage table
         # the parts' answers, under the names the CLI, bench and tests use
         self.params, self.key_parts, self.explain_diff = self.keys.params, self.keys.key_parts, self.keys.explain_diff
-        self.code_digest, self.stage_dir, self.receipt = self.keys.code_digest, self.folder.stage_dir, self.folder.receipt
-        self.output_dir = self.folder.output_dir
+        self.stage_dir, self.receipt, self.output_dir = self.folder.stage_dir, self.folder.receipt, self.folder.output_dir
         self.outputs_intact, self.clean = self.folder.outputs_intact, self.folder.clean
 
     def available(self, stage: str) -> bool:
@@ -87,58 +86,60 @@ class SceneRun:
         """Stages in DAG order: ``only`` these, ``from_`` these and their downstream, ``until`` these
         and their upstream (intersected)."""
         sel = set(self.pipe.order)
-        for flag, names in (("--only", only), ("--from", from_), ("--until", until)):
+        for flag, names, grow in (("--only", only, lambda s: set()), ("--from", from_, self.pipe.downstream),
+                                  ("--until", until, self.pipe.upstream)):
             for s in names or []:
                 if s not in self.pipe.stages:
                     raise SpecError(f"{flag} {s}: unknown stage{did_you_mean(s, self.pipe.stages)}")
             if names:
-                grow = {"--only": lambda s: set(), "--from": self.pipe.downstream, "--until": self.pipe.upstream}[flag]
                 sel &= set().union(*({s} | grow(s) for s in names))
         return [s for s in self.pipe.order if s in sel]
 
     def states(self) -> list[StatusRow]:
         """The state of every stage, in DAG order."""
-        rows: list[StatusRow] = []
-        state_of: dict[str, str] = {}
+        rows: dict[str, StatusRow] = {}
         for s in self.pipe.order:
             rec = self.receipt(s) or {}
-            row = StatusRow(s, key=rec.get("key", "")[:12], duration_s=rec.get("duration_s"),
-                            finished=rec.get("finished"), peak_mem_mb=rec.get("peak_mem_mb"))
-            row.state, row.reason = self._state(s, rec or None, state_of)
-            state_of[s] = row.state
-            rows.append(row)
-        return rows
+            rows[s] = StatusRow(s, *self._state(s, rec or None, rows), key=rec.get("key", "")[:12],
+                                duration_s=rec.get("duration_s"), finished=rec.get("finished"),
+                                peak_mem_mb=rec.get("peak_mem_mb"))
+        return list(rows.values())
 
-    def _state(self, s: str, rec: dict | None, state_of: dict[str, str]) -> tuple[str, str]:
+    def _state(self, s: str, rec: dict | None, rows: dict[str, StatusRow]) -> tuple[str, str]:
+        spec = self.pipe.stages[s]
         if not self.available(s):
-            return "not_implemented", f"module {self.pipe.stages[s].target} not found"
-        ups = [r.stage for r in self.pipe.stages[s].inputs.values() if r.stage != SOURCE_STAGE
-               and not (r.optional and state_of.get(r.stage) == "not_implemented")]
-        bad_up = list(dict.fromkeys(u for u in ups if state_of.get(u) != "done"))
-        failed = self.folder.failure(s)
-        if failed:
+            return "not_implemented", f"module {spec.target} not found"
+        if failed := self.folder.failure(s):
             return "failed", failed.get("cause", "")
-        if bad_up:
-            return ("missing" if rec is None else "stale"), f"upstream {', '.join(bad_up)} not done"
-        kp, problem = self.key_parts(s)
+        not_done = [r.stage for r in spec.inputs.values() if r.stage != SOURCE_STAGE and rows[r.stage].state != "done"
+                    and not (r.optional and rows[r.stage].state == "not_implemented")]
+        kp, problem = (None, f"upstream {', '.join(dict.fromkeys(not_done))} not done") if not_done else self.key_parts(s)
         if rec is None or kp is None:
             return ("missing" if rec is None else "stale"), problem
-        if kp.key != rec["key"]:
-            return "stale", "; ".join(self.explain_diff(s, kp, rec)) or "key changed"
-        ok, why = self.outputs_intact(s, rec)
-        return ("done", "") if ok else ("stale", why)
+        why = self.why_stale(s, kp, rec)
+        return ("stale", why) if why else ("done", "")
 
-    def plan_stage(self, stage: str, force: bool = False,
-                   fresh: dict[str, dict] | None = None) -> StageResult | KeyParts:
+    def why_stale(self, stage: str, kp: KeyParts, rec: dict) -> str:
+        """Why the receipt ``rec`` does not stand for ``kp`` (a key change, then outputs), '' when it does."""
+        if kp.key != rec["key"]:
+            return "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"
+        return self.outputs_intact(stage, rec)[1]
+
+    def blocked(self, stage: str, incomplete: set[str]) -> StageResult | None:
+        """A skip when a required input comes from a stage in ``incomplete`` (not ran or cached now)."""
+        needs = [r.stage for r in self.pipe.stages[stage].inputs.values() if r.stage in incomplete and not r.optional]
+        return StageResult(stage, "skipped", f"needs {needs[0]}, which did not complete") if needs else None
+
+    def plan_stage(self, stage: str, force: bool = False) -> StageResult | KeyParts:
         """What running ``stage`` means now: a StageResult when nothing has to run (cached, skipped,
         not implemented), else the KeyParts to execute."""
         if not self.available(stage):
             return StageResult(stage, "not_implemented", f"not implemented yet (no module {self.pipe.stages[stage].target})")
-        kp, problem = self.key_parts(stage, fresh)
+        kp, problem = self.key_parts(stage)
         if kp is None:
             return StageResult(stage, "skipped", problem)
         rec = self.receipt(stage)
-        if rec and rec["key"] == kp.key and not force and self.outputs_intact(stage, rec)[0]:
+        if rec and not force and not self.why_stale(stage, kp, rec):
             return StageResult(stage, "cached", "", rec.get("duration_s", 0.0))
         return kp
 
@@ -147,7 +148,7 @@ class SceneRun:
                     for s in self.pipe.order if (r := self.receipt(s))}
         return self.executor.execute(stage, kp, receipts)
 
-    def run_stage(self, stage: str, force: bool = False, fresh: dict[str, dict] | None = None) -> StageResult:
+    def run_stage(self, stage: str, force: bool = False) -> StageResult:
         """Run one stage if stale (or forced); returns what happened."""
-        plan = self.plan_stage(stage, force, fresh)
+        plan = self.plan_stage(stage, force)
         return plan if isinstance(plan, StageResult) else self.execute(stage, plan)

@@ -10,6 +10,7 @@ wrote, then the receipt and the rename into place (or the failure marker). The r
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import shutil
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING
 from data_schemas.payload import ArtifactError, check_artifact
 
 from . import __version__
-from .files import fingerprint, folder_digest, read_json, write_json
+from .files import fingerprint, folder_digest, fsync_dir, read_json, write_json
 from .scene import Scene
 from .spec import SOURCE_STAGE, Pipeline
 from .worker import Job
@@ -51,10 +52,8 @@ def versions() -> dict[str, str]:
     from importlib import metadata
     out = {"python": platform.python_version(), "runner": __version__}
     for p in VERSION_PKGS:
-        try:
+        with contextlib.suppress(metadata.PackageNotFoundError):
             out[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            pass
     return out
 
 
@@ -118,7 +117,7 @@ class RunsFolder:
         if os.environ.get("RUNNER_TEST_PUBLISH_PAUSE"):   # lets the kill soak hit mid-publish
             time.sleep(float(os.environ["RUNNER_TEST_PUBLISH_PAUSE"]))
         os.rename(scratch, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
         shutil.rmtree(trash, ignore_errors=True)
         shutil.rmtree(self.checkpoints(stage), ignore_errors=True)
 
@@ -158,8 +157,7 @@ class Executor:
 
     def execute(self, stage: str, kp: KeyParts, receipts: dict[str, dict]) -> StageResult:
         scratch = self.runs.scratch(stage)
-        if scratch.exists():
-            shutil.rmtree(scratch)
+        shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
         job = self.job(stage, kp, receipts)
         Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
@@ -188,10 +186,9 @@ class Executor:
 
     def _spawn(self, job_path: Path) -> tuple[int, float]:
         """(exit code, peak memory MB) of ``python -m runner.worker JOB``."""
-        env = dict(os.environ)
-        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # spinning OpenMP threads stall when cores are shared
         code_root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join([code_root, str(self.repo)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ,   # spinning OpenMP threads stall when cores are shared
+               "PYTHONPATH": os.pathsep.join(filter(None, [code_root, str(self.repo), os.environ.get("PYTHONPATH")]))}
         proc = subprocess.Popen([sys.executable, "-m", "runner.worker", str(job_path)], cwd=str(self.repo),
                                 env=env, preexec_fn=_die_with_parent)
         try:
@@ -240,19 +237,6 @@ class Executor:
 
 def _die_with_parent() -> None:
     """In the child: get SIGKILL when the runner dies, so a killed run leaves no orphan writing."""
-    try:
-        import ctypes
+    import ctypes
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass

@@ -18,6 +18,8 @@ import os
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
 
+Fingerprint = dict[str, list[int]]
+
 
 @contextlib.contextmanager
 def atomic_write(path: Path, mode: str = "w", fsync: bool = False) -> Iterator[IO]:
@@ -36,6 +38,16 @@ def atomic_write(path: Path, mode: str = "w", fsync: bool = False) -> Iterator[I
         raise
 
 
+def fsync_dir(path: Path) -> None:
+    """Make a rename inside ``path`` durable (best effort: not every filesystem allows it)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
 def write_json(path: Path, data: Any, default: Callable[[Any], Any] | None = None, fsync: bool = False) -> None:
     """Atomic JSON (indent 1, sorted keys, trailing newline); ``default`` converts other types."""
     with atomic_write(path, fsync=fsync) as f:
@@ -51,24 +63,17 @@ def read_json(path: Path, default: Any = None) -> Any:
         return default
 
 
-Fingerprint = dict[str, list[int]]
-
-
 def fingerprint(folder: Path) -> Fingerprint:
-    """rel path -> [size, mtime_ns] for every file under ``folder`` (empty if missing)."""
+    """rel path -> [size, mtime_ns] for every file under ``folder`` (a file: under "."; empty if missing)."""
     folder = Path(folder)
-    out: Fingerprint = {}
-    if not folder.exists():
-        return out
     if folder.is_file():
-        st = folder.stat()
-        return {".": [st.st_size, st.st_mtime_ns]}
+        return {".": [(st := folder.stat()).st_size, st.st_mtime_ns]}
+    out: Fingerprint = {}
     for root, dirs, files in os.walk(folder):
-        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        dirs[:] = [d for d in dirs if d != "__pycache__"]
         for f in files:
-            p = Path(root) / f
-            st = p.stat()
-            out[p.relative_to(folder).as_posix()] = [st.st_size, st.st_mtime_ns]
+            st = os.stat(os.path.join(root, f))
+            out[Path(root, f).relative_to(folder).as_posix()] = [st.st_size, st.st_mtime_ns]
     return out
 
 
@@ -80,28 +85,19 @@ def file_sha(path: Path) -> str:
 def folder_digest(folder: Path, cache: dict[str, list] | None = None) -> tuple[str, Fingerprint, dict[str, list]]:
     """(digest, fingerprint, new cache). ``cache`` maps rel -> [size, mtime_ns, sha] from a previous
     call; files whose size and mtime match are not re-read."""
-    folder = Path(folder)
+    folder, h, new_cache = Path(folder), hashlib.sha256(), {}
     fp = fingerprint(folder)
-    cache = cache or {}
-    new_cache: dict[str, list] = {}
-    h = hashlib.sha256()
     for rel in sorted(fp):
-        size, mt = fp[rel]
-        c = cache.get(rel)
-        if c and c[0] == size and c[1] == mt:
-            sha = c[2]
-        else:
-            sha = file_sha(folder if rel == "." else folder / rel)
-        new_cache[rel] = [size, mt, sha]
-        h.update(rel.encode() + b"\0" + sha.encode() + b"\n")
+        old = (cache or {}).get(rel)
+        sha = old[2] if old and old[:2] == fp[rel] else file_sha(folder if rel == "." else folder / rel)
+        new_cache[rel] = [*fp[rel], sha]
+        h.update(f"{rel}\0{sha}\n".encode())
     return h.hexdigest(), fp, new_cache
 
 
 def text_digest(*parts: str) -> str:
-    h = hashlib.sha256()
-    for p in parts:
-        h.update(p.encode() + b"\n")
-    return h.hexdigest()
+    """sha256 of the parts, one a line."""
+    return hashlib.sha256("".join(f"{p}\n" for p in parts).encode()).hexdigest()
 
 
 def canonical_json(obj) -> str:

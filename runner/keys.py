@@ -2,12 +2,12 @@
 
 key(stage) = hash(stage id, digest of its code files, its resolved params as canonical JSON, the
 content digest of every input artifact and of every file or folder a string param names).
-Params resolve in layers: Params defaults < pipeline.yaml < profile < scene.yaml.
 """
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,8 @@ from .files import canonical_json, file_sha, folder_digest, read_json, text_dige
 from .execute import RunsFolder
 from .params import ParamError, build, check_overrides, defaults
 from .scene import Scene
-from .spec import SOURCE_STAGE, Pipeline, code_files, load_params_class, module_available, param_error_line
+from .spec import SOURCE_STAGE, Pipeline, code_files, load_params_class, module_available
+from .yamlio import line_of
 
 
 @dataclass
@@ -26,7 +27,7 @@ class KeyParts:
     code_files: dict[str, str]
     params: dict[str, Any]
     inputs: dict[str, str | None]   # input name -> digest (None = optional and absent)
-    key: str = field(default="")
+    key: str = ""
 
 
 class CacheKeys:
@@ -34,12 +35,11 @@ class CacheKeys:
         self.repo, self.scene, self.pipe, self.profile, self.runs = repo, scene, pipe, profile, runs
         self._params: dict[str, dict] = {}
         self._code: dict[str, tuple[str, dict]] = {}
-        self._scene_digest: str | None = None
 
     # -- params ------------------------------------------------------------------------------
     def params(self, stage: str) -> dict[str, Any]:
-        """Resolved, type-checked params (cached on disk by code digest + layers, so a fully cached
-        run does not import every stage)."""
+        """Resolved, type-checked params: Params defaults < pipeline.yaml < profile < scene.yaml (cached
+        on disk by code digest + layers, so a fully cached run does not import every stage)."""
         if stage not in self._params:
             spec = self.pipe.stages[stage]
             scene_params = (self.scene.config.get("params") or {}).get(stage) or {}
@@ -63,13 +63,16 @@ class CacheKeys:
         except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
             raise SpecError(f"{spec.line('run')}: stage {stage!r}: importing {spec.target} failed: "
                             f"{type(e).__name__}: {e}") from None
+        where = {  # layer: file:LINE of one of its params
+            "pipeline": lambda key: spec.line("params", key),
+            "profile": lambda key: f"pipeline.yaml:{line_of(self.pipe.profile_lines, ('profiles', self.profile, stage, key))}",
+            "scene": lambda key: f"{self.scene.label}:{line_of(self.scene.lines, ('params', stage, key))}"}
         resolved = defaults(cls)
         for layer, values in layers:
             try:
                 resolved.update(check_overrides(cls, values, stage))
             except ParamError as e:
-                where = param_error_line(e, layer, spec, self.pipe, self.profile, self.scene.label, self.scene.lines)
-                raise SpecError(f"{where}: {e}") from None
+                raise SpecError(f"{where[layer](e.key)}: {e}") from None
         try:
             build(cls, resolved)
         except ParamError as e:
@@ -95,30 +98,28 @@ class CacheKeys:
             self._code[stage] = (text_digest(extra, canonical_json(per)), per)
         return self._code[stage]
 
+    @cached_property
     def scene_digest(self) -> str:
         """The scene folder's content (scene.yaml's keys count through the config, not the file, so
         a scene.yaml copy of a built-in scene shares the built-in's upstream cache)."""
-        if self._scene_digest is None:
-            cfg = {k: v for k, v in self.scene.config.items() if k not in ("params", "profile", "stages")}
-            cache_path = self.runs.root / ".scene_digest.json"
-            d = "none"
-            if self.scene.dir.is_dir():
-                cache = read_json(cache_path)
-                _, _, new = folder_digest(self.scene.dir, cache if isinstance(cache, dict) else None)
-                new.pop("scene.yaml", None)
-                d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
-                if new != cache:
-                    self.runs.root.mkdir(parents=True, exist_ok=True)
-                    write_json(cache_path, new)
-            self._scene_digest = text_digest(canonical_json(cfg), d)
-        return self._scene_digest
+        cfg = {k: v for k, v in self.scene.config.items() if k not in ("params", "profile", "stages")}
+        cache_path, d = self.runs.root / ".scene_digest.json", "none"
+        if self.scene.dir.is_dir():
+            cache = read_json(cache_path)
+            _, _, new = folder_digest(self.scene.dir, cache if isinstance(cache, dict) else None)
+            new.pop("scene.yaml", None)
+            d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
+            if new != cache:
+                self.runs.root.mkdir(parents=True, exist_ok=True)
+                write_json(cache_path, new)
+        return text_digest(canonical_json(cfg), d)
 
-    def input_digest(self, stage: str, iname: str, fresh: dict[str, dict]) -> tuple[str | None, str]:
+    def input_digest(self, stage: str, iname: str) -> tuple[str | None, str]:
         """(digest or None if absent, problem) of one input, from upstream receipts."""
         ref = self.pipe.stages[stage].inputs[iname]
         if ref.stage == SOURCE_STAGE:
-            return self.scene_digest(), ""
-        up = fresh.get(ref.stage) or self.runs.receipt(ref.stage)
+            return self.scene_digest, ""
+        up = self.runs.receipt(ref.stage)
         available = module_available(self.pipe.stages[ref.stage])
         if up is None:
             if ref.optional and not available:
@@ -142,12 +143,12 @@ class CacheKeys:
                         out[k if len(vals) == 1 else f"{k}[{i}]"] = folder_digest(p)[0]
         return out
 
-    def key_parts(self, stage: str, fresh: dict[str, dict] | None = None) -> tuple[KeyParts | None, str]:
+    def key_parts(self, stage: str) -> tuple[KeyParts | None, str]:
         code, per = self.code_digest(stage)
         params = self.params(stage)
         inputs: dict[str, str | None] = {}
         for iname, ref in self.pipe.stages[stage].inputs.items():
-            d, problem = self.input_digest(stage, iname, fresh or {})
+            d, problem = self.input_digest(stage, iname)
             if problem and not ref.optional:
                 return None, problem
             inputs[iname] = None if problem else d

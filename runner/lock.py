@@ -8,20 +8,19 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
+
 from .errors import RunError
 from .files import read_json
 
 
 def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs on this host (a zombie child counts as dead)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
         return False
-    except PermissionError:
-        return True
-    try:  # a zombie child counts as dead
-        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-    except OSError:
+    except psutil.Error:   # not ours to inspect: it exists
         return True
 
 
@@ -36,7 +35,7 @@ class SceneLock:
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                owner = read_json(self.path, {})
+                owner = read_json(self.path)
                 owner = owner if isinstance(owner, dict) else {}
                 pid = int(owner.get("pid", 0) or 0)
                 if pid and owner.get("host", host) != host:

@@ -7,6 +7,7 @@ Unknown keys are refused with "did you mean"; values are type-checked (int, floa
 from __future__ import annotations
 
 import ast
+import contextlib
 import dataclasses
 import difflib
 import inspect
@@ -29,8 +30,6 @@ def did_you_mean(name: str, options) -> str:
 
 
 def _type_name(hint: Any) -> str:
-    if hint is type(None):
-        return "null"
     return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
 
 
@@ -50,10 +49,8 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
         return value
     if origin in (Union, types.UnionType):
         for h in args:
-            try:
+            with contextlib.suppress(TypeError):
                 return check_value(value, h, where)
-            except TypeError:
-                pass
         raise TypeError(f"{where}: expected {_type_name(hint)}, got {value!r}")
     if origin is Literal:
         if value in args and type(value) in {type(a) for a in args}:
@@ -92,17 +89,18 @@ def field_docs(params_cls: type) -> dict[str, str]:
             and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
 
 
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default (its factory's value), or MISSING when it has none."""
+    return f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+
+
 def defaults(params_cls: type | None) -> dict[str, Any]:
     """Default values of every field as canonical JSON values."""
     if params_cls is None:
         return {}
-    hints, out = typing.get_type_hints(params_cls), {}
-    for f in dataclasses.fields(params_cls):
-        if f.default is not dataclasses.MISSING:
-            out[f.name] = check_value(f.default, hints[f.name], f.name)
-        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            out[f.name] = check_value(f.default_factory(), hints[f.name], f.name)  # type: ignore[misc]
-    return out
+    hints = typing.get_type_hints(params_cls)
+    return {f.name: check_value(d, hints[f.name], f.name) for f in dataclasses.fields(params_cls)
+            if (d := _default(f)) is not dataclasses.MISSING}
 
 
 def check_overrides(params_cls: type | None, overrides: dict, stage: str) -> dict[str, Any]:
@@ -132,9 +130,7 @@ def build(params_cls: type | None, resolved: dict[str, Any]) -> Any:
         return dict(resolved)
     hints = typing.get_type_hints(params_cls)
     kw = {k: tuple(v) if isinstance(v, list) and _is_tuple(hints.get(k)) else v for k, v in resolved.items()}
-    missing = [f.name for f in dataclasses.fields(params_cls)
-               if f.name not in kw and f.default is dataclasses.MISSING
-               and f.default_factory is dataclasses.MISSING]  # type: ignore[misc]
+    missing = [f.name for f in dataclasses.fields(params_cls) if f.name not in kw and _default(f) is dataclasses.MISSING]
     if missing:
         raise ParamError(missing[0], f"required param {missing[0]!r} has no value; set it in pipeline.yaml or scene.yaml")
     return params_cls(**kw)

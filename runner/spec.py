@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from .errors import SpecError
-from .params import ParamError, did_you_mean
+from .params import did_you_mean
+from .scene import Scene
 from .yamlio import Lines, line_of, load_yaml
 
 TOP_KEYS = {"version", "default_profile", "stages", "profiles"}
@@ -60,29 +61,20 @@ class StageSpec:
 
 @dataclass
 class Pipeline:
-    repo: Path
     stages: dict[str, StageSpec]
-    order: list[str]
+    order: list[str]                # DAG (topological) order
     profiles: dict[str, dict]
-    profile_lines: Lines
+    profile_lines: Lines            # pipeline.yaml's lines, where the profiles are
     default_profile: str
-    schemas: set[str]
-
-    def downstream(self, name: str) -> set[str]:
-        return self._closure(name, lambda n: [s.name for s in self.stages.values()
-                                              if any(r.stage == n for r in s.inputs.values())])
 
     def upstream(self, name: str) -> set[str]:
-        return self._closure(name, lambda n: [r.stage for r in self.stages[n].inputs.values() if r.stage != SOURCE_STAGE])
+        """The stages ``name`` reads from, directly or not."""
+        direct = {r.stage for r in self.stages[name].inputs.values() if r.stage != SOURCE_STAGE}
+        return direct.union(*map(self.upstream, direct))
 
-    @staticmethod
-    def _closure(name: str, step) -> set[str]:
-        out, todo = set(), [name]
-        while todo:
-            new = [m for m in step(todo.pop()) if m not in out]
-            out.update(new)
-            todo += new
-        return out
+    def downstream(self, name: str) -> set[str]:
+        """The stages that read from ``name``, directly or not."""
+        return {s for s in self.stages if name in self.upstream(s)}
 
 
 def _find_spec(target: str):
@@ -103,20 +95,16 @@ def code_files(spec: StageSpec, repo: Path) -> list[Path]:
     """Source files whose digest is part of the stage's cache key: the stage's module (its whole
     package), the stages/common modules it imports, and the files its ``code:`` names."""
     files: list[Path] = []
-    if spec.kind == "module":
-        ms = _find_spec(spec.target)
-        common = repo / "stages" / "common"
-        if ms is not None and ms.origin:
-            origin = Path(ms.origin)
-            pkg = origin.name == "__init__.py"
-            files += sorted(p for p in origin.parent.rglob("*.py") if "__pycache__" not in p.parts) if pkg else [origin]
-            common = origin.parents[1 if pkg else 0] / "common"
-        if common.is_dir():
-            files += _common_deps(files, common)
+    if spec.kind == "command":
+        files += [p for a in spec.target if "{" not in a and (p := repo / a).is_file()]
     elif spec.kind == "file":
         files.append(Path(spec.target))
-    else:
-        files += [p for a in spec.target if "{" not in a and (p := repo / a).is_file()]
+    elif (ms := _find_spec(spec.target)) is not None and ms.origin:
+        origin = Path(ms.origin)
+        pkg = origin.name == "__init__.py"
+        files += sorted(p for p in origin.parent.rglob("*.py") if "__pycache__" not in p.parts) if pkg else [origin]
+        if (common := origin.parents[1 if pkg else 0] / "common").is_dir():
+            files += _common_deps(files, common)
     for extra in spec.code:
         p = repo / extra
         files += sorted(p.rglob("*.py")) if p.is_dir() else [p]
@@ -149,8 +137,8 @@ def _common_deps(files: list[Path], common: Path) -> list[Path]:
     return sorted(seen)
 
 
-def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, repo: Path,
-                 scene_dir: Path | None) -> StageSpec:
+def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, root: Path) -> StageSpec:
+    """One stage entry of ``label``; ``root`` is the folder a ``run: file.py`` is relative to."""
     def at(*keys) -> str:
         return f"{label}:{line_of(lines, base + keys)}"
     if not NAME_RE.match(name):
@@ -170,7 +158,6 @@ def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, rep
             raise SpecError(f"{at('command')}: stage {name!r}: command must be {STAGE_KEYS['command'][1]}")
         kind, target = "command", [str(a) for a in raw["command"]]
     elif raw["run"].endswith(".py") or "/" in raw["run"]:
-        root = scene_dir if (label.endswith("scene.yaml") and scene_dir) else repo
         kind, target = "file", (root / raw["run"]).resolve()
     else:
         kind, target = "module", raw["run"]
@@ -190,16 +177,16 @@ def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, rep
 
 
 def _merge_scene_stages(stages: dict[str, StageSpec], scene_stages: Any, label: str, lines: Lines,
-                        repo: Path, scene_dir: Path | None) -> None:
+                        root: Path) -> None:
     """scene.yaml ``stages:`` add stages, replace them, or rewire / re-param an existing one."""
     if not isinstance(scene_stages, dict):
         raise SpecError(f"{label}:{line_of(lines, ('stages',))}: 'stages' must be a mapping")
     for name, raw in scene_stages.items():
         base = ("stages", name)
         if not (name in stages and isinstance(raw, dict) and set(raw) <= {"inputs", "params", "resources"}):
-            stages[name] = _parse_stage(name, raw, label, lines, base, repo, scene_dir)
+            stages[name] = _parse_stage(name, raw, label, lines, base, root)
             continue
-        s, new = stages[name], _parse_stage(name, {"run": "x", **raw}, label, lines, base, repo, scene_dir)
+        s, new = stages[name], _parse_stage(name, {"run": "x", **raw}, label, lines, base, root)
         if "inputs" in raw:
             s.inputs = {**s.inputs, **new.inputs}
             s.label, s.lines, s.base = label, lines, base
@@ -235,12 +222,9 @@ def _check_wiring(stages: dict[str, StageSpec], schemas: set[str]) -> list[str]:
                         "rewire one of these inputs to an upstream stage") from None
 
 
-def load_pipeline(repo: Path, pipeline_path: Path | None = None, scene_stages: dict | None = None,
-                  scene_lines: Lines | None = None, scene_label: str = "scene.yaml",
-                  scene_dir: Path | None = None) -> Pipeline:
-    """Load and validate the DAG. ``scene_stages`` (scene.yaml ``stages:``) add or replace stages."""
-    path = pipeline_path or repo / "pipeline.yaml"
-    label = path.name
+def load_pipeline(repo: Path, scene: Scene | None = None) -> Pipeline:
+    """Load and validate the DAG; the ``stages:`` of ``scene``'s scene.yaml add or replace stages."""
+    path, label = repo / "pipeline.yaml", "pipeline.yaml"
     if not path.is_file():
         raise SpecError(f"{path}: pipeline file not found; run from the repository root")
     data, lines = load_yaml(path, label)
@@ -251,10 +235,11 @@ def load_pipeline(repo: Path, pipeline_path: Path | None = None, scene_stages: d
             raise SpecError(f"{label}:{line_of(lines, (k,))}: unknown top-level key {k!r}{did_you_mean(k, TOP_KEYS)}")
     if not isinstance(data["stages"], dict) or not data["stages"]:
         raise SpecError(f"{label}:{line_of(lines, ('stages',))}: 'stages' must be a non-empty mapping")
-    stages = {name: _parse_stage(name, raw, label, lines, ("stages", name), repo, scene_dir)
+    stages = {name: _parse_stage(name, raw, label, lines, ("stages", name), repo)
               for name, raw in data["stages"].items()}
-    if scene_stages:
-        _merge_scene_stages(stages, scene_stages, scene_label, scene_lines or {}, repo, scene_dir)
+    if scene is not None and scene.config.get("stages"):
+        root = scene.dir if scene.label.endswith("scene.yaml") else repo   # a built-in scene has no folder
+        _merge_scene_stages(stages, scene.config["stages"], scene.label, scene.lines, root)
     schemas = {p.name[: -len(".schema.json")] for p in (repo / "data_schemas").glob("*.schema.json")}
     order = _check_wiring(stages, schemas)
     profiles = data.get("profiles") or {}
@@ -270,7 +255,7 @@ def load_pipeline(repo: Path, pipeline_path: Path | None = None, scene_stages: d
                                 f"unknown stage {st!r}{did_you_mean(st, stages)}")
     default_profile = data.get("default_profile") or "quick"
     profiles.setdefault(default_profile, {})
-    return Pipeline(repo, stages, order, profiles, lines, default_profile, schemas)
+    return Pipeline(stages, order, profiles, lines, default_profile)
 
 
 def load_params_class(spec: StageSpec):
@@ -289,12 +274,3 @@ def import_stage(spec: StageSpec):
     sys.modules[ms.name] = mod
     ms.loader.exec_module(mod)
     return mod
-
-
-def param_error_line(e: ParamError, layer: str, spec: StageSpec, pipe: Pipeline, profile: str,
-                     scene_label: str, scene_lines: Lines) -> str:
-    if layer == "pipeline":
-        return spec.line("params", e.key) if e.key else spec.line("params")
-    if layer == "profile":
-        return f"pipeline.yaml:{line_of(pipe.profile_lines, ('profiles', profile, spec.name, e.key))}"
-    return f"{scene_label}:{line_of(scene_lines, ('params', spec.name, e.key))}"

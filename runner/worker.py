@@ -20,7 +20,10 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import IO, Any
 
+from .context import SceneInfo, StageContext, StageInputError, pick_device
 from .files import write_json
+from .params import build
+from .spec import StageSpec, import_stage
 
 
 @dataclass
@@ -105,9 +108,6 @@ def _run_command(job: Job, log: logging.Logger) -> str | None:
 
 
 def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
-    from runner.context import SceneInfo, StageContext, pick_device
-    from runner.params import build
-    from runner.spec import StageSpec, import_stage
     mod = import_stage(StageSpec(job.stage, job.kind, job.target, "", {}, {}, {}, {}, "pipeline.yaml"))
     params = build(getattr(mod, "Params", None), job.params)
     scene = SceneInfo(job.scene, Path(job.scene_dir), MappingProxyType(job.scene_config), job.profile)
@@ -122,8 +122,7 @@ def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
 
 def main(job_path: str) -> int:
     job = Job.load(Path(job_path))
-    sys.path.insert(0, job.repo)
-    from runner.context import StageInputError
+    sys.path.insert(0, job.repo)   # the stage's own imports (a custom repo's packages)
     console = _redirect_output(job.log)
     log = _setup_log(job.stage, console)
     cause = None

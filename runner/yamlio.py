@@ -18,12 +18,6 @@ def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
     merge keys, duplicate keys and non-string keys are refused with ``label:LINE``."""
     label = label or Path(path).name
     loader = yaml.SafeLoader(Path(path).read_text())
-    try:
-        node = loader.get_single_node()
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        raise SpecError(f"{label}:{mark.line + 1 if mark else '?'}: invalid YAML: {getattr(e, 'problem', e)}; "
-                        "fix the syntax") from None
     lines: Lines = {}
 
     def refuse(n: yaml.Node, what: str) -> SpecError:
@@ -39,12 +33,12 @@ def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
 
     def conv(n: yaml.Node, p: tuple) -> Any:
         lines.setdefault(p, n.start_mark.line + 1)
-        if isinstance(n, (yaml.MappingNode, yaml.SequenceNode)) and n.tag not in _PLAIN_TAGS:
+        if isinstance(n, yaml.ScalarNode):
+            return scalar(n)
+        if n.tag not in _PLAIN_TAGS:
             raise refuse(n, f"YAML tag {n.tag!r} is not allowed (only plain safe YAML; remove the tag)")
         if isinstance(n, yaml.SequenceNode):
             return [conv(v, p + (i,)) for i, v in enumerate(n.value)]
-        if not isinstance(n, yaml.MappingNode):
-            return scalar(n)
         out: dict = {}
         for k, v in n.value:
             if k.tag == "tag:yaml.org,2002:merge":
@@ -59,7 +53,12 @@ def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
         return out
 
     try:
+        node = loader.get_single_node()
         return (None if node is None else conv(node, ())), lines
+    except yaml.YAMLError as e:   # a syntax error (tags and keys are refused above, with their line)
+        mark = getattr(e, "problem_mark", None)
+        raise SpecError(f"{label}:{mark.line + 1 if mark else '?'}: invalid YAML: {getattr(e, 'problem', e)}; "
+                        "fix the syntax") from None
     finally:
         loader.dispose()
 
