@@ -25,7 +25,7 @@ def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Bilinear lookups. planes [3, C, R, R]; x [N, 3] unit frame in [-1, 1] -> [N, 3C] (xy, xz, yz)."""
     f = F.grid_sample(planes, plane_coords(x)[:, None], mode="bilinear", padding_mode="border",
                       align_corners=False)                                   # [3, C, 1, N]
-    return f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], -1)
+    return f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], planes.shape[0] * planes.shape[1])
 
 
 def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, res: int,

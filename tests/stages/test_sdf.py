@@ -365,6 +365,7 @@ def test_fine_levels_read_each_level_like_grid_sample():
     for i, pl in enumerate(fl.level_planes()):
         want = sample_planes(pl, x).reshape(200, 3, 3) * w[i]
         assert torch.allclose(got[:, i], want, atol=1e-5), i
+    assert fl(torch.zeros(0, 3), w).shape == (0, 27)             # an empty batch (no_eikonal's warm step)
 
 
 def test_export_equals_network_with_fine_levels(tmp_path):
