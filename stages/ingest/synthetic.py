@@ -17,10 +17,12 @@ Open3D for ``mesh`` scenes)::
     sc.implicit(pts)     # [M] f(x): 0 on the surface, > 0 outside, |f| <= lipschitz * distance
     sc.sdf(pts)          # [M] first-order signed distance f / |grad f| (exact to ~1e-4 near the surface)
     render_synthetic(obj, views, resolution, seed, distractors=False, background="black",
-                     mesh=None, up="y", elevation=(-5, 55), gt_resolution=None)
+                     mesh=None, up="y", elevation=(-5, 55), gt_resolution=None, sphere=False)
     background: "black" (DTU-like) | "white" | "sky" (a sky/ground backdrop at infinity).
     mesh: a MeshFile (meshfile.py) to render instead of a built-in object (``obj`` then only names
     it and picks its photo tiles); up: its up axis; elevation: the camera orbit's range, degrees.
+    sphere: views spread evenly by area over the whole sphere (a Fibonacci spiral; ``elevation`` is
+    then ignored) instead of evenly in elevation.
 
 Three kinds of surface (surface.py): the radius-map objects (objects.py, field.py: solids of
 revolution and a head, with carved relief), the thin-part objects (csg_objects.py, csg.py: CSG of
@@ -86,14 +88,21 @@ class SyntheticScene:
         return self.field.sdf_np(pts)
 
 
-def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = DEFAULT_ELEVATION) -> np.ndarray:
-    """[n, 4, 4] cam_from_world on a golden-angle orbit with rising elevation, looking at ~origin."""
+def orbit_cameras(n: int, seed: int, dist: float = 2.8, elev_deg: tuple = DEFAULT_ELEVATION,
+                  even_area: bool = False) -> np.ndarray:
+    """[n, 4, 4] cam_from_world on a golden-angle orbit with rising elevation, looking at ~origin;
+    ``even_area``: elevations evenly spaced in sin(elevation), i.e. by area (a Fibonacci spiral)."""
     rng = np.random.default_rng([seed, 1])
     golden = np.pi * (3 - np.sqrt(5))
     az0 = rng.uniform(0, 2 * np.pi)
     out = np.zeros((n, 4, 4))
     for i in range(n):
-        el = np.deg2rad(elev_deg[0] + (elev_deg[1] - elev_deg[0]) * (i + 0.5 + rng.uniform(-0.3, 0.3)) / n)
+        step = i + 0.5 + rng.uniform(-0.3, 0.3)
+        if even_area:
+            lo, hi = np.sin(np.deg2rad(elev_deg))
+            el = np.arcsin(lo + (hi - lo) * step / n)
+        else:
+            el = np.deg2rad(elev_deg[0] + (elev_deg[1] - elev_deg[0]) * step / n)
         az = az0 + i * golden
         d = dist * (1 + rng.uniform(-0.07, 0.07))
         c = d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -111,9 +120,12 @@ def view_ids(views: int) -> list[str]:
     return [f"view_{i:03d}" for i in range(views)]
 
 
-def scene_cameras(views: int, resolution: int, seed: int, elevation: tuple = DEFAULT_ELEVATION
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """The renderer's cameras: K [3, 3] (pixels, shared by all views) and cam_from_world [views, 4, 4]."""
+def scene_cameras(views: int, resolution: int, seed: int, elevation: tuple = DEFAULT_ELEVATION,
+                  sphere: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The renderer's cameras: K [3, 3] (pixels, shared by all views) and cam_from_world [views, 4, 4];
+    ``sphere``: spread evenly by area over the whole sphere (``elevation`` ignored)."""
+    if sphere:
+        return _intrinsics(resolution), orbit_cameras(views, seed, elev_deg=(-90.0, 90.0), even_area=True)
     return _intrinsics(resolution), orbit_cameras(views, seed, elev_deg=tuple(elevation))
 
 
@@ -176,10 +188,10 @@ def object_mesh(obj: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, distractors: bool = False,
                      background: str = "black", threads: int | None = None, mesh: MeshFile | None = None,
-                     up: str = "y", elevation: tuple = DEFAULT_ELEVATION, gt_resolution: int | None = None
-                     ) -> SyntheticScene:
+                     up: str = "y", elevation: tuple = DEFAULT_ELEVATION, gt_resolution: int | None = None,
+                     sphere: bool = False) -> SyntheticScene:
     """Render ``views`` images of ``object`` (one of OBJECTS, or the name of ``mesh``) at
-    ``resolution`` px square, with GT (``gt_resolution``: see make_field)."""
+    ``resolution`` px square, with GT (``gt_resolution``: see make_field; ``sphere``: see scene_cameras)."""
     if background not in ("black", "white", "sky"):
         raise ValueError(f"background {background!r}: choose black, white or sky")
     if views < 1 or resolution < 8:
@@ -190,7 +202,7 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
     try:
         fld = make_field(object, seed, mesh, up, gt_resolution)
         tex = fld.texture(resolution)
-        K, Ms = scene_cameras(views, resolution, seed, elevation)
+        K, Ms = scene_cameras(views, resolution, seed, elevation, sphere)
         batch = int(np.clip(1_200_000 // (5 * resolution * resolution), 1, max(1, -(-views // workers))))
         starts = list(range(0, views, batch))
         job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed)  # noqa: E731
