@@ -453,7 +453,7 @@ def _sfm_refused(capfd, root: Path, name: str, *needles: str) -> str:
 def test_identical_images_sfm(tmp_path, capfd):
     im = _views(11, 1)[0]
     _scene(tmp_path, "same", {f"v{i}.png": im for i in range(4)})
-    _sfm_refused(capfd, tmp_path, "same", "sfm: only", "images registered", "not identical shots")
+    _sfm_refused(capfd, tmp_path, "same", "sfm: only", "images registered", "no camera movement (identical shots")
 
 
 def test_two_unrelated_photo_sets_sfm(tmp_path, capfd):
