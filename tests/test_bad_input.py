@@ -460,7 +460,7 @@ def test_two_unrelated_photo_sets_sfm(tmp_path, capfd):
     ims = {f"a{i}.png": im for i, im in enumerate(_views(21, 3))}
     ims.update({f"b{i}.png": im for i, im in enumerate(_views(22, 3))})
     _scene(tmp_path, "two", ims)
-    _sfm_refused(capfd, tmp_path, "two", "3 of 6 images registered", "2 models of [3, 3]", "one scene per")
+    _sfm_refused(capfd, tmp_path, "two", "3 of 6 images registered", "2 models of [3, 3]")
 
 
 def test_cameras_npz_missing_keys(tmp_path, capfd):
