@@ -223,7 +223,7 @@ def _one_step_terms(data, p, net, vol=None):
     gen = torch.Generator().manual_seed(0)
     views = PatchViews.build(data) if p.w_patch > 0 else None
     terms, _, _ = neus_step(net, data, p, gen, torch.device("cpu"), 1.0, OccupancyGrid(16), False, views)
-    return {k: float(v) for k, v in terms.items()}
+    return {k: float(v.detach()) for k, v in terms.items()}
 
 
 def test_each_ablation_switch_changes_the_model_or_the_loss(tmp_path):
@@ -365,6 +365,7 @@ def test_fine_levels_read_each_level_like_grid_sample():
     for i, pl in enumerate(fl.level_planes()):
         want = sample_planes(pl, x).reshape(200, 3, 3) * w[i]
         assert torch.allclose(got[:, i], want, atol=1e-5), i
+    assert fl(torch.zeros(0, 3), w).shape == (0, 27)             # an empty batch (no_eikonal's warm step)
 
 
 def test_export_equals_network_with_fine_levels(tmp_path):
