@@ -8,7 +8,7 @@ Readers (``load_cameras`` / ``read_camera_file`` pick one from the path):
   ``scale_mat_i`` (unit sphere -> world) returned as ``world_from_unit``. ``crop`` fixes the
   MonoSDF DTU preprocessing (``monosdf_dtu``: cx -= 200, K[:2] *= 384/1200; ``auto`` applies it when
   the images are 384x384 and the stored principal point lies outside them).
-- Strecha ``cameras.json`` (as in ../shared/data: P = K [R^T | -R^T C], R camera-to-world, made
+- Strecha ``cameras.json`` (the Strecha fountain dataset's format: P = K [R^T | -R^T C], R camera-to-world, made
   exactly orthonormal by SVD since the files print 6 digits; the centre C is kept exactly).
 Writers: ``write_transforms_json`` (nerfstudio), ``write_colmap_text`` (PINHOLE), ``write_cameras_npz``.
 Image ids are file stems with characters outside ``[A-Za-z0-9_.-]`` replaced by ``_`` (``id_from_name``).

@@ -16,6 +16,7 @@ Units: world units; points p [M, 3] tensors, values [M].
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -37,15 +38,16 @@ def _vec(v) -> np.ndarray:
     return np.asarray(v, np.float64).reshape(3)
 
 
-class Shape:
+class Shape(ABC):
     """A node of a CSG tree: ``shape(p [M, 3]) -> f [M]`` with ``center`` [3], ``radius`` (bound:
     f(x) >= |x - center| - radius) and ``lipschitz`` (bound of |grad f|)."""
     center: np.ndarray
     radius: float
     lipschitz: float = 1.0
 
+    @abstractmethod
     def __call__(self, p: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """Signed distance bound f [M] at points p [M, 3] (each primitive and operator defines it)."""
 
     def box(self) -> tuple[np.ndarray, np.ndarray]:
         """An axis-aligned box (lo [3], hi [3]) holding the surface (tighter than the sphere)."""

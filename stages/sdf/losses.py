@@ -1,4 +1,4 @@
-"""Loss terms (seed Eq. 9-12) and the SparseNeuS patch loss (local-plane homography + NCC).
+"""Loss terms (the wavelet-SDF paper's Eq. 9-12) and the SparseNeuS patch loss (local-plane homography + NCC).
 
 All inputs in the unit frame. Colours in [0, 1]. ``no_ce`` swaps the cross-entropy colour/mask terms
 for L1 (the NeuS colour loss) so the row measures the loss form, not the absence of photometry.
