@@ -22,14 +22,14 @@ rendered for PSNR figures.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from runner.context import StageContext, StageInputError
-from stages.common.io import WaveletFeatures, write_json
+from stages.common.io import MaskSet, WaveletFeatures, write_json
 
 from .model import ExportedSDF, SDFNetwork
 from .params import Params
@@ -116,6 +116,18 @@ def build_wavelet_planes(data: RayData, feats: dict[str, np.ndarray], res: int, 
     return z
 
 
+def choose_background(p: Params, masks: Path | None) -> tuple[Params, str]:
+    """Resolve ``background: auto`` -> (Params with constant | nerf, why). Constant where the masks are
+    the user's, or a masks stage found a dark backdrop, or a mask_set does not say how it was made;
+    nerf without masks, or where the masks stage found none / sky / a backdrop (the scene goes on
+    outside the sphere)."""
+    if p.background != "auto":
+        return p, f"{p.background} (set)"
+    found = MaskSet.read(masks).raw.get("background") if masks is not None else "no masks"
+    mode = "constant" if found in (None, "dark", "user") else "nerf"
+    return replace(p, background=mode), f"{mode} (auto: masks {found or 'given'})"
+
+
 # -- the core -------------------------------------------------------------------------------------
 def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
             inpainted: Path | None, out_model: Path, out_figures: Path, params: Params,
@@ -127,9 +139,10 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
     if p.threads > 0:
         torch.set_num_threads(p.threads)
     torch.manual_seed(p.seed)
+    p, bg_note = choose_background(p, masks)
     data, world_from_unit = load_inputs(images, cameras, None if p.no_depth else depth, masks, inpainted,
                                         p.holdout_every)
-    build_pools(data, RADIUS)
+    build_pools(data, RADIUS, beyond=p.background == "nerf")
     if data.fg_pool.numel() == 0:
         raise StageInputError(f"{masks or images}: no training pixel sees the unit sphere (empty masks?)")
     feats, selected, scale_note = ({}, [], "none")
@@ -151,7 +164,7 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
     log(f"sdf: {len(data.train_views)} training views, {len(data.heldout_views)} held out, "
         f"{data.fg_pool.numel()} fg / {data.bg_pool.numel()} bg rays, wavelet views {len(feats)} ({scale_note}), "
         f"TSDF {'of ' + str(vol.views) + ' views in ' + format(t_tsdf, '.1f') + ' s' if vol else 'none'}, "
-        f"device {device}, threads {torch.get_num_threads()}")
+        f"background {bg_note}, device {device}, threads {torch.get_num_threads()}")
     st = train(net, data, p, vol, ckpt, digest, device, log, progress, stop_after)
     net.cpu().eval()
     idx = export(net, data, p, st, warm_steps(p, vol), world_from_unit, Path(out_model), Path(out_figures),

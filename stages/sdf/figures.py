@@ -50,15 +50,15 @@ def render_view(net, data: RayData, v: int, p: Params, scale: float, occ: Occupa
 
 
 def heldout_figures(net, data: RayData, p: Params, occ: OccupancyGrid | None, out: Path) -> tuple[dict, list[dict]]:
-    """Render the held-out views; PSNR over the mask when masks exist (else the whole image)."""
+    """Render the held-out views; PSNR over the mask when masks exist and nothing models the background (else the whole image)."""
     import cv2
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     scale = p.heldout_scale
     ids = [data.ids[v] for v in data.heldout_views]
-    res = {"ids": ids, "psnr": {}, "mean_psnr": None, "scale": scale,
-           "region": "mask" if data.mask is not None else "image"}
+    by_mask = data.mask is not None and net.background is None   # a background model renders the whole image
+    res = {"ids": ids, "psnr": {}, "mean_psnr": None, "scale": scale, "region": "mask" if by_mask else "image"}
     if not ids:
         return res, []
     rows = []
@@ -69,7 +69,7 @@ def heldout_figures(net, data: RayData, p: Params, occ: OccupancyGrid | None, ou
         sel = view_pixels(data, v)
         photo = cv2.resize(data.rgb[sel].reshape(h, w, 3).numpy(), (ws, hs), interpolation=cv2.INTER_AREA)
         m = None
-        if data.mask is not None:
+        if by_mask:
             m = cv2.resize(data.mask[sel].reshape(h, w).numpy(), (ws, hs), interpolation=cv2.INTER_NEAREST) > 0.5
         val = psnr(photo, np.clip(r["rgb"], 0, 1), m)
         res["psnr"][data.ids[v]] = round(val, 3)

@@ -10,7 +10,8 @@ Pieces, all in the unit frame (the scene inside the unit sphere, planes over the
   they hold the detail the 64^2 triplane cannot;
 - ``SDFDecoder`` g (Eq. 8): MLP on [PE_6(x); triplane features; fine features] -> (sdf, feature),
   exact sphere init;
-- ``ColorHead``: MLP on (x, PE_4(view dir), normal, feature) -> RGB in (0, 1).
+- ``ColorHead``: MLP on (x, PE_4(view dir), normal, feature) -> RGB in (0, 1);
+- beyond the sphere, a learned colour, or ``BackgroundNeRF`` (background.py) with ``background: nerf``.
 Ablations switch channels off (Cw = 0 for no_wavelet, no planes of any level for no_triplane).
 """
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .background import BackgroundNeRF
 from .params import Params
 from .planes import FineLevels, sample_planes
 
@@ -164,6 +166,8 @@ class SDFNetwork(nn.Module):
         self.color = ColorHead(p.feature_dim, p.dir_freqs, p.color_hidden, p.color_layers)
         self.variance = nn.Parameter(torch.tensor(0.3))
         self.bg_color = nn.Parameter(torch.zeros(3))
+        # beyond the sphere: a NeRF on the inverted sphere ("nerf"), else the constant colour alone
+        self.background = BackgroundNeRF(p.bg_hidden, p.bg_layers) if p.background == "nerf" else None
 
     # -- planes ----------------------------------------------------------------------------------
     def fused_planes(self) -> torch.Tensor | None:

@@ -155,8 +155,10 @@ def near_far_sphere(o: torch.Tensor, d: torch.Tensor, radius: float = 1.0) -> tu
     return near, far, hit & (far > near)
 
 
-def build_pools(data: RayData, radius: float) -> None:
-    """Training pools: foreground (mask, or every sphere-hitting pixel) and background-in-sphere."""
+def build_pools(data: RayData, radius: float, beyond: bool = False) -> None:
+    """Training pools: foreground (mask, or every sphere-hitting pixel) and background-in-sphere.
+    ``beyond`` (a background model outside the sphere): rays that pass the sphere by are kept too,
+    in the foreground pool without masks and in the background pool with them."""
     train = torch.zeros(len(data.ids), dtype=torch.bool)
     train[data.train_views] = True
     keep = train[data.view]
@@ -165,9 +167,10 @@ def build_pools(data: RayData, radius: float) -> None:
         idx = torch.arange(s, min(s + (1 << 18), data.view.shape[0]))
         o, d, _ = rays_for(data, idx)
         hit[idx] = near_far_sphere(o, d, radius)[2]
+    seen = torch.ones_like(hit) if beyond else hit
     if data.mask is not None:
         data.fg_pool = torch.nonzero(keep & hit & (data.mask > 0.5))[:, 0]
-        data.bg_pool = torch.nonzero(keep & hit & (data.mask <= 0.5) & (data.mask >= 0))[:, 0]  # -1: distractor
+        data.bg_pool = torch.nonzero(keep & seen & (data.mask <= 0.5) & (data.mask >= 0))[:, 0]  # -1: distractor
     else:
-        data.fg_pool = torch.nonzero(keep & hit)[:, 0]
+        data.fg_pool = torch.nonzero(keep & seen)[:, 0]
         data.bg_pool = torch.zeros(0, dtype=torch.long)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .background import render_background, start_distance
 from .params import Params
 from .rays import near_far_sphere
 
@@ -202,7 +203,14 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
     alpha = _section_alpha(sdf - iter_cos * dists * 0.5, sdf + iter_cos * dists * 0.5, inv_s) * hit[:, None]
     w = weights_from_alpha(alpha)
     opacity = w.sum(-1)
-    color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * torch.sigmoid(net.bg_color)
+    const = torch.sigmoid(net.bg_color)
+    if net.background is not None:   # the NeRF beyond the sphere, behind the SDF
+        with amp:
+            bg = render_background(net.background, o, d, start_distance(o, d, far, hit), p.bg_samples, const,
+                                   gen, deterministic)
+    else:
+        bg = const.expand(n, 3)
+    color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * bg.float()
     depth_t = (w * tm).sum(-1) / opacity.clamp_min(1e-4)
     nrm = (w[..., None] * normal.reshape(n, -1, 3)).sum(1)
     return RenderOut(color=color, opacity=opacity, depth_t=depth_t, normal=nrm, grad=grad, eik_grad=eik_grad,

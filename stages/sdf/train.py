@@ -143,7 +143,8 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
     r = render_rays(net, fused, o, d, p, gen, anneal, extra_points=eik, occ=occ, bf16=bf16)
     rgb = data.rgb[idx].to(dev)
     fg = slice(0, n_fg)
-    terms = {"color": (L.color_l1 if p.no_ce else L.color_bce)(r.color[fg], rgb[fg])}
+    lit = slice(0, p.rays) if net.background is not None else fg   # a background model explains bg pixels too
+    terms = {"color": (L.color_l1 if p.no_ce else L.color_bce)(r.color[lit], rgb[lit])}
     if data.mask is not None and p.w_mask > 0:
         terms["mask"] = (L.mask_l1 if p.no_ce else L.mask_bce)(r.opacity, data.mask[idx].to(dev))
     if p.w_eikonal > 0 and not p.no_eikonal:

@@ -130,6 +130,7 @@ class _Plane(torch.nn.Module):
         super().__init__()
         self.v = torch.nn.Parameter(torch.tensor(math.log(inv_s) / 10))
         self.bg_color = torch.nn.Parameter(torch.zeros(3))
+        self.background = None     # the constant colour beyond the sphere
 
     def inv_s(self):
         return torch.exp(self.v * 10)

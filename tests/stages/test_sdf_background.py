@@ -1,0 +1,127 @@
+"""sdf background model: the inverted-sphere map and samples (exact answers), the compositing rule,
+the auto choice from the masks, that the NeRF learns what a constant colour cannot, and a fit with it."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+
+from stages.common.io import read_index, write_json
+from stages.sdf import Params, choose_background, fit_sdf
+from stages.sdf.background import (BackgroundNeRF, inverted_sphere, render_background, sample_inverse,
+                                   start_distance)
+from stages.sdf.model import SDFNetwork
+from stages.sdf.rays import build_pools, load_inputs, near_far_sphere
+from stages.sdf.render import render_rays
+
+from .test_sdf import QUICK, make_sphere_scene
+
+
+def _rays(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    o = torch.nn.functional.normalize(torch.randn(n, 3, generator=gen), dim=-1) * 2.5
+    d = torch.nn.functional.normalize(-o + 1.5 * torch.randn(n, 3, generator=gen), dim=-1)
+    return o, d
+
+
+def test_inverted_sphere_maps_the_outside_into_the_unit_ball():
+    x = torch.tensor([[2.0, 0, 0], [0, -10.0, 0], [0.3, 0.4, 0.0]])
+    y = inverted_sphere(x)
+    assert torch.allclose(y[0], torch.tensor([1.0, 0, 0, 0.5]))
+    assert torch.allclose(y[1], torch.tensor([0, -1.0, 0, 0.1]))
+    assert torch.allclose(y[2], torch.tensor([0.3, 0.4, 0.0, 1.0]))    # inside: clamped to |x| = 1
+
+
+def test_background_samples_run_outward_evenly_in_inverse_distance():
+    gen = torch.Generator().manual_seed(0)
+    o, d = _rays(256, gen)
+    near, far, hit = near_far_sphere(o, d, 1.0)
+    assert hit.any() and (~hit).any()
+    t0 = start_distance(o, d, far, hit)
+    t = sample_inverse(t0, o, d, 8, None, deterministic=True)
+    r = (o[:, None] + d[:, None] * t[..., None]).norm(dim=-1)
+    assert bool((t >= t0[:, None] - 1e-5).all())
+    assert bool((r >= 1.0 - 1e-4).all()) and bool((r[:, 1:] > r[:, :-1]).all())
+    inv = 1.0 / r
+    step = inv[:, :-1] - inv[:, 1:]
+    assert torch.allclose(step, step[:, :1].expand_as(step), atol=1e-3)     # even in 1/|x|
+    r0 = (o + d * t0[:, None]).norm(dim=-1).clamp_min(1.0)
+    assert torch.allclose(inv[:, 0], (1 - 0.5 / 8) / r0, atol=1e-4)       # cell centres from 1/r0 to 0
+
+
+class _Opaque(torch.nn.Module):
+    """A background of colour c, opaque from the first sample on."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = torch.tensor(c)
+
+    def forward(self, x, d):
+        return torch.full((x.shape[0],), 1e4), self.c.expand(x.shape[0], 3)
+
+
+def test_composite_is_the_background_where_the_sdf_is_empty():
+    gen = torch.Generator().manual_seed(1)
+    o, d = _rays(64, gen)
+    _, far, hit = near_far_sphere(o, d, 1.0)
+    col = render_background(_Opaque([0.2, 0.4, 0.6]), o, d, start_distance(o, d, far, hit), 4,
+                            torch.tensor([1.0, 0.0, 0.0]), None, True)
+    assert torch.allclose(col, torch.tensor([0.2, 0.4, 0.6]).expand(64, 3), atol=1e-5)
+    # through the network: far from the surface the SDF is transparent, so the colour is the background's
+    p = Params(**{**QUICK, "background": "nerf", "no_wavelet": True})
+    torch.manual_seed(0)
+    net = SDFNetwork(p, 4)
+    net.background = _Opaque([0.2, 0.4, 0.6])
+    miss = ~hit
+    r = render_rays(net, net.fused_planes(), o[miss], d[miss], p, None, deterministic=True, need_graph=False)
+    assert torch.allclose(r.color, torch.tensor([0.2, 0.4, 0.6]).expand(int(miss.sum()), 3), atol=1e-5)
+
+
+def test_background_nerf_learns_a_view_dependent_backdrop_a_constant_cannot():
+    """A sky-like backdrop (colour from the direction): the NeRF gets well below the best constant."""
+    gen = torch.Generator().manual_seed(2)
+    torch.manual_seed(0)
+    bg = BackgroundNeRF(32, 2)
+    opt = torch.optim.Adam(bg.parameters(), lr=5e-3)
+    const = torch.tensor([0.5, 0.5, 0.5])
+    for _ in range(150):
+        o, d = _rays(256, gen)
+        _, far, hit = near_far_sphere(o, d, 1.0)
+        target = torch.stack([0.5 + 0.4 * d[:, 2], 0.5 + 0.3 * d[:, 0], 0.6 - 0.3 * d[:, 1]], -1)
+        col = render_background(bg, o, d, start_distance(o, d, far, hit), 8, const, gen, False)
+        loss = ((col - target) ** 2).mean()
+        opt.zero_grad(); loss.backward(); opt.step()
+    best_constant = float(((target - target.mean(0)) ** 2).mean())
+    assert float(loss.detach()) < 0.25 * best_constant, (float(loss.detach()), best_constant)
+
+
+def test_auto_background_follows_the_masks(tmp_path):
+    p = Params()
+    sc = make_sphere_scene(tmp_path / "scene", views=2, res=8)
+    assert choose_background(p, sc["masks"])[0].background == "constant"       # a mask_set that does not say
+    assert choose_background(p, None)[0].background == "nerf"                   # no masks at all
+    idx = read_index(sc["masks"])
+    for found, want in (("dark", "constant"), ("user", "constant"), ("sky", "nerf"), ("backdrop", "nerf"),
+                        ("none", "nerf")):
+        write_json(sc["masks"] / "index.json", {**idx, "background": found})
+        q, why = choose_background(p, sc["masks"])
+        assert q.background == want and found in why, (found, q.background, why)
+    assert choose_background(replace(p, background="constant"), None)[0].background == "constant"   # set wins
+
+
+def test_pools_keep_rays_that_pass_the_sphere_by_only_with_a_background_model(tmp_path):
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    data, _ = load_inputs(sc["images"], sc["cameras"], None, None, None, 0)
+    build_pools(data, 0.3)
+    n_hit = data.fg_pool.numel()
+    build_pools(data, 0.3, beyond=True)
+    assert data.fg_pool.numel() == data.view.numel() > n_hit
+
+
+def test_fit_with_the_background_nerf_runs_and_scores_the_whole_image(tmp_path):
+    sc = make_sphere_scene(tmp_path / "scene", views=8, res=24)
+    p = Params(**{**QUICK, "background": "nerf", "bg_hidden": 16, "bg_layers": 1, "bg_samples": 4})
+    idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"], masks=None,
+                  inpainted=None, out_model=tmp_path / "m", out_figures=tmp_path / "f", params=p, log=lambda s: None)
+    assert idx["config"]["params"]["background"] == "nerf" and idx["heldout"]["region"] == "image"
+    sd = torch.load(tmp_path / "m" / "model.pt", weights_only=False)["state_dict"]
+    assert any(k.startswith("background.") for k in sd)
