@@ -70,8 +70,8 @@ class Params:
     """SIFT DoG threshold; None: 0.002 for images of <= 640 px (more features), else COLMAP's 0.0067."""
     min_registered_fraction: float = 0.5
     """Fail when fewer than this share of the images register (>= 0.5: also when they split into two comparable models)."""
-    bounds_from: Literal["points", "cameras"] = "points"
-    """Bounding sphere from trimmed sparse points, or around the cameras' look-at point."""
+    bounds_from: Literal["auto", "points", "cameras"] = "auto"
+    """Bounding sphere: auto (the points' sphere, or the object the photos frame where the points hold the room), trimmed sparse points, or around the cameras' look-at point."""
     bounds_margin: float = 1.25
     """Bounding radius multiplier."""
     bounds_percentile: float = 2.0

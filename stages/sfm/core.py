@@ -35,7 +35,7 @@ class Outputs:
 
 @dataclass(frozen=True)
 class BoundsOptions:
-    method: str = "points"
+    method: str = "auto"
     margin: float = 1.25
     percentile: float = 2.0
     user: dict | None = None
@@ -203,5 +203,6 @@ def write_outputs(images: Path, index: ImageSet, posed: Posed, out: Outputs, bou
                             "track_length": posed.track.astype(np.int32)})
     write_json(Path(out.points) / "index.json", {"schema": "point_cloud", "file": "points.ply", "count": len(posed.points),
                                                  "frame": "world", "source": posed.stats.get("points_source", "sfm")})
-    write_figures(out.figures, cams, posed.points, posed.colors, b.center, b.radius, ids, posed.unregistered, posed.source)
+    write_figures(out.figures, cams, posed.points, posed.colors, b.center, b.radius, ids, posed.unregistered, posed.source,
+                  rgbs, b.method)
     return cam_idx

@@ -1,4 +1,5 @@
-"""Figures for the report: camera frustums with the sparse points, and the registered/failed list."""
+"""Figures for the report: camera frustums with the sparse points, the bounding sphere drawn over a few
+photos, and the registered/failed list."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -47,6 +48,50 @@ def frustum_figure(path: Path, cams: Sequence[Camera], points: np.ndarray, color
     plt.close(fig)
 
 
+def sphere_outline(cam: Camera, center: np.ndarray, radius: float, n: int = 180) -> np.ndarray | None:
+    """Pixels [n, 2] of the sphere's outline in ``cam`` (its tangent circle seen from the camera), or None
+    when the camera is inside the sphere or the outline is not all in front of it."""
+    C = cam.center
+    axis = np.asarray(center, np.float64) - C
+    d = float(np.linalg.norm(axis))
+    if d <= radius:
+        return None
+    axis /= d
+    q = 1.0 - (radius / d) ** 2
+    mid, rho = C + axis * d * q, radius * np.sqrt(q)         # the circle of tangent points
+    a = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(axis, a)
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    X = mid + rho * (np.cos(th)[:, None] * a + np.sin(th)[:, None] * b)
+    x = X @ cam.cam_from_world[:3, :3].T + cam.cam_from_world[:3, 3]
+    if np.any(x[:, 2] <= 1e-9):
+        return None
+    uv = x @ cam.K.T
+    return uv[:, :2] / uv[:, 2:]
+
+
+def bounds_figure(path: Path, rgbs: Sequence[np.ndarray], cams: Sequence[Camera], center: np.ndarray,
+                  radius: float, views: int = 4, tile: int = 320) -> int:
+    """The bounding sphere's outline (blue) over ``views`` photos spread over the capture, side by side;
+    returns the number of views drawn."""
+    import cv2
+    pick = sorted(set(np.linspace(0, len(cams) - 1, min(views, len(cams))).round().astype(int).tolist()))
+    tiles = []
+    for i in pick:
+        im = np.ascontiguousarray(rgbs[i][..., :3]).copy()
+        s = tile / max(im.shape[:2])
+        im = cv2.resize(im, (max(1, round(im.shape[1] * s)), max(1, round(im.shape[0] * s))), interpolation=cv2.INTER_AREA)
+        uv = sphere_outline(cams[i], center, radius)
+        if uv is not None:
+            cv2.polylines(im, [np.round(uv * s * 4).astype(np.int32)], True, (40, 110, 255), 2, cv2.LINE_AA, shift=2)
+        cv2.putText(im, cams[i].id, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(np.pad(im, ((0, tile - im.shape[0]), (0, tile - im.shape[1] + 4), (0, 0))))
+    if tiles:
+        cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
+    return len(tiles)
+
+
 def registration_figure(path: Path, registered: Sequence[str], unregistered: Sequence[str]) -> None:
     """A table-like image: registered ids in green, failed ones in red."""
     import matplotlib
@@ -67,13 +112,18 @@ def registration_figure(path: Path, registered: Sequence[str], unregistered: Seq
 
 def write_figures(folder: Path, cams: Sequence[Camera], points: np.ndarray, colors: np.ndarray | None,
                   center: np.ndarray, radius: float, registered: Sequence[str], unregistered: Sequence[str],
-                  source: str) -> dict:
-    """Both figures plus the figures index; returns the index."""
+                  source: str, rgbs: Sequence[np.ndarray] = (), bounds_method: str = "") -> dict:
+    """The figures plus the figures index; returns the index."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     frustum_figure(folder / "cameras.png", cams, points, colors, center, radius)
     registration_figure(folder / "registration.png", registered, unregistered)
-    idx = {"schema": "figures", "figures": [
+    drawn = bounds_figure(folder / "bounds.png", rgbs, cams, center, radius) if len(rgbs) else 0
+    sphere = [{"file": "bounds.png", "title": "Bounding sphere over the photos",
+               "caption": f"The sphere the SDF and the mesh live in (r={radius:.3g}, {bounds_method or 'bounds'}), its "
+                          f"outline in blue over {drawn} photos: the object should sit inside every circle; if not, "
+                          "set bounds: {center: [x, y, z], radius: r} in scene.yaml."}] if drawn else []
+    idx = {"schema": "figures", "figures": sphere + [
         {"file": "cameras.png", "title": "Cameras and sparse points",
          "caption": f"{len(cams)} cameras ({source}), {len(points)} points; blue: the bounding sphere (unit sphere)."},
         {"file": "registration.png", "title": "Registered images",

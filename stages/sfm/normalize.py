@@ -9,6 +9,12 @@ take-back 100%). Centre = median of the kept points, radius = their largest dist
 ``margin`` (a 98th-percentile radius x 1.1 held only 79%).
 ``cameras``: the least-squares point closest to every optical axis, radius = ``margin`` x the largest
 distance of the trimmed points from it (or half the median camera distance without points).
+``auto``: the ``points`` sphere when it bounds an object the photos frame; when it holds the
+surroundings instead (a camera inside it, or a radius over ``HOLDS_ROOM`` x the framed radius: photos
+of a statue in a room, a fox on a shelf), the sphere of the object of interest: centred where the
+view axes converge (``look_at_point``), with the radius that the photos frame there (the median over
+views of the largest sphere about the centre that projects inside the image), shrunk to ``margin`` x
+the 95th-percentile distance of the sparse points within it where they lie closer.
 ``world_from_unit`` maps x_unit -> centre + radius * x_unit (no rotation).
 """
 from __future__ import annotations
@@ -25,7 +31,7 @@ from stages.common.cameras import Camera
 class Bounds:
     center: np.ndarray         # [3] world
     radius: float              # world units
-    method: str                # points | cameras | user | file
+    method: str                # points | object | cameras | user | file
     inside_share: float        # share of sparse points (all tracks) inside the sphere; nan without points
 
     @property
@@ -74,8 +80,43 @@ def _share_inside(points: np.ndarray, center: np.ndarray, radius: float) -> floa
     return float(np.mean(np.linalg.norm(points - center, axis=1) <= radius))
 
 
+HOLDS_ROOM = 1.5   # a points sphere this many times the framed radius holds the surroundings
+
+
+def framed_radius(cams: Sequence[Camera], center: np.ndarray) -> float:
+    """Median over views of the largest sphere about ``center`` [3] that projects inside the image:
+    distance x sin(angle from the centre's ray to the nearest image border); 0 where it is behind or outside."""
+    out = []
+    for c in cams:
+        x = c.cam_from_world[:3, :3] @ center + c.cam_from_world[:3, 3]
+        if x[2] <= 0:
+            out.append(0.0)
+            continue
+        u, v = (c.K @ (x / x[2]))[:2]
+        margin_px = min(u, c.width - u, v, c.height - v)
+        if margin_px <= 0:
+            out.append(0.0)
+            continue
+        f = 0.5 * (c.K[0, 0] + c.K[1, 1])
+        ang = np.arctan2(margin_px, f)   # small-angle-exact for a centred point, close elsewhere
+        out.append(float(np.linalg.norm(x)) * float(np.sin(ang)))
+    return float(np.median(out)) if out else 0.0
+
+
+def _object_of_interest(cams: Sequence[Camera], pts: np.ndarray, margin: float) -> tuple[np.ndarray, float]:
+    """Centre where the view axes converge, radius framed by the photos there (see the module docstring)."""
+    c = look_at_point(cams)
+    r = framed_radius(cams, c)
+    if r <= 0:
+        r = 0.5 * float(np.median([np.linalg.norm(cam.center - c) for cam in cams]))
+    near = pts[np.linalg.norm(pts - c, axis=1) < r] if len(pts) else pts
+    if len(near) >= 20:
+        r = min(r, margin * float(np.percentile(np.linalg.norm(near - c, axis=1), 95)))
+    return c, r
+
+
 def compute_bounds(cams: Sequence[Camera], points: np.ndarray | None, track: np.ndarray | None, *,
-                   method: str = "points", margin: float = 1.25, percentile: float = 2.0, min_track: int = 3,
+                   method: str = "auto", margin: float = 1.25, percentile: float = 2.0, min_track: int = 3,
                    user: dict | None = None, fixed: np.ndarray | None = None) -> Bounds:
     """Bounds of the scene (see the module docstring). ``user``: scene.yaml ``bounds: {center, radius}``
     (wins); ``fixed``: a similarity from the camera file (cameras.npz scale_mat), used when no user bounds."""
@@ -91,11 +132,18 @@ def compute_bounds(cams: Sequence[Camera], points: np.ndarray | None, track: np.
     good = pts[trk >= min_track]
     if len(good) < 20:
         good = pts  # too few multi-view points: use all of them
-    if method == "points" and len(good) >= 20:
+    if method in ("points", "auto") and len(good) >= 20:
         kept = _trimmed(good, percentile)
         c = np.median(kept, 0)
         r = float(np.linalg.norm(kept - c, axis=1).max()) * margin
-        return Bounds(c, r, "points", _share_inside(pts, c, r))
+        centres = np.array([cam.center for cam in cams])
+        framed = framed_radius(cams, c)   # 0: the centre is not inside the photos (no evidence either way)
+        holds = bool((np.linalg.norm(centres - c, axis=1) < r).any()) or (framed > 0 and r > HOLDS_ROOM * framed)
+        if method == "points" or not holds:
+            return Bounds(c, r, "points", _share_inside(pts, c, r))
+    if method == "auto" and len(cams) >= 2:
+        c, r = _object_of_interest(cams, good, margin)
+        return Bounds(c, r, "object", _share_inside(pts, c, r))
     c = look_at_point(cams)
     if len(good) >= 20:
         r = float(np.linalg.norm(_trimmed(good, percentile) - c, axis=1).max()) * margin

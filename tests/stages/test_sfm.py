@@ -256,3 +256,55 @@ def test_sequential_matching_and_global_mapper_fox_frames(tmp_path, shared_data)
            for k, a in enumerate(cams) for b in cams[k + 1:]]
     print(f"median relative rotation error {np.median(rel):.3f} deg")
     assert len(cams) >= 10 and np.median(rel) <= 0.5 and errs[1] <= 0.01 * errs[2]
+
+
+def _orbit(n: int = 12, dist: float = 2.8, res: int = 256) -> list[Camera]:
+    K = np.array([[1.15 * res, 0, res / 2], [0, 1.15 * res, res / 2], [0, 0, 1.0]])
+    out = []
+    for i in range(n):
+        a, el = 2 * np.pi * i / n, np.deg2rad(10 + 30 * (i % 3) / 2)
+        c = dist * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)])
+        out.append(Camera(f"v{i}", res, res, K, look_at(c, np.zeros(3))))
+    return out
+
+
+def test_framed_radius_and_outline_of_a_centred_sphere():
+    from stages.sfm.figures import sphere_outline
+    from stages.sfm.normalize import framed_radius
+    cams = _orbit(4, dist=3.0)
+    f, cx = cams[0].K[0, 0], cams[0].K[0, 2]
+    assert framed_radius(cams, np.zeros(3)) == pytest.approx(3.0 * np.sin(np.arctan2(cx, f)), rel=1e-6)
+    uv = sphere_outline(cams[0], np.zeros(3), 0.5)
+    rad = np.linalg.norm(uv - [cx, cams[0].K[1, 2]], axis=1)          # a circle about the principal point
+    np.testing.assert_allclose(rad, f * np.tan(np.arcsin(0.5 / 3.0)), rtol=1e-6)
+    assert sphere_outline(cams[0], cams[0].center, 0.5) is None         # the camera inside the sphere
+
+
+def test_auto_bounds_find_the_object_when_the_points_hold_the_room():
+    """An object (ball r = 1) on a table in a room (walls at 6): the points' sphere holds the room; auto
+    bounds centre on the object where the views converge, with the radius the photos frame."""
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(3000, 3))
+    obj = d / np.linalg.norm(d, axis=1, keepdims=True)
+    walls = rng.uniform(-6, 6, (4000, 3))
+    k = rng.integers(0, 3, len(walls))
+    walls[np.arange(len(walls)), k] = np.where(rng.random(len(walls)) < 0.5, -6.0, 6.0)
+    table = np.c_[rng.uniform(-2, 2, (2000, 2)), np.full(2000, -1.0)]
+    cams = _orbit()
+    room = np.concatenate([obj, walls, table])
+    b = compute_bounds(cams, room, None)
+    assert b.method == "object" and np.linalg.norm(b.center) < 0.05 and 1.0 < b.radius < 1.3, b.report()
+    assert compute_bounds(cams, room, None, method="points").radius > 5        # what the points alone give
+    alone = compute_bounds(cams, obj, None)                                    # masked-like: only the object
+    assert alone.method == "points" and alone.radius == compute_bounds(cams, obj, None, method="points").radius
+
+
+def test_bounds_figure_draws_the_outline(tmp_path):
+    import cv2
+    from stages.sfm.figures import bounds_figure
+    cams = _orbit(6)
+    rgbs = [np.full((256, 256, 3), 90, np.uint8) for _ in cams]
+    assert bounds_figure(tmp_path / "b.png", rgbs, cams, np.zeros(3), 1.0) == 4
+    im = cv2.imread(str(tmp_path / "b.png"))[..., ::-1]
+    blue = (im[..., 2] > 200) & (im[..., 0] < 100)
+    assert blue.sum() > 200 and im.shape[1] == 4 * 324
