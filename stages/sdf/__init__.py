@@ -14,7 +14,9 @@ Fitting (train.py): first a geometric warm start (warmstart.py): the SDF regress
 Open3D fuses from the confident depth maps, while the fine levels open coarse to fine; then NeuS
 volume rendering refines it (render.py: samples where an occupancy grid says the surface is, NeuS
 alpha with learnable s; colour BCE, mask BCE with a quarter of the rays from background pixels,
-depth, Eikonal, optional SparseNeuS patch NCC). Training state is explicit (train.TrainState) and
+depth, Eikonal, optional SparseNeuS patch NCC). Beyond the sphere, rays see one learned colour or,
+for photos whose scene goes on outside it, a NeRF on the inverted sphere (background.py;
+``background: auto`` picks it from what the masks stage found). Training state is explicit (train.TrainState) and
 checkpointed to ``ctx.checkpoint_dir``; a resumed run continues deterministically. Every
 ``holdout_every``-th view is held out of everything (photo, depth, wavelet features, TSDF) and
 rendered for PSNR figures.
