@@ -1,5 +1,5 @@
 """Cost of the sdf stage's background model: a rendering step with ``background: nerf`` against
-``constant``, same Params otherwise (the quick profile's sizes), ABBA-interleaved on this machine.
+``constant``, same Params otherwise (the quick profile's sizes), ABBA-interleaved, in CPU seconds.
 
     python -m bench.background_cost [--steps 20] [--repeat 2]
 
@@ -29,7 +29,8 @@ def _rays(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def step_seconds(p: Params, steps: int) -> float:
-    """Median wall seconds of one colour-batch step (forward, backward, Adam) under ``p``."""
+    """Median CPU seconds of one colour-batch step (forward, backward, Adam) under ``p``, one thread
+    (CPU time: the machine is shared, and wall time follows the load)."""
     torch.manual_seed(0)
     net = SDFNetwork(p, 4)
     opt = torch.optim.Adam(net.param_groups(p))
@@ -38,14 +39,14 @@ def step_seconds(p: Params, steps: int) -> float:
     for k in range(steps + 2):
         o, d = _rays(p.rays, gen)
         eik = torch.rand(p.eik_points, 3, generator=gen) * 2 - 1
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         r = render_rays(net, net.fused_planes(), o, d, p, gen, extra_points=eik)
         loss = r.color.mean() + 0.1 * ((r.eik_grad.norm(dim=-1) - 1) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         if k >= 2:                       # two warm-up steps
-            times.append(time.perf_counter() - t0)
+            times.append(time.process_time() - t0)
     return sorted(times)[len(times) // 2]
 
 
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
         for name, p in (("constant", const), ("nerf", nerf), ("nerf", nerf), ("constant", const)):
             t[name].append(step_seconds(p, a.steps))
     med = {k: sorted(v)[len(v) // 2] for k, v in t.items()}
-    out = {"step_seconds": med, "ratio_nerf_vs_constant": round(med["nerf"] / med["constant"], 3),
+    out = {"step_cpu_seconds": med, "ratio_nerf_vs_constant": round(med["nerf"] / med["constant"], 3),
            "rays": base.rays, "bg_samples": base.bg_samples, "runs": t}
     print(json.dumps(out))
     return out
