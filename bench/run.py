@@ -53,10 +53,8 @@ class Ctx:
     def scene_run(self, name: str, bench: bool = False):
         from runner.engine import SceneRun
         if bench:
-            return SceneRun(self.repo, name, runs_root=self.bench_runs, scenes_root=self.bench_scenes,
-                            echo=lambda *a, **k: None)
-        return SceneRun(self.repo, name, runs_root=self.runs_root, scenes_root=self.scenes_root,
-                        echo=lambda *a, **k: None)
+            return SceneRun(self.repo, name, runs_root=self.bench_runs, scenes_root=self.bench_scenes)
+        return SceneRun(self.repo, name, runs_root=self.runs_root, scenes_root=self.scenes_root)
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -72,7 +70,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     adopt the base's published stages that ``params`` leave untouched (none with ``cfg_over``).
     Returns what was copied and whether the runner sees the copies as cached."""
     from runner.api import adopt_stage, unaffected_stages
-    from runner.scene import load_scene
+    from runner.spec import load_scene
     base_sr = ctx.scene_run(base, bench=base_bench)
     bscene = base_sr.scene
     cfg = {k: v for k, v in bscene.config.items()}
@@ -122,7 +120,7 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
     from runner.api import upstream_stages
     from runner.cli import run_scene_local
     from runner.errors import RunError
-    from runner.lock import SceneLock
+    from runner.files import SceneLock
     sr = ctx.scene_run(name, bench=bench)
     if isinstance(until, str):
         until = [until]
@@ -147,12 +145,12 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
             ctx.echo(f"waiting: {e}")
             time.sleep(15)
     try:
-        summ = run_scene_local(sr, stages, set())
+        results = run_scene_local(sr, stages, set())
     finally:
         lock.release()
     wall = time.monotonic() - t0
-    return {"states": {r.stage: r.state for r in summ.results}, "wall_s": round(wall, 2),
-            "failed": {r.stage: r.message for r in summ.failed}}
+    return {"states": {r.stage: r.state for r in results}, "wall_s": round(wall, 2),
+            "failed": {r.stage: r.message for r in results if r.state == "failed"}}
 
 
 def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:

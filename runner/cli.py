@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from .engine import DONE, KeyParts, RunSummary, SceneRun
+from .engine import DONE, SceneRun, StageResult
 from .errors import RunError, SpecError
-from .lock import SceneLock
+from .files import SceneLock
 from .params import did_you_mean, field_docs
 from .spec import load_params_class, load_pipeline, module_available
 
@@ -23,25 +23,71 @@ def _scene_run(name: str, profile: str | None = None) -> SceneRun:
     return SceneRun(REPO, name, profile=profile, scenes_root=SCENES)
 
 
-def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> RunSummary:
+def outcome(res: StageResult) -> str:
+    """How a stage's console line ends."""
+    done = {"ran": f"ran in {res.duration_s:.1f} s", "cached": "cached", "failed": "FAILED"}
+    return done.get(res.state) or "skipped, " + res.message
+
+
+def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[StageResult]:
     """Run the stages in order; a stage whose required upstream did not complete is skipped, and the
     first failure stops the scene. Prints one line per stage (two when it runs)."""
-    summary, incomplete = RunSummary(), set()
+    results, incomplete = [], set()
     for i, s in enumerate(stages, 1):
         tag = f"[{i}/{len(stages)}] {sr.scene.name}/{s}"
-        res = sr.blocked(s, incomplete) or sr.plan_stage(s, force=s in force)
-        if isinstance(res, KeyParts):
-            print(f"{tag}: running (log: {os.path.relpath(sr.folder.scratch(s) / 'log.txt')})", flush=True)
-            res = sr.execute(s, res)
-        summary.results.append(res)
-        sr.this_run[s] = res.state
+        log = os.path.relpath(sr.folder.scratch(s) / "log.txt")
+        res = sr.run_stage(s, s in force, incomplete, lambda: print(f"{tag}: running (log: {log})", flush=True))
+        results.append(res)
         if res.state not in DONE:
             incomplete.add(s)
-        done = {"ran": f"ran in {res.duration_s:.1f} s", "cached": "cached", "failed": "FAILED"}
-        print(f"{tag}: {done.get(res.state) or 'skipped, ' + res.message}", flush=True)
+        print(f"{tag}: {outcome(res)}", flush=True)
         if res.state == "failed":
             break
-    return summary
+    return results
+
+
+def _dask_task(repo: str, name: str, profile: str | None, stage: str, force: bool, runs_root: str,
+               scenes_root: str | None, *upstream: StageResult) -> StageResult:
+    sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root),
+                  scenes_root=Path(scenes_root) if scenes_root else None)
+    return sr.run_stage(stage, force, {u.stage for u in upstream if u.state not in DONE})
+
+
+def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: str | None) -> list[list[StageResult]]:
+    """Each stage a Dask task, so scenes and independent stages run in parallel: on a LocalCluster
+    (127.0.0.1, no dashboard) or, with DASK_SCHEDULER_ADDRESS, on an existing cluster (e.g.
+    dask-jobqueue workers on SLURM; runs/ must be on storage they all see). Stage ``resources``
+    (``gpu: 1``) become Dask worker resources where the workers advertise them. The driver holds
+    the scene locks; workers publish atomically."""
+    from dask.distributed import Client, LocalCluster
+    addr = os.environ.get("DASK_SCHEDULER_ADDRESS")
+    cluster = None if addr else LocalCluster(n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1,
+                                             processes=True, host="127.0.0.1", dashboard_address=None)
+    client = Client(addr or cluster)
+    try:
+        have = set().union(*((w.get("resources") or {}) for w in client.scheduler_info().get("workers", {}).values()))
+        futures = []
+        for sr, stages in runs:
+            futs: dict = {}
+            for s in stages:
+                spec = sr.pipe.stages[s]
+                deps = [futs[r.stage] for r in spec.inputs.values() if r.stage in futs]
+                res = {k: float(v) for k, v in spec.resources.items() if k in have and k != "cpus"}
+                futs[s] = client.submit(_dask_task, str(REPO), sr.scene.name, profile, s, s in force, str(sr.runs.parent),
+                                        sr.scenes_root and str(sr.scenes_root), *deps, resources=res or None,
+                                        key=f"{sr.scene.name}-{s}-{os.getpid()}", pure=False)
+            futures.append((sr, stages, futs))
+        out = []
+        for sr, stages, futs in futures:
+            out.append([])
+            for i, s in enumerate(stages, 1):
+                out[-1].append(r := futs[s].result())
+                print(f"[{i}/{len(stages)}] {sr.scene.name}/{s}: {outcome(r)}", flush=True)
+        return out
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def _selected(sr: SceneRun, args) -> list[str]:
@@ -72,20 +118,19 @@ def cmd_run(args) -> int:
         for sr, _ in runs:
             locks.enter_context(SceneLock(sr.runs / ".lock", sr.scene.name))
         if args.executor == "dask":
-            from .dask_exec import run_dask
-            summaries = run_dask(REPO, runs, force, args.profile)
+            summaries = run_dask(runs, force, args.profile)
         else:
             summaries = [run_scene_local(sr, st, force) for sr, st in runs]
     rc = 0
-    for (sr, _), summ in zip(runs, summaries):
-        for f in summ.failed:
+    for (sr, _), results in zip(runs, summaries):
+        for f in (r for r in results if r.state == "failed"):
             log = os.path.relpath(sr.stage_dir(f.stage) / "log.txt")
             print(f"error: stage {f.stage} failed: {f.message} (log: {log})", file=sys.stderr)
             profile = f" --profile {args.profile}" if args.profile else ""
             print(f"  upstream stays cached; after fixing, resume with: python -m runner run {sr.scene.name}{profile}"
                   f"   (or: make scene NAME={sr.scene.name})", file=sys.stderr)
             rc = 1
-        n = {k: sum(r.state == k for r in summ.results) for k in ("ran", "cached", "failed")}
+        n = {k: sum(r.state == k for r in results) for k in ("ran", "cached", "failed")}
         print(f"{sr.scene.name}: {n['ran']} stage(s) ran, {n['cached']} cached, {n['failed']} failed "
               f"in {time.monotonic() - t0:.1f} s; outputs in {os.path.relpath(sr.runs)}/")
     return rc

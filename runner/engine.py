@@ -1,26 +1,21 @@
-"""One scene under one pipeline: which stages to run, their states, and running them.
-
-The parts, one job each: ``CacheKeys`` (keys.py: params, digests, keys, why a key changed),
-``Executor`` (execute.py: a stage in a subprocess, validation) and ``RunsFolder`` (execute.py: the
-runs folder, receipts, publish by rename). ``SceneRun`` plans with them.
+"""One scene under one pipeline: which stages to run, their states, and running them. ``SceneRun``
+plans; its parts do the rest: ``CacheKeys`` (keys.py: params, digests, why a key changed),
+``Executor`` (a stage in a subprocess) and ``RunsFolder`` (receipts, publish by rename; execute.py).
 """
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from .errors import SpecError
 from .execute import Executor, RunsFolder, StageResult
 from .keys import CacheKeys, KeyParts
 from .params import did_you_mean
-from .scene import Scene, load_scene
-from .spec import SOURCE_STAGE, Pipeline, load_pipeline, module_available
+from .spec import SOURCE_STAGE, Pipeline, Scene, load_pipeline, load_scene, module_available
 
 DONE = ("ran", "cached")   # the results a downstream stage may build on
-
-__all__ = ["SceneRun", "StageResult", "StatusRow", "RunSummary", "KeyParts"]
 
 
 @dataclass
@@ -41,18 +36,9 @@ class StatusRow:
         return asdict(self)
 
 
-@dataclass
-class RunSummary:
-    results: list[StageResult] = field(default_factory=list)
-
-    @property
-    def failed(self) -> list[StageResult]:
-        return [r for r in self.results if r.state == "failed"]
-
-
 class SceneRun:
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
-                 scenes_root: Path | None = None, echo=print):
+                 scenes_root: Path | None = None):
         self.repo = Path(repo).resolve()
         self.scenes_root = scenes_root
         self.scene: Scene = load_scene(self.repo, name, scenes_root)
@@ -63,7 +49,6 @@ class SceneRun:
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
         root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
         self.runs = Path(root) / name
-        self.echo = echo
         self.folder = RunsFolder(self.runs, name)
         self.keys = CacheKeys(self.repo, self.scene, self.pipe, self.profile, self.folder)
         self.executor = Executor(self.repo, self.scene, self.pipe, self.profile, self.folder)
@@ -125,30 +110,25 @@ class SceneRun:
             return "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"
         return self.outputs_intact(stage, rec)[1]
 
-    def blocked(self, stage: str, incomplete: set[str]) -> StageResult | None:
-        """A skip when a required input comes from a stage in ``incomplete`` (not ran or cached now)."""
-        needs = [r.stage for r in self.pipe.stages[stage].inputs.values() if r.stage in incomplete and not r.optional]
-        return StageResult(stage, "skipped", f"needs {needs[0]}, which did not complete") if needs else None
-
-    def plan_stage(self, stage: str, force: bool = False) -> StageResult | KeyParts:
-        """What running ``stage`` means now: a StageResult when nothing has to run (cached, skipped,
-        not implemented), else the KeyParts to execute."""
-        if not self.available(stage):
-            return StageResult(stage, "not_implemented", f"not implemented yet (no module {self.pipe.stages[stage].target})")
-        kp, problem = self.key_parts(stage)
-        if kp is None:
-            return StageResult(stage, "skipped", problem)
-        rec = self.receipt(stage)
-        if rec and not force and not self.why_stale(stage, kp, rec):
-            return StageResult(stage, "cached", "", rec.get("duration_s", 0.0))
-        return kp
-
-    def execute(self, stage: str, kp: KeyParts) -> StageResult:
-        receipts = {s: {**r, "state": "done", "cache_hit": self.this_run.get(s) == "cached"}
-                    for s in self.pipe.order if (r := self.receipt(s))}
-        return self.executor.execute(stage, kp, receipts)
-
-    def run_stage(self, stage: str, force: bool = False) -> StageResult:
-        """Run one stage if stale (or forced); returns what happened."""
-        plan = self.plan_stage(stage, force)
-        return plan if isinstance(plan, StageResult) else self.execute(stage, plan)
+    def run_stage(self, stage: str, force: bool = False, incomplete: set[str] = frozenset(),
+                  on_start: Callable[[], None] = lambda: None) -> StageResult:
+        """Run ``stage`` if stale (or forced), calling ``on_start`` first. Skipped when a required
+        input comes from a stage in ``incomplete`` (one that did not run or come from the cache now)."""
+        spec, rec = self.pipe.stages[stage], self.receipt(stage)
+        needs = [r.stage for r in spec.inputs.values() if r.stage in incomplete and not r.optional]
+        kp, problem = (None, "") if needs or not self.available(stage) else self.key_parts(stage)
+        if needs:
+            res = StageResult(stage, "skipped", f"needs {needs[0]}, which did not complete")
+        elif not self.available(stage):
+            res = StageResult(stage, "not_implemented", f"not implemented yet (no module {spec.target})")
+        elif kp is None:
+            res = StageResult(stage, "skipped", problem)
+        elif rec and not force and not self.why_stale(stage, kp, rec):
+            res = StageResult(stage, "cached", "", rec.get("duration_s", 0.0))
+        else:
+            on_start()
+            receipts = {s: {**r, "state": "done", "cache_hit": self.this_run.get(s) == "cached"}
+                        for s in self.pipe.order if (r := self.receipt(s))}
+            res = self.executor.execute(stage, kp, receipts)
+        self.this_run[stage] = res.state
+        return res

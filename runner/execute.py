@@ -26,8 +26,7 @@ from data_schemas.payload import ArtifactError, check_artifact
 
 from . import __version__
 from .files import fingerprint, folder_digest, fsync_dir, read_json, write_json
-from .scene import Scene
-from .spec import SOURCE_STAGE, Pipeline
+from .spec import SOURCE_STAGE, Pipeline, Scene
 from .worker import Job
 
 if TYPE_CHECKING:

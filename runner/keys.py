@@ -16,9 +16,7 @@ from .errors import SpecError
 from .files import canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
 from .execute import RunsFolder
 from .params import ParamError, build, check_overrides, defaults
-from .scene import Scene
-from .spec import SOURCE_STAGE, Pipeline, code_files, load_params_class, module_available
-from .yamlio import line_of
+from .spec import SOURCE_STAGE, Pipeline, Scene, code_files, line_of, load_params_class, module_available
 
 
 @dataclass

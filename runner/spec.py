@@ -1,5 +1,6 @@
-"""The pipeline DAG: load pipeline.yaml (+ stages added in scene.yaml) and validate it before anything
-runs. Every error names ``file:LINE`` and the fix."""
+"""What a user writes, validated before anything runs: pipeline.yaml (the DAG), scene.yaml and the
+built-in scenes (runner/builtin_scenes.yaml). YAML is loaded safely with the line of every key, so
+every error names ``file:LINE`` and the fix."""
 from __future__ import annotations
 
 import ast
@@ -12,13 +13,133 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+
+from .context import within
 from .errors import SpecError
 from .params import did_you_mean
-from .scene import Scene
-from .yamlio import Lines, line_of, load_yaml
+
+Lines = dict[tuple, int]
+_PLAIN_TAGS = {"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq", "tag:yaml.org,2002:omap"}
+
+
+def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
+    """Parse ``path`` with the safe constructor only. Returns (data, lines) where ``lines`` maps a
+    key path tuple (e.g. ("stages", "depth", "inputs")) to its 1-based line. Python-object tags,
+    merge keys, duplicate keys and non-string keys are refused with ``label:LINE``."""
+    label = label or Path(path).name
+    loader = yaml.SafeLoader(Path(path).read_text())
+    lines: Lines = {}
+
+    def refuse(n: yaml.Node, what: str) -> SpecError:
+        return SpecError(f"{label}:{n.start_mark.line + 1}: {what}")
+
+    def scalar(n: yaml.Node) -> Any:
+        if not isinstance(n, yaml.ScalarNode):
+            raise refuse(n, "a key must be a plain scalar")
+        try:
+            return loader.construct_object(n, deep=True)
+        except yaml.constructor.ConstructorError:
+            raise refuse(n, f"YAML tag {n.tag!r} is not allowed (only plain safe YAML; remove the tag)") from None
+
+    def conv(n: yaml.Node, p: tuple) -> Any:
+        lines.setdefault(p, n.start_mark.line + 1)
+        if isinstance(n, yaml.ScalarNode):
+            return scalar(n)
+        if n.tag not in _PLAIN_TAGS:
+            raise refuse(n, f"YAML tag {n.tag!r} is not allowed (only plain safe YAML; remove the tag)")
+        if isinstance(n, yaml.SequenceNode):
+            return [conv(v, p + (i,)) for i, v in enumerate(n.value)]
+        out: dict = {}
+        for k, v in n.value:
+            if k.tag == "tag:yaml.org,2002:merge":
+                raise refuse(k, "YAML merge keys (<<) are not supported; write the keys out")
+            key = scalar(k)
+            if not isinstance(key, str):
+                raise refuse(k, f"key {key!r} must be a string")
+            if key in out:
+                raise refuse(k, f"duplicate key {key!r}; keep one")
+            lines[p + (key,)] = k.start_mark.line + 1
+            out[key] = conv(v, p + (key,))
+        return out
+
+    try:
+        node = loader.get_single_node()
+        return (None if node is None else conv(node, ())), lines
+    except yaml.YAMLError as e:   # a syntax error (tags and keys are refused above, with their line)
+        mark = getattr(e, "problem_mark", None)
+        raise SpecError(f"{label}:{mark.line + 1 if mark else '?'}: invalid YAML: {getattr(e, 'problem', e)}; "
+                        "fix the syntax") from None
+    finally:
+        loader.dispose()
+
+
+def line_of(lines: Lines, path: tuple) -> int | str:
+    """Line of the deepest known prefix of ``path`` (or '?')."""
+    p = tuple(path)
+    while p and p not in lines:
+        p = p[:-1]
+    return lines.get(p, "?")
+
+
+SCENE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+BUILTINS = "runner/builtin_scenes.yaml"
+SCENE_KEYS = {
+    "source", "poses", "cameras", "masks", "gt_mesh", "gt_cameras", "profile", "params", "stages",
+    "bounds", "intrinsics", "camera_model", "gt_depth", "dtu_crop", "description",
+    # synthetic scenes (the built-in renderer: a built-in object, or your own mesh file)
+    "object", "mesh", "up", "elevation", "views", "resolution", "seed", "distractors", "background",
+}
+PATH_KEYS = ("cameras", "masks", "gt_mesh", "gt_cameras", "gt_depth", "mesh")
+
+
+@dataclass
+class Scene:
+    name: str
+    dir: Path
+    config: dict[str, Any]
+    lines: Lines = field(default_factory=dict)
+    label: str = "scene.yaml"       # the file the config comes from, as errors name it
+
+
+def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
+    """Resolve a scene by name and validate its scene.yaml keys and paths."""
+    if not isinstance(name, str) or not SCENE_NAME_RE.match(name):
+        raise SpecError(f"scene name {name!r}: use letters, digits, '-' and '_' only (no '/', '..' or spaces)")
+    root = scenes_root or repo / "scenes"
+    sdir, label = root / name, f"scenes/{name}/scene.yaml"
+    if (sdir / "scene.yaml").is_file():
+        data, lines = load_yaml(sdir / "scene.yaml", label)
+    else:
+        builtins, blines = load_yaml(repo / BUILTINS, BUILTINS) if (repo / BUILTINS).is_file() else ({}, {})
+        builtins = builtins or {}
+        if name in builtins:
+            data, label = builtins[name], BUILTINS
+            lines = {k[1:]: v for k, v in blines.items() if k[:1] == (name,)}
+        elif (sdir / "images").is_dir():
+            data, lines = {}, {}
+        else:
+            known = sorted(list(builtins) + [p.name for p in root.glob("*") if p.is_dir()]) if root.is_dir() else sorted(builtins)
+            raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
+                            f"built-in scene of that name{did_you_mean(name, known)}; put photos in scenes/{name}/images/")
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise SpecError(f"{label}:1: a scene.yaml must be a mapping of keys (source, poses, params, ...)")
+    for k in data:
+        if k not in SCENE_KEYS:
+            raise SpecError(f"{label}:{line_of(lines, (k,))}: unknown key {k!r}{did_you_mean(k, SCENE_KEYS)}")
+    for k in PATH_KEYS:
+        rel = data.get(k)
+        if rel is not None and (not isinstance(rel, str) or Path(rel).is_absolute() or within(sdir, rel) is None):
+            raise SpecError(f"{label}:{line_of(lines, (k,))}: {k}: {rel!r} points outside the scene folder; "
+                            f"use a path relative to scenes/{name}/ that stays inside it")
+    if "params" in data and not isinstance(data["params"], dict):
+        raise SpecError(f"{label}:{line_of(lines, ('params',))}: params must map stage -> {{param: value}}")
+    return Scene(name, sdir, data, lines, label)
+
 
 TOP_KEYS = {"version", "default_profile", "stages", "profiles"}
-NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+STAGE_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 SOURCE_STAGE = "scene"          # pseudo-stage: the scene folder, whose one output is scene.dir
 STAGE_KEYS = {  # key: (type, what a value must be)
     "run": (str, "a module path or ./file.py"),
@@ -141,7 +262,7 @@ def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, roo
     """One stage entry of ``label``; ``root`` is the folder a ``run: file.py`` is relative to."""
     def at(*keys) -> str:
         return f"{label}:{line_of(lines, base + keys)}"
-    if not NAME_RE.match(name):
+    if not STAGE_NAME_RE.match(name):
         raise SpecError(f"{at()}: stage name {name!r} must be letters, digits and _")
     if not isinstance(raw, dict):
         raise SpecError(f"{at()}: stage {name!r} must be a mapping with run/inputs/outputs")

@@ -210,7 +210,7 @@ def test_rendered_scene_is_built_with_its_data_and_exact_cameras(tmp_path):
     import numpy as np
 
     from bench.run import Ctx, prepare_scene
-    from runner.scene import load_scene
+    from runner.spec import load_scene
     from stages.common.camera_formats import read_transforms_json
     from stages.common.io import write_ply
     from stages.ingest import synthetic_cameras

@@ -83,16 +83,15 @@ def make_repo(tmp: Path, pipeline: str = PIPELINE, scene_yaml: str = "") -> Path
 
 def scene_run(tmp: Path, name: str = "s1", profile: str | None = None):
     from runner.engine import SceneRun
-    return SceneRun(tmp / "repo", name, profile=profile, runs_root=tmp / "runs", scenes_root=tmp / "scenes",
-                    echo=lambda *a, **k: None)
+    return SceneRun(tmp / "repo", name, profile=profile, runs_root=tmp / "runs", scenes_root=tmp / "scenes")
 
 
 def run_all(tmp: Path, force=(), name: str = "s1", profile: str | None = None):
     from runner.cli import run_scene_local
     sr = scene_run(tmp, name, profile)
     sr.validate()
-    summ = run_scene_local(sr, sr.select(), set(force))
-    return {r.stage: r.state for r in summ.results}, summ
+    results = run_scene_local(sr, sr.select(), set(force))
+    return {r.stage: r.state for r in results}, results
 
 
 def cli_env(tmp: Path) -> dict:
