@@ -150,10 +150,15 @@ def cmd_status(args) -> int:
     return 0
 
 
-def cmd_explain(args) -> int:
+def _scene_stage(args) -> tuple[SceneRun, str]:
     sr, s = _scene_run(args.name, args.profile), args.stage
     if s not in sr.pipe.stages:
         raise SpecError(f"unknown stage {s!r}{did_you_mean(s, sr.pipe.stages)}")
+    return sr, s
+
+
+def cmd_explain(args) -> int:
+    sr, s = _scene_stage(args)
     rec, (kp, problem) = sr.receipt(s), (sr.key_parts(s) if sr.available(s) else (None, ""))
     if not sr.available(s):
         print(f"{s}: not implemented yet (no module {sr.pipe.stages[s].target})")
@@ -182,10 +187,11 @@ def cmd_list(args) -> int:
 
 
 def cmd_params(args) -> int:
-    sr = _scene_run(args.name, args.profile)
-    cls = load_params_class(sr.pipe.stages[args.stage])
+    sr, s = _scene_stage(args)
+    params = sr.params(s)   # checked first: a stage that does not import is named by file:line
+    cls = load_params_class(sr.pipe.stages[s])
     docs = field_docs(cls) if cls else {}
-    for k, v in sr.params(args.stage).items():
+    for k, v in params.items():
         print(f"{k} = {json.dumps(v)}    # {docs.get(k, '')}")
     return 0
 

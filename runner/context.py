@@ -68,9 +68,7 @@ class SceneInfo:
 
 class StageContext:
     """What ``run(ctx, params)`` receives. Built by the runner (or by tests via ``for_test``).
-
-    ``console`` is the terminal (the runner's stderr); the worker points the process's own stdout
-    and stderr at the stage's log.txt, so library output never reaches the console."""
+    ``console`` is the terminal (the runner's stderr); the process's own stdout and stderr go to log.txt."""
 
     def __init__(self, stage: str, scene: SceneInfo, inputs: Mapping[str, Path | None],
                  outputs: Mapping[str, Path], checkpoint_dir: Path, device: str = "cpu",

@@ -1,5 +1,9 @@
-"""Run one stage and publish it: a worker subprocess in the scratch folder, validation of what it
-wrote, then the receipt and the rename into place (or the failure marker). The runs folder:
+"""One stage run, both sides of the process boundary. The runner (``Executor``) starts ``python -m
+runner.execute JOB.json`` in the scratch folder, checks what the stage wrote, then publishes the
+receipt and renames the folder into place (or leaves a failure marker). The child (``main``) sends
+its fds 1 and 2 (glog, prints, warnings, every logger) to the stage's log.txt, calls ``run(ctx,
+params)`` or the command and writes ``_result.json``: ``ok`` and, on failure, a one-line ``cause``.
+The runs folder:
 
     runs/NAME/<stage>/<output>/...    published outputs (one folder per declared output)
     runs/NAME/<stage>/_stage.json     receipt: key, code/params/input digests, output digests, timings
@@ -11,6 +15,8 @@ wrote, then the receipt and the rename into place (or the failure marker). The r
 from __future__ import annotations
 
 import contextlib
+import json
+import logging
 import os
 import platform
 import shutil
@@ -18,16 +24,17 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+import traceback
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-from data_schemas.payload import ArtifactError, check_artifact
+from types import MappingProxyType
+from typing import IO, TYPE_CHECKING, Any
 
 from . import __version__
+from .context import SceneInfo, StageContext, StageInputError, pick_device
 from .files import fingerprint, folder_digest, fsync_dir, read_json, write_json
-from .spec import SOURCE_STAGE, Pipeline, Scene
-from .worker import Job
+from .params import build
+from .spec import SOURCE_STAGE, Pipeline, Scene, import_stage
 
 if TYPE_CHECKING:
     from .keys import KeyParts
@@ -45,6 +52,34 @@ class StageResult:
     state: str            # ran | cached | failed | skipped | not_implemented
     message: str = ""
     duration_s: float = 0.0
+
+
+@dataclass
+class Job:
+    """Everything one stage run needs, as the engine writes it to ``_job.json``."""
+    repo: str
+    stage: str
+    kind: str                        # module | file | command
+    target: Any                      # module name, file path, or argv list
+    params: dict[str, Any]
+    inputs: dict[str, str | None]    # input name -> artifact folder (None: optional and absent)
+    outputs: dict[str, str]          # output name -> folder in the scratch space
+    checkpoint_dir: str
+    scene: str
+    scene_dir: str
+    profile: str
+    log: str
+    result: str
+    scene_config: dict[str, Any] = field(default_factory=dict)
+    gpu: bool = False
+    receipts: dict[str, dict] = field(default_factory=dict)
+
+    def substitute(self, arg: str) -> str:
+        """``{in.X}``, ``{out.X}``, ``{params.X}``, ``{checkpoint_dir}``, ``{scene.dir}`` of a command argument."""
+        for prefix, values in (("in", self.inputs), ("out", self.outputs), ("params", self.params)):
+            for k, v in values.items():
+                arg = arg.replace("{" + f"{prefix}.{k}" + "}", "" if v is None else str(v))
+        return arg.replace("{checkpoint_dir}", self.checkpoint_dir).replace("{scene.dir}", self.scene_dir)
 
 
 def versions() -> dict[str, str]:
@@ -160,7 +195,7 @@ class Executor:
         scratch.mkdir(parents=True)
         job = self.job(stage, kp, receipts)
         Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
-        job.save(scratch / "_job.json")
+        write_json(scratch / "_job.json", asdict(job))
         before = self.runs.snapshot()
         start, t0 = time.time(), time.monotonic()
         returncode, peak_mb = self._spawn(scratch / "_job.json")
@@ -184,11 +219,11 @@ class Executor:
         return StageResult(stage, "failed", cause, duration)
 
     def _spawn(self, job_path: Path) -> tuple[int, float]:
-        """(exit code, peak memory MB) of ``python -m runner.worker JOB``."""
+        """(exit code, peak memory MB) of ``python -m runner.execute JOB``."""
         code_root = str(Path(__file__).resolve().parents[1])
         env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ,   # spinning OpenMP threads stall when cores are shared
                "PYTHONPATH": os.pathsep.join(filter(None, [code_root, str(self.repo), os.environ.get("PYTHONPATH")]))}
-        proc = subprocess.Popen([sys.executable, "-m", "runner.worker", str(job_path)], cwd=str(self.repo),
+        proc = subprocess.Popen([sys.executable, "-m", "runner.execute", str(job_path)], cwd=str(self.repo),
                                 env=env, preexec_fn=_die_with_parent)
         try:
             _, status, usage = os.wait4(proc.pid, 0)
@@ -208,6 +243,7 @@ class Executor:
         return f"wrote outside its output folders: {changed[0][0]}; a stage may only write to ctx.output(...)"
 
     def _check_outputs(self, stage: str) -> str | None:
+        from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
         for oname, schema in self.pipe.stages[stage].outputs.items():
             folder = self.runs.scratch(stage) / oname
             if not folder.exists():
@@ -239,3 +275,87 @@ def _die_with_parent() -> None:
     import ctypes
     with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+# -- the child process ----------------------------------------------------------------------------
+def _redirect_output(log_path: str) -> IO[str]:
+    """Point fds 1 and 2 at the log file (append) and return a line-buffered stream on the old stderr."""
+    console = os.fdopen(os.dup(2), "w", buffering=1)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout.reconfigure(line_buffering=True)
+    return console
+
+
+def _setup_log(stage: str, console: IO[str]) -> logging.Logger:
+    """Every logger and captured warning to the log file; the stage's own warnings to the console too."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=logging.INFO, handlers=[handler], force=True)
+    logging.captureWarnings(True)
+    log = logging.getLogger(f"stage.{stage}")
+    shown = logging.StreamHandler(console)
+    shown.setFormatter(logging.Formatter(f"  [{stage}] warning: %(message)s"))
+    shown.addFilter(lambda r: r.levelno == logging.WARNING)
+    log.addHandler(shown)
+    return log
+
+
+def _cause(e: BaseException) -> str:
+    if isinstance(e, MemoryError):
+        return "out of memory (MemoryError); lower the resolution/batch params"
+    if isinstance(e, OSError) and getattr(e, "errno", None) == 28:
+        return f"disk full while writing ({e.filename or 'output'}); free space and rerun"
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
+def _run_command(job: Job, log: logging.Logger) -> str | None:
+    argv = [job.substitute(a) for a in job.target]
+    for p in job.outputs.values():
+        Path(p).mkdir(parents=True, exist_ok=True)
+    log.info("command: %s", argv)
+    rc = subprocess.call(argv, cwd=job.repo)
+    return f"command {argv[0]} exited with code {rc}" if rc != 0 else None
+
+
+def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
+    mod = import_stage(job.kind, job.target, job.stage)
+    params = build(getattr(mod, "Params", None), job.params)
+    scene = SceneInfo(job.scene, Path(job.scene_dir), MappingProxyType(job.scene_config), job.profile)
+    ctx = StageContext(job.stage, scene, {k: (Path(v) if v else None) for k, v in job.inputs.items()},
+                       {k: Path(v) for k, v in job.outputs.items()}, Path(job.checkpoint_dir),
+                       device=pick_device(job.gpu), log=log, receipts=job.receipts, console=console,
+                       repo=Path(job.repo))
+    log.info("start (device %s, params %s)", ctx.device, json.dumps(job.params, sort_keys=True))
+    mod.run(ctx, params)
+    log.info("finished")
+
+
+def main(job_path: str) -> int:
+    job = Job(**json.loads(Path(job_path).read_text()))
+    sys.path.insert(0, job.repo)   # the stage's own imports (a custom repo's packages)
+    console = _redirect_output(job.log)
+    log = _setup_log(job.stage, console)
+    cause = None
+    try:
+        if job.kind == "command":
+            cause = _run_command(job, log)
+        else:
+            _run_module(job, log, console)
+    except StageInputError as e:
+        log.error("%s", e)
+        cause = str(e).splitlines()[0] if str(e) else "bad input"
+    except BaseException as e:  # noqa: BLE001 - every failure is reported as one line + traceback in the log
+        log.error("%s", traceback.format_exc())
+        cause = _cause(e)
+    write_json(Path(job.result), {"ok": cause is None, **({"cause": cause} if cause else {})})
+    return 0 if cause is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))

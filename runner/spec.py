@@ -381,16 +381,16 @@ def load_pipeline(repo: Path, scene: Scene | None = None) -> Pipeline:
 
 def load_params_class(spec: StageSpec):
     """Import the stage and return its Params dataclass (or None for command stages)."""
-    return None if spec.kind == "command" else getattr(import_stage(spec), "Params", None)
+    return None if spec.kind == "command" else getattr(import_stage(spec.kind, spec.target, spec.name), "Params", None)
 
 
-def import_stage(spec: StageSpec):
-    if spec.kind == "module":
-        return importlib.import_module(spec.target)
-    path = Path(spec.target)
-    ms = importlib.util.spec_from_file_location(f"custom_stage_{spec.name}", path)
+def import_stage(kind: str, target: str | Path, name: str):
+    """The stage's module: ``target`` imported by name (kind ``module``) or loaded from its file."""
+    if kind == "module":
+        return importlib.import_module(target)
+    ms = importlib.util.spec_from_file_location(f"custom_stage_{name}", target)
     if ms is None or ms.loader is None:
-        raise SpecError(f"{spec.line('run')}: cannot load {path}")
+        raise ImportError(f"{target} is not a loadable Python file")
     mod = importlib.util.module_from_spec(ms)
     sys.modules[ms.name] = mod
     ms.loader.exec_module(mod)
