@@ -16,7 +16,7 @@ from .errors import SpecError
 from .files import canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
 from .execute import RunsFolder
 from .params import ParamError, build, check_overrides, defaults
-from .spec import SOURCE_STAGE, Pipeline, Scene, code_files, line_of, load_params_class, module_available
+from .spec import SOURCE_STAGE, Pipeline, Scene, code_files, load_params_class, module_available
 
 
 @dataclass
@@ -42,7 +42,7 @@ class CacheKeys:
             spec = self.pipe.stages[stage]
             scene_params = (self.scene.config.get("params") or {}).get(stage) or {}
             if not isinstance(scene_params, dict):
-                raise SpecError(f"{self.scene.label}: params.{stage} must be a mapping of param: value")
+                raise SpecError(f"{self.scene.where.at('params', stage)}: params.{stage} must be a mapping of param: value")
             layers = [("pipeline", spec.params), ("profile", self.pipe.profiles[self.profile].get(stage) or {}),
                       ("scene", scene_params)]
             cache = (self.runs.root.parent / ".cache" / "params" /
@@ -59,12 +59,12 @@ class CacheKeys:
         except SpecError:
             raise  # already names file:line
         except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
-            raise SpecError(f"{spec.line('run')}: stage {stage!r}: importing {spec.target} failed: "
+            raise SpecError(f"{spec.where.at('run')}: stage {stage!r}: importing {spec.target} failed: "
                             f"{type(e).__name__}: {e}") from None
         where = {  # layer: file:LINE of one of its params
-            "pipeline": lambda key: spec.line("params", key),
-            "profile": lambda key: f"pipeline.yaml:{line_of(self.pipe.profile_lines, ('profiles', self.profile, stage, key))}",
-            "scene": lambda key: f"{self.scene.label}:{line_of(self.scene.lines, ('params', stage, key))}"}
+            "pipeline": lambda key: spec.where.at("params", key),
+            "profile": lambda key: self.pipe.where.at("profiles", self.profile, stage, key),
+            "scene": lambda key: self.scene.where.at("params", stage, key)}
         resolved = defaults(cls)
         for layer, values in layers:
             try:
@@ -74,9 +74,9 @@ class CacheKeys:
         try:
             build(cls, resolved)
         except ParamError as e:
-            raise SpecError(f"{spec.line('params')}: {e}") from None
+            raise SpecError(f"{spec.where.at('params')}: {e}") from None
         except Exception as e:  # noqa: BLE001 - Params.__post_init__ validation
-            raise SpecError(f"{spec.line('params')}: stage {stage!r}: invalid params: {e}") from None
+            raise SpecError(f"{spec.where.at('params')}: stage {stage!r}: invalid params: {e}") from None
         cache.parent.mkdir(parents=True, exist_ok=True)
         write_json(cache, {"resolved": resolved})
         return resolved

@@ -19,17 +19,34 @@ from .context import within
 from .errors import SpecError
 from .params import did_you_mean
 
-Lines = dict[tuple, int]
 _PLAIN_TAGS = {"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq", "tag:yaml.org,2002:omap"}
 
 
-def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
-    """Parse ``path`` with the safe constructor only. Returns (data, lines) where ``lines`` maps a
-    key path tuple (e.g. ("stages", "depth", "inputs")) to its 1-based line. Python-object tags,
-    merge keys, duplicate keys and non-string keys are refused with ``label:LINE``."""
-    label = label or Path(path).name
+@dataclass(frozen=True)
+class Where:
+    """A YAML file as errors name it, the line of every key path in it, and the key path a part of it
+    starts at: ``Where("scene.yaml", lines).at("params", "sdf")`` is ``"scene.yaml:12"``."""
+    label: str
+    lines: dict[tuple, int] = field(default_factory=dict, repr=False)
+    base: tuple = ()
+
+    def at(self, *path) -> str:
+        """``label:LINE`` of the deepest known prefix of ``base + path`` ('?' for LINE when none)."""
+        p = self.base + path
+        while p and p not in self.lines:
+            p = p[:-1]
+        return f"{self.label}:{self.lines.get(p, '?')}"
+
+    def under(self, *path) -> Where:
+        return Where(self.label, self.lines, self.base + path)
+
+
+def load_yaml(path: Path, label: str) -> tuple[Any, Where]:
+    """Parse ``path`` with the safe constructor only, remembering the line of every key path (e.g.
+    ("stages", "depth", "inputs")). Python-object tags, merge keys, duplicate keys and non-string
+    keys are refused with ``label:LINE``."""
     loader = yaml.SafeLoader(Path(path).read_text())
-    lines: Lines = {}
+    lines: dict[tuple, int] = {}
 
     def refuse(n: yaml.Node, what: str) -> SpecError:
         return SpecError(f"{label}:{n.start_mark.line + 1}: {what}")
@@ -65,21 +82,13 @@ def load_yaml(path: Path, label: str | None = None) -> tuple[Any, Lines]:
 
     try:
         node = loader.get_single_node()
-        return (None if node is None else conv(node, ())), lines
+        return (None if node is None else conv(node, ())), Where(label, lines)
     except yaml.YAMLError as e:   # a syntax error (tags and keys are refused above, with their line)
         mark = getattr(e, "problem_mark", None)
         raise SpecError(f"{label}:{mark.line + 1 if mark else '?'}: invalid YAML: {getattr(e, 'problem', e)}; "
                         "fix the syntax") from None
     finally:
         loader.dispose()
-
-
-def line_of(lines: Lines, path: tuple) -> int | str:
-    """Line of the deepest known prefix of ``path`` (or '?')."""
-    p = tuple(path)
-    while p and p not in lines:
-        p = p[:-1]
-    return lines.get(p, "?")
 
 
 SCENE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -98,8 +107,7 @@ class Scene:
     name: str
     dir: Path
     config: dict[str, Any]
-    lines: Lines = field(default_factory=dict)
-    label: str = "scene.yaml"       # the file the config comes from, as errors name it
+    where: Where = Where("scene.yaml")   # the file the config comes from, as errors name it
 
 
 def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
@@ -107,35 +115,34 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
     if not isinstance(name, str) or not SCENE_NAME_RE.match(name):
         raise SpecError(f"scene name {name!r}: use letters, digits, '-' and '_' only (no '/', '..' or spaces)")
     root = scenes_root or repo / "scenes"
-    sdir, label = root / name, f"scenes/{name}/scene.yaml"
+    sdir = root / name
     if (sdir / "scene.yaml").is_file():
-        data, lines = load_yaml(sdir / "scene.yaml", label)
+        data, where = load_yaml(sdir / "scene.yaml", f"scenes/{name}/scene.yaml")
     else:
-        builtins, blines = load_yaml(repo / BUILTINS, BUILTINS) if (repo / BUILTINS).is_file() else ({}, {})
+        builtins, bwhere = load_yaml(repo / BUILTINS, BUILTINS) if (repo / BUILTINS).is_file() else ({}, None)
         builtins = builtins or {}
         if name in builtins:
-            data, label = builtins[name], BUILTINS
-            lines = {k[1:]: v for k, v in blines.items() if k[:1] == (name,)}
+            data, where = builtins[name], bwhere.under(name)
         elif (sdir / "images").is_dir():
-            data, lines = {}, {}
+            data, where = {}, Where(f"scenes/{name}/scene.yaml")
         else:
             known = sorted(list(builtins) + [p.name for p in root.glob("*") if p.is_dir()]) if root.is_dir() else sorted(builtins)
             raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
                             f"built-in scene of that name{did_you_mean(name, known)}; put photos in scenes/{name}/images/")
     data = {} if data is None else data
     if not isinstance(data, dict):
-        raise SpecError(f"{label}:1: a scene.yaml must be a mapping of keys (source, poses, params, ...)")
+        raise SpecError(f"{where.label}:1: a scene.yaml must be a mapping of keys (source, poses, params, ...)")
     for k in data:
         if k not in SCENE_KEYS:
-            raise SpecError(f"{label}:{line_of(lines, (k,))}: unknown key {k!r}{did_you_mean(k, SCENE_KEYS)}")
+            raise SpecError(f"{where.at(k)}: unknown key {k!r}{did_you_mean(k, SCENE_KEYS)}")
     for k in PATH_KEYS:
         rel = data.get(k)
         if rel is not None and (not isinstance(rel, str) or Path(rel).is_absolute() or within(sdir, rel) is None):
-            raise SpecError(f"{label}:{line_of(lines, (k,))}: {k}: {rel!r} points outside the scene folder; "
+            raise SpecError(f"{where.at(k)}: {k}: {rel!r} points outside the scene folder; "
                             f"use a path relative to scenes/{name}/ that stays inside it")
     if "params" in data and not isinstance(data["params"], dict):
-        raise SpecError(f"{label}:{line_of(lines, ('params',))}: params must map stage -> {{param: value}}")
-    return Scene(name, sdir, data, lines, label)
+        raise SpecError(f"{where.at('params')}: params must map stage -> {{param: value}}")
+    return Scene(name, sdir, data, where)
 
 
 TOP_KEYS = {"version", "default_profile", "stages", "profiles"}
@@ -171,13 +178,8 @@ class StageSpec:
     outputs: dict[str, str]     # output name -> schema name
     params: dict[str, Any]      # the pipeline.yaml (or scene.yaml) layer
     resources: dict[str, Any]
-    label: str                  # "pipeline.yaml" or "scene.yaml"
-    lines: Lines = field(repr=False, default_factory=dict)
-    base: tuple = ()            # key path of this stage in its file
+    where: Where                # this stage's entry in pipeline.yaml or scene.yaml
     code: list[str] = field(default_factory=list)
-
-    def line(self, *path) -> str:
-        return f"{self.label}:{line_of(self.lines, self.base + tuple(path))}"
 
 
 @dataclass
@@ -185,7 +187,7 @@ class Pipeline:
     stages: dict[str, StageSpec]
     order: list[str]                # DAG (topological) order
     profiles: dict[str, dict]
-    profile_lines: Lines            # pipeline.yaml's lines, where the profiles are
+    where: Where                    # pipeline.yaml, where the profiles are
     default_profile: str
 
     def upstream(self, name: str) -> set[str]:
@@ -258,10 +260,9 @@ def _common_deps(files: list[Path], common: Path) -> list[Path]:
     return sorted(seen)
 
 
-def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, root: Path) -> StageSpec:
-    """One stage entry of ``label``; ``root`` is the folder a ``run: file.py`` is relative to."""
-    def at(*keys) -> str:
-        return f"{label}:{line_of(lines, base + keys)}"
+def _parse_stage(name: str, raw: Any, where: Where, root: Path) -> StageSpec:
+    """One stage entry, at ``where``; ``root`` is the folder a ``run: file.py`` is relative to."""
+    at = where.at
     if not STAGE_NAME_RE.match(name):
         raise SpecError(f"{at()}: stage name {name!r} must be letters, digits and _")
     if not isinstance(raw, dict):
@@ -293,24 +294,21 @@ def _parse_stage(name: str, raw: Any, label: str, lines: Lines, base: tuple, roo
     if not all(isinstance(v, str) for v in outputs.values()):
         raise SpecError(f"{at('outputs')}: stage {name!r}: outputs must map name: schema")
     return StageSpec(name, kind, target, str(raw.get("description") or ""), inputs, dict(outputs),
-                     dict(raw.get("params") or {}), dict(raw.get("resources") or {}), label, lines, base,
+                     dict(raw.get("params") or {}), dict(raw.get("resources") or {}), where,
                      list(raw.get("code") or []))
 
 
-def _merge_scene_stages(stages: dict[str, StageSpec], scene_stages: Any, label: str, lines: Lines,
-                        root: Path) -> None:
+def _merge_scene_stages(stages: dict[str, StageSpec], scene_stages: Any, where: Where, root: Path) -> None:
     """scene.yaml ``stages:`` add stages, replace them, or rewire / re-param an existing one."""
     if not isinstance(scene_stages, dict):
-        raise SpecError(f"{label}:{line_of(lines, ('stages',))}: 'stages' must be a mapping")
+        raise SpecError(f"{where.at('stages')}: 'stages' must be a mapping")
     for name, raw in scene_stages.items():
-        base = ("stages", name)
         if not (name in stages and isinstance(raw, dict) and set(raw) <= {"inputs", "params", "resources"}):
-            stages[name] = _parse_stage(name, raw, label, lines, base, root)
+            stages[name] = _parse_stage(name, raw, where.under("stages", name), root)
             continue
-        s, new = stages[name], _parse_stage(name, {"run": "x", **raw}, label, lines, base, root)
+        s, new = stages[name], _parse_stage(name, {"run": "x", **raw}, where.under("stages", name), root)
         if "inputs" in raw:
-            s.inputs = {**s.inputs, **new.inputs}
-            s.label, s.lines, s.base = label, lines, base
+            s.inputs, s.where = {**s.inputs, **new.inputs}, new.where
         s.params, s.resources = {**s.params, **new.params}, {**s.resources, **new.resources}
 
 
@@ -319,10 +317,10 @@ def _check_wiring(stages: dict[str, StageSpec], schemas: set[str]) -> list[str]:
     for s in stages.values():
         for o, sch in s.outputs.items():
             if sch not in schemas:
-                raise SpecError(f"{s.line('outputs', o)}: stage {s.name!r} output {o!r}: unknown schema {sch!r}"
+                raise SpecError(f"{s.where.at('outputs', o)}: stage {s.name!r} output {o!r}: unknown schema {sch!r}"
                                 f"{did_you_mean(sch, schemas)}")
         for iname, ref in s.inputs.items():
-            where = f"{s.line('inputs', iname)}: stage {s.name!r} input {iname!r}"
+            where = f"{s.where.at('inputs', iname)}: stage {s.name!r} input {iname!r}"
             if ref.stage == SOURCE_STAGE:
                 if ref.output != "dir":
                     raise SpecError(f"{where}: 'scene' offers only 'scene.dir'")
@@ -339,44 +337,43 @@ def _check_wiring(stages: dict[str, StageSpec], schemas: set[str]) -> list[str]:
         return list(ts.static_order())
     except graphlib.CycleError as e:
         cyc = e.args[1]
-        raise SpecError(f"{stages[cyc[0]].line('inputs')}: the stages form a cycle {' -> '.join(cyc)}; "
+        raise SpecError(f"{stages[cyc[0]].where.at('inputs')}: the stages form a cycle {' -> '.join(cyc)}; "
                         "rewire one of these inputs to an upstream stage") from None
 
 
 def load_pipeline(repo: Path, scene: Scene | None = None) -> Pipeline:
     """Load and validate the DAG; the ``stages:`` of ``scene``'s scene.yaml add or replace stages."""
-    path, label = repo / "pipeline.yaml", "pipeline.yaml"
+    path = repo / "pipeline.yaml"
     if not path.is_file():
         raise SpecError(f"{path}: pipeline file not found; run from the repository root")
-    data, lines = load_yaml(path, label)
+    data, where = load_yaml(path, "pipeline.yaml")
     if not isinstance(data, dict) or "stages" not in data:
-        raise SpecError(f"{label}:1: expected a mapping with 'stages:'")
+        raise SpecError("pipeline.yaml:1: expected a mapping with 'stages:'")
     for k in data:
         if k not in TOP_KEYS:
-            raise SpecError(f"{label}:{line_of(lines, (k,))}: unknown top-level key {k!r}{did_you_mean(k, TOP_KEYS)}")
+            raise SpecError(f"{where.at(k)}: unknown top-level key {k!r}{did_you_mean(k, TOP_KEYS)}")
     if not isinstance(data["stages"], dict) or not data["stages"]:
-        raise SpecError(f"{label}:{line_of(lines, ('stages',))}: 'stages' must be a non-empty mapping")
-    stages = {name: _parse_stage(name, raw, label, lines, ("stages", name), repo)
-              for name, raw in data["stages"].items()}
+        raise SpecError(f"{where.at('stages')}: 'stages' must be a non-empty mapping")
+    stages = {name: _parse_stage(name, raw, where.under("stages", name), repo) for name, raw in data["stages"].items()}
     if scene is not None and scene.config.get("stages"):
-        root = scene.dir if scene.label.endswith("scene.yaml") else repo   # a built-in scene has no folder
-        _merge_scene_stages(stages, scene.config["stages"], scene.label, scene.lines, root)
+        root = scene.dir if scene.where.label.endswith("scene.yaml") else repo   # a built-in scene has no folder
+        _merge_scene_stages(stages, scene.config["stages"], scene.where, root)
     schemas = {p.name[: -len(".schema.json")] for p in (repo / "data_schemas").glob("*.schema.json")}
     order = _check_wiring(stages, schemas)
     profiles = data.get("profiles") or {}
     if not isinstance(profiles, dict):
-        raise SpecError(f"{label}:{line_of(lines, ('profiles',))}: 'profiles' must map profile -> stage -> params")
+        raise SpecError(f"{where.at('profiles')}: 'profiles' must map profile -> stage -> params")
     for pname in profiles:
         pst = profiles[pname] = profiles[pname] or {}
         if not isinstance(pst, dict):
-            raise SpecError(f"{label}:{line_of(lines, ('profiles', pname))}: profile {pname!r} must map stage -> params")
+            raise SpecError(f"{where.at('profiles', pname)}: profile {pname!r} must map stage -> params")
         for st in pst:
             if st not in stages:
-                raise SpecError(f"{label}:{line_of(lines, ('profiles', pname, st))}: profile {pname!r} names "
-                                f"unknown stage {st!r}{did_you_mean(st, stages)}")
+                raise SpecError(f"{where.at('profiles', pname, st)}: profile {pname!r} names unknown stage "
+                                f"{st!r}{did_you_mean(st, stages)}")
     default_profile = data.get("default_profile") or "quick"
     profiles.setdefault(default_profile, {})
-    return Pipeline(stages, order, profiles, lines, default_profile)
+    return Pipeline(stages, order, profiles, where, default_profile)
 
 
 def load_params_class(spec: StageSpec):
