@@ -1,7 +1,5 @@
 """What tools outside the runner (bench/run.py) may ask of a scene's runs, so they never rebuild the
-DAG order or the cache layout themselves: the stages in DAG order, where a stage's inputs are
-published, which stages a params change leaves untouched, and adopting another run's published
-stage (a bench variant reusing its base's upstream cache)."""
+DAG order or the cache layout themselves."""
 from __future__ import annotations
 
 import shutil
@@ -42,10 +40,9 @@ def input_dir(sr: SceneRun, stage: str, name: str) -> Path | None:
 
 
 def adopt_stage(src: SceneRun, dst: SceneRun, stage: str) -> bool:
-    """Copy ``src``'s published ``stage`` folder (outputs + receipt, mtimes kept so the receipt's
-    fingerprints still match) into ``dst``'s runs, replacing a different one there. Returns False
-    when ``src`` has not published ``stage``. Whether ``dst`` then sees it as cached is for
-    ``dst.states()`` to say (it is when ``dst`` computes the same key)."""
+    """Copy ``src``'s published ``stage`` (mtimes kept, so the receipt's fingerprints still match) into
+    ``dst``'s runs, where ``dst.states()`` sees it as cached when ``dst`` computes the same key.
+    False when ``src`` has not published ``stage``."""
     rec = src.receipt(stage)
     if rec is None:
         return False

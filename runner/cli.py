@@ -55,10 +55,8 @@ def _dask_task(repo: str, name: str, profile: str | None, stage: str, force: boo
 
 def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: str | None) -> list[list[StageResult]]:
     """Each stage a Dask task, so scenes and independent stages run in parallel: on a LocalCluster
-    (127.0.0.1, no dashboard) or, with DASK_SCHEDULER_ADDRESS, on an existing cluster (e.g.
-    dask-jobqueue workers on SLURM; runs/ must be on storage they all see). Stage ``resources``
-    (``gpu: 1``) become Dask worker resources where the workers advertise them. The driver holds
-    the scene locks; workers publish atomically."""
+    (127.0.0.1) or on DASK_SCHEDULER_ADDRESS's cluster (runs/ on storage every worker sees). Stage
+    ``resources`` (``gpu: 1``) become worker resources where the workers advertise them."""
     from dask.distributed import Client, LocalCluster
     addr = os.environ.get("DASK_SCHEDULER_ADDRESS")
     cluster = None if addr else LocalCluster(n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1,

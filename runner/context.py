@@ -1,9 +1,5 @@
-"""The stage context: the only door a stage has to its inputs, outputs and the scene.
-
-A stage never builds paths of its own: it asks ``ctx.input(name)`` for a declared input artifact
-(a read-only folder), ``ctx.output(name)`` for a declared output folder inside the stage's scratch
-space, and ``ctx.checkpoint_dir`` for a folder that survives an interrupted run of the same key.
-"""
+"""The stage context, the only door a stage has to its inputs, outputs and the scene: a stage builds
+no paths of its own (``ctx.checkpoint_dir`` survives an interrupted run of the same key)."""
 from __future__ import annotations
 
 import logging
@@ -86,7 +82,6 @@ class StageContext:
         self.console = console
         self.repo = Path(repo) if repo else Path.cwd()
 
-    # -- artifacts ---------------------------------------------------------------------------
     def input(self, name: str) -> Path:
         """Folder of a declared input artifact. Raises KeyError for an undeclared name and
         StageInputError for an optional input that is absent (see ``optional_input``)."""
@@ -128,7 +123,6 @@ class StageContext:
         """Receipts (``_stage.json`` contents) of the scene's published stages, read-only."""
         return self._receipts
 
-    # -- progress ----------------------------------------------------------------------------
     def progress(self, iterable: Iterable[T], desc: str = "", total: int | None = None) -> Iterator[T]:
         """Iterate with progress: one tqdm bar on a terminal console; otherwise a line in the log every
         ``progress_every_s`` and on the console every minute (only loops that long show there)."""
@@ -151,7 +145,6 @@ class StageContext:
                 last_con = now
                 print(f"  [{self.stage}] {line}", file=con, flush=True)
 
-    # -- tests -------------------------------------------------------------------------------
     @classmethod
     def for_test(cls, tmp: Path, inputs: Mapping[str, Path | None] | None = None,
                  outputs: Iterable[str] = (), stage: str = "test", scene_dir: Path | None = None,

@@ -1,9 +1,7 @@
 """One stage run, both sides of the process boundary. The runner (``Executor``) starts ``python -m
-runner.execute JOB.json`` in the scratch folder, checks what the stage wrote, then publishes the
-receipt and renames the folder into place (or leaves a failure marker). The child (``main``) sends
-its fds 1 and 2 (glog, prints, warnings, every logger) to the stage's log.txt, calls ``run(ctx,
-params)`` or the command and writes ``_result.json``: ``ok`` and, on failure, a one-line ``cause``.
-The runs folder:
+runner.execute JOB.json`` in the scratch folder, checks what the stage wrote, then publishes it by
+rename (or leaves a failure marker). The child (``main``) calls ``run(ctx, params)`` or the command
+with its output going to log.txt, and writes ``_result.json``: ``ok`` or a one-line ``cause``.
 
     runs/NAME/<stage>/<output>/...    published outputs (one folder per declared output)
     runs/NAME/<stage>/_stage.json     receipt: key, code/params/input digests, output digests, timings
@@ -278,8 +276,9 @@ def _die_with_parent() -> None:
 
 
 # -- the child process ----------------------------------------------------------------------------
-def _redirect_output(log_path: str) -> IO[str]:
-    """Point fds 1 and 2 at the log file (append) and return a line-buffered stream on the old stderr."""
+def _route_output(log_path: str, stage: str) -> tuple[logging.Logger, IO[str]]:
+    """Fds 1 and 2, every logger and captured warnings into the log file (appended); the stage's own
+    warnings also to the console, a line-buffered stream on the old stderr. Returns (log, console)."""
     console = os.fdopen(os.dup(2), "w", buffering=1)
     sys.stdout.flush()
     sys.stderr.flush()
@@ -288,11 +287,6 @@ def _redirect_output(log_path: str) -> IO[str]:
     os.dup2(fd, 2)
     os.close(fd)
     sys.stdout.reconfigure(line_buffering=True)
-    return console
-
-
-def _setup_log(stage: str, console: IO[str]) -> logging.Logger:
-    """Every logger and captured warning to the log file; the stage's own warnings to the console too."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=logging.INFO, handlers=[handler], force=True)
@@ -302,7 +296,7 @@ def _setup_log(stage: str, console: IO[str]) -> logging.Logger:
     shown.setFormatter(logging.Formatter(f"  [{stage}] warning: %(message)s"))
     shown.addFilter(lambda r: r.levelno == logging.WARNING)
     log.addHandler(shown)
-    return log
+    return log, console
 
 
 def _cause(e: BaseException) -> str:
@@ -339,8 +333,7 @@ def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
 def main(job_path: str) -> int:
     job = Job(**json.loads(Path(job_path).read_text()))
     sys.path.insert(0, job.repo)   # the stage's own imports (a custom repo's packages)
-    console = _redirect_output(job.log)
-    log = _setup_log(job.stage, console)
+    log, console = _route_output(job.log, job.stage)
     cause = None
     try:
         if job.kind == "command":

@@ -16,7 +16,7 @@ from .errors import SpecError
 from .files import canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
 from .execute import RunsFolder
 from .params import ParamError, build, check_overrides, defaults
-from .spec import SOURCE_STAGE, Pipeline, Scene, code_files, load_params_class, module_available
+from .spec import SOURCE_STAGE, Pipeline, Scene, Where, code_files, load_params_class, module_available
 
 
 @dataclass
@@ -34,43 +34,37 @@ class CacheKeys:
         self._params: dict[str, dict] = {}
         self._code: dict[str, tuple[str, dict]] = {}
 
-    # -- params ------------------------------------------------------------------------------
     def params(self, stage: str) -> dict[str, Any]:
         """Resolved, type-checked params: Params defaults < pipeline.yaml < profile < scene.yaml (cached
         on disk by code digest + layers, so a fully cached run does not import every stage)."""
         if stage not in self._params:
-            spec = self.pipe.stages[stage]
+            spec, in_scene = self.pipe.stages[stage], self.scene.where.under("params", stage)
             scene_params = (self.scene.config.get("params") or {}).get(stage) or {}
             if not isinstance(scene_params, dict):
-                raise SpecError(f"{self.scene.where.at('params', stage)}: params.{stage} must be a mapping of param: value")
-            layers = [("pipeline", spec.params), ("profile", self.pipe.profiles[self.profile].get(stage) or {}),
-                      ("scene", scene_params)]
-            cache = (self.runs.root.parent / ".cache" / "params" /
-                     f"{stage}-{text_digest(self.code_digest(stage)[0], canonical_json(layers))[:32]}.json")
+                raise SpecError(f"{in_scene.at()}: params.{stage} must be a mapping of param: value")
+            in_profile = self.pipe.where.under("profiles", self.profile, stage)
+            layers = [(spec.params, spec.where.under("params")),   # each layer's values, where they are written
+                      (self.pipe.profiles[self.profile].get(stage) or {}, in_profile), (scene_params, in_scene)]
+            cache = (self.runs.root.parent / ".cache" / "params" / f"{stage}-"
+                     f"{text_digest(self.code_digest(stage)[0], canonical_json([v for v, _ in layers]))[:32]}.json")
             hit = read_json(cache)
             self._params[stage] = hit["resolved"] if isinstance(hit, dict) and "resolved" in hit \
                 else self._resolve(stage, layers, cache)
         return self._params[stage]
 
-    def _resolve(self, stage: str, layers: list[tuple[str, dict]], cache: Path) -> dict[str, Any]:
+    def _resolve(self, stage: str, layers: list[tuple[dict, Where]], cache: Path) -> dict[str, Any]:
         spec = self.pipe.stages[stage]
         try:
             cls = load_params_class(spec)
-        except SpecError:
-            raise  # already names file:line
         except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
             raise SpecError(f"{spec.where.at('run')}: stage {stage!r}: importing {spec.target} failed: "
                             f"{type(e).__name__}: {e}") from None
-        where = {  # layer: file:LINE of one of its params
-            "pipeline": lambda key: spec.where.at("params", key),
-            "profile": lambda key: self.pipe.where.at("profiles", self.profile, stage, key),
-            "scene": lambda key: self.scene.where.at("params", stage, key)}
         resolved = defaults(cls)
-        for layer, values in layers:
+        for values, where in layers:
             try:
                 resolved.update(check_overrides(cls, values, stage))
             except ParamError as e:
-                raise SpecError(f"{where[layer](e.key)}: {e}") from None
+                raise SpecError(f"{where.at(e.key)}: {e}") from None
         try:
             build(cls, resolved)
         except ParamError as e:
@@ -81,7 +75,6 @@ class CacheKeys:
         write_json(cache, {"resolved": resolved})
         return resolved
 
-    # -- digests -----------------------------------------------------------------------------
     def code_digest(self, stage: str) -> tuple[str, dict[str, str]]:
         if stage not in self._code:
             spec = self.pipe.stages[stage]
