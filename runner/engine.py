@@ -49,14 +49,14 @@ class SceneRun:
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
         root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
         self.runs = Path(root) / name
-        self.folder = RunsFolder(self.runs, name)
+        self.folder = RunsFolder(self.runs)
         self.keys = CacheKeys(self.repo, self.scene, self.pipe, self.profile, self.folder)
         self.executor = Executor(self.repo, self.scene, self.pipe, self.profile, self.folder)
         self.this_run: dict[str, str] = {}   # stage -> ran / cached, for the report's stage table
         # the parts' answers, under the names the CLI, bench and tests use
         self.params, self.key_parts, self.explain_diff = self.keys.params, self.keys.key_parts, self.keys.explain_diff
         self.stage_dir, self.receipt, self.output_dir = self.folder.stage_dir, self.folder.receipt, self.folder.output_dir
-        self.outputs_intact, self.clean = self.folder.outputs_intact, self.folder.clean
+        self.clean = self.folder.clean
 
     def available(self, stage: str) -> bool:
         return module_available(self.pipe.stages[stage])
@@ -108,7 +108,7 @@ class SceneRun:
         """Why the receipt ``rec`` does not stand for ``kp`` (a key change, then outputs), '' when it does."""
         if kp.key != rec["key"]:
             return "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"
-        return self.outputs_intact(stage, rec)[1]
+        return self.folder.outputs_changed(stage, rec)
 
     def run_stage(self, stage: str, force: bool = False, incomplete: set[str] = frozenset(),
                   on_start: Callable[[], None] = lambda: None) -> StageResult:

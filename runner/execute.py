@@ -89,10 +89,9 @@ def versions() -> dict[str, str]:
     return out
 
 
+@dataclass
 class RunsFolder:
-    def __init__(self, root: Path, scene: str):
-        self.root = Path(root)
-        self.scene = scene
+    root: Path   # runs/NAME
 
     def stage_dir(self, stage: str) -> Path:
         return self.root / stage
@@ -117,24 +116,25 @@ class RunsFolder:
         f, rec = read_json(self.stage_dir(stage) / FAILED), self.receipt(stage)
         return f if isinstance(f, dict) and (not rec or f.get("time", 0) > rec.get("finished_ts", 0)) else None
 
-    def outputs_intact(self, stage: str, receipt: dict) -> tuple[bool, str]:
-        """Published outputs still match the receipt (fingerprint; content hash when it differs)."""
+    def outputs_changed(self, stage: str, receipt: dict) -> str:
+        """How the published outputs no longer match the receipt ('' when they do): by fingerprint,
+        then by content hash where the fingerprint differs."""
         for name, o in receipt.get("outputs", {}).items():
             folder = self.stage_dir(stage) / name
             if fingerprint(folder) == o.get("files"):
                 continue
             if not folder.exists():
-                return False, f"output {name} is missing"
+                return f"output {name} is missing"
             if folder_digest(folder)[0] != o.get("digest"):
-                return False, f"output {name} was modified after publishing"
-        return True, ""
+                return f"output {name} was modified after publishing"
+        return ""
 
     def snapshot(self) -> dict[str, tuple]:
         """Fingerprint of the published stages (not scratch or checkpoints), to catch stray writes."""
         snap = {}
         for d in sorted(self.root.iterdir()) if self.root.is_dir() else []:
             if d.is_dir() and not d.name.startswith("."):
-                snap.update({f"runs/{self.scene}/{d.name}/{rel}": tuple(v) for rel, v in fingerprint(d).items()})
+                snap.update({f"{d.name}/{rel}": tuple(v) for rel, v in fingerprint(d).items()})
         return snap
 
     def publish(self, stage: str, receipt: dict) -> None:
@@ -236,9 +236,10 @@ class Executor:
         if after == before:
             return None
         for rel in set(after) - set(before):   # files it created there are removed again
-            (self.runs.root / rel.split("/", 2)[2]).unlink(missing_ok=True)
+            (self.runs.root / rel).unlink(missing_ok=True)
         changed = sorted(set(after.items()) ^ set(before.items()))
-        return f"wrote outside its output folders: {changed[0][0]}; a stage may only write to ctx.output(...)"
+        return (f"wrote outside its output folders: runs/{self.scene.name}/{changed[0][0]}; a stage may only write "
+                "to ctx.output(...)")
 
     def _check_outputs(self, stage: str) -> str | None:
         from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
