@@ -819,6 +819,7 @@ def _json_default(o):
 def _save_section(out_path: Path, res: dict, sec: str) -> None:
     """Merge one finished section into the day's file (re-read first: another bench process may
     have written other sections meanwhile)."""
+    from runner.files import atomic_write
     cur = {}
     if out_path.is_file():
         try:
@@ -828,9 +829,8 @@ def _save_section(out_path: Path, res: dict, sec: str) -> None:
     cur.update({k: res[k] for k in ("suite", "date", "machine", "command") if k in res})
     cur[sec] = res[sec]
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f"{out_path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(cur, indent=1, default=_json_default))
-    os.replace(tmp, out_path)
+    with atomic_write(out_path) as f:
+        json.dump(cur, f, indent=1, default=_json_default)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,9 +24,10 @@ Fingerprint = dict[str, list[int]]
 
 @contextlib.contextmanager
 def atomic_write(path: Path, mode: str = "w", fsync: bool = False) -> Iterator[IO]:
-    """``with atomic_write(p, "wb") as f: ...`` writes ``p`` all at once or not at all."""
+    """``with atomic_write(p, "wb") as f: ...`` writes ``p`` all at once or not at all (through a temp
+    file beside it that carries the pid, so two processes writing one file never share it)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, mode) as f:
             yield f

@@ -37,7 +37,7 @@ def test_atomic_write_leaves_the_old_file_when_the_writer_fails(tmp_path):
         with atomic_write(p) as f:
             f.write("half of the new")
             raise RuntimeError("killed")
-    assert p.read_text() == "old" and not (tmp_path / "a.json.tmp").exists()
+    assert p.read_text() == "old" and not list(tmp_path.glob("a.json*.tmp"))
 
 
 def test_param_paths_one_rule(tmp_path):
