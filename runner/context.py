@@ -1,9 +1,5 @@
-"""The stage context: the only door a stage has to its inputs, outputs and the scene.
-
-A stage never builds paths of its own: it asks ``ctx.input(name)`` for a declared input artifact
-(a read-only folder), ``ctx.output(name)`` for a declared output folder inside the stage's scratch
-space, and ``ctx.checkpoint_dir`` for a folder that survives an interrupted run of the same key.
-"""
+"""The stage context, the only door a stage has to its inputs, outputs and the scene: a stage builds
+no paths of its own (``ctx.checkpoint_dir`` survives an interrupted run of the same key)."""
 from __future__ import annotations
 
 import logging
@@ -68,9 +64,7 @@ class SceneInfo:
 
 class StageContext:
     """What ``run(ctx, params)`` receives. Built by the runner (or by tests via ``for_test``).
-
-    ``console`` is the terminal (the runner's stderr); the worker points the process's own stdout
-    and stderr at the stage's log.txt, so library output never reaches the console."""
+    ``console`` is the terminal (the runner's stderr); the process's own stdout and stderr go to log.txt."""
 
     def __init__(self, stage: str, scene: SceneInfo, inputs: Mapping[str, Path | None],
                  outputs: Mapping[str, Path], checkpoint_dir: Path, device: str = "cpu",
@@ -88,7 +82,6 @@ class StageContext:
         self.console = console
         self.repo = Path(repo) if repo else Path.cwd()
 
-    # -- artifacts ---------------------------------------------------------------------------
     def input(self, name: str) -> Path:
         """Folder of a declared input artifact. Raises KeyError for an undeclared name and
         StageInputError for an optional input that is absent (see ``optional_input``)."""
@@ -130,7 +123,6 @@ class StageContext:
         """Receipts (``_stage.json`` contents) of the scene's published stages, read-only."""
         return self._receipts
 
-    # -- progress ----------------------------------------------------------------------------
     def progress(self, iterable: Iterable[T], desc: str = "", total: int | None = None) -> Iterator[T]:
         """Iterate with progress: one tqdm bar on a terminal console; otherwise a line in the log every
         ``progress_every_s`` and on the console every minute (only loops that long show there)."""
@@ -153,7 +145,6 @@ class StageContext:
                 last_con = now
                 print(f"  [{self.stage}] {line}", file=con, flush=True)
 
-    # -- tests -------------------------------------------------------------------------------
     @classmethod
     def for_test(cls, tmp: Path, inputs: Mapping[str, Path | None] | None = None,
                  outputs: Iterable[str] = (), stage: str = "test", scene_dir: Path | None = None,
