@@ -13,7 +13,7 @@ distance of the trimmed points from it (or half the median camera distance witho
 surroundings instead (a camera inside it, or a radius over ``HOLDS_ROOM`` x the framed radius: photos
 of a statue in a room, a fox on a shelf), the sphere of the object of interest: centred where the
 view axes converge (``look_at_point``), with the radius that the photos frame there (the median over
-views of the largest sphere about the centre that projects inside the image), shrunk to ``margin`` x
+views of the sphere about the centre reaching the mean of the horizontal and vertical image margins), shrunk to ``margin`` x
 the 95th-percentile distance of the sparse points within it where they lie closer.
 ``world_from_unit`` maps x_unit -> centre + radius * x_unit (no rotation).
 """
@@ -84,8 +84,9 @@ HOLDS_ROOM = 1.5   # a points sphere this many times the framed radius holds the
 
 
 def framed_radius(cams: Sequence[Camera], center: np.ndarray) -> float:
-    """Median over views of the largest sphere about ``center`` [3] that projects inside the image:
-    distance x sin(angle from the centre's ray to the nearest image border); 0 where it is behind or outside."""
+    """Median over views of the sphere about ``center`` [3] that the photo frames: distance x sin(angle from
+    the centre's ray to the image border, the mean of the horizontal and the vertical margin, so a tall
+    statue in a portrait photo or a fountain in a landscape one is held); 0 where it is behind or outside."""
     out = []
     for c in cams:
         x = c.cam_from_world[:3, :3] @ center + c.cam_from_world[:3, 3]
@@ -93,7 +94,8 @@ def framed_radius(cams: Sequence[Camera], center: np.ndarray) -> float:
             out.append(0.0)
             continue
         u, v = (c.K @ (x / x[2]))[:2]
-        margin_px = min(u, c.width - u, v, c.height - v)
+        mx, my = min(u, c.width - u), min(v, c.height - v)
+        margin_px = 0.5 * (mx + my) if min(mx, my) > 0 else 0.0   # between the short side's and the long side's
         if margin_px <= 0:
             out.append(0.0)
             continue
