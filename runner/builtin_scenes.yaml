@@ -4,7 +4,10 @@
 # or mesh: FILE (your own PLY/OBJ in the scene folder; up: its up axis, default y),
 # views, resolution (px, square), seed, elevation ([lowest, highest] camera elevation in degrees,
 # default [-5, 55]; [-90, 90] for the whole sphere), distractors (view-inconsistent people/horse
-# clutter), background (black | white | sky; default sky with distractors, else black).
+# clutter), background (black | white | sky | room; default sky with distractors, else black; room: the
+# object stands on a wooden table inside a textured room, with no masks given to the pipeline; the GT
+# mesh is the object plus the table top around it and the evaluator crops both meshes to the object's
+# sphere, the gt index's eval_sphere; cameras must stay above the table top).
 demo:
   source: synthetic
   object: vase
@@ -63,6 +66,15 @@ synth_tower:
   views: 40
   resolution: 256
   seed: 1
+
+# the demo standing on a textured table inside a textured room: no black background, no masks, same cameras
+demo_room:
+  source: synthetic
+  object: vase
+  views: 40
+  resolution: 256
+  seed: 0
+  background: room
 
 # the demo with passers-by and a sky backdrop, for the masks stage
 demo_distractors:

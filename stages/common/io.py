@@ -146,16 +146,22 @@ class GtIndex:
     masks: Mapping[str, str] = field(default_factory=dict)
     radius: float | None = None
     center: np.ndarray | None = None
+    eval_sphere: tuple[np.ndarray, float] | None = None
+    """(center, radius) the evaluator crops to when the GT mesh holds more than the object (index key
+    ``eval_sphere``: {center, radius}), else None."""
 
     @classmethod
     def read(cls, folder: Path) -> "GtIndex":
         idx, where = _index(folder, "gt"), Path(folder) / "index.json"
-        center = idx.get("center")
+        center, es = idx.get("center"), idx.get("eval_sphere")
+        if es is not None and (not isinstance(es, Mapping) or "center" not in es or not es.get("radius")):
+            raise StageInputError(f"{where}: eval_sphere must be {{center: [x, y, z], radius: r > 0}}, got {es!r}")
         return cls(Path(folder), bool(idx.get("available")), idx.get("mesh"), idx.get("cameras"),
                    {e.id: e.file for e in _entries(idx, "depths", where)},
                    {e.id: e.file for e in _entries(idx, "masks", where)},
                    float(idx["radius"]) if idx.get("radius") else None,
-                   None if center is None else np.asarray(center, dtype=np.float64))
+                   None if center is None else np.asarray(center, dtype=np.float64),
+                   None if es is None else (np.asarray(es["center"], dtype=np.float64), float(es["radius"])))
 
     def path(self, rel: str) -> Path:
         return self.folder / rel

@@ -5,6 +5,11 @@ Chosen here: exact point-to-triangle distances (vcglib grid search) on fixed-den
 alignment of estimated poses by a trimmed-Umeyama Sim(3) on camera centres, refined by
 point-to-plane ICP with the scale fixed; reconstruction points culled by dilated masks over all
 views (GT masks in the GT frame when present, else the mask_set with the estimated cameras).
+Crop: both meshes are scored only inside one sphere (GT frame, after alignment): the gt index's
+``eval_sphere`` when it has one (a GT mesh holding more than the object, e.g. the synthetic room's
+table top), else the GT bounding sphere times ``crop_margin``; metrics.json names it under ``crop``.
+A reconstruction holding far more than the object (a whole room) never fails the evaluation: past
+``max_points`` samples the spacing is raised and ``sampling.spacing_raised`` says so.
 Without a GT mesh, metrics.json says ``has_gt: false`` and the geometry numbers are null.
 """
 from __future__ import annotations
@@ -25,7 +30,7 @@ from .align import icp_refine, transform
 from .depth import depth_metrics
 from .distances import sample_surface
 from .figures import write_figures
-from .geometry import compare_meshes
+from .geometry import compare_meshes, crop_faces
 from .poses import camera_alignment, match_cameras, pose_errors, same_frame
 
 GEOMETRY_KEYS = ("chamfer", "accuracy", "completeness", "chamfer_rel", "precision", "recall", "f1")
@@ -59,6 +64,10 @@ class Params:
     """Confidence threshold for depth coverage and confident-pixel AbsRel."""
     seed: int = 0
     """Seed of the surface sampling."""
+    crop_margin: float = 1.5
+    """Without an eval_sphere in the GT: score only inside the GT bounding sphere times this (0 = no crop)."""
+    max_points: int = 20_000_000
+    """Sample budget per surface before thinning; past it the spacing is raised (and recorded), never a failure."""
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -125,9 +134,24 @@ def _alignment_mode(params: Params, pairs: list, est_cams, truth: GroundTruth, n
     return params.align
 
 
+def crop_sphere(params: Params, truth: GroundTruth) -> tuple[tuple[np.ndarray, float] | None, str | None]:
+    """((center, radius), what it is) of the sphere both meshes are scored inside (GT frame), or (None, None)."""
+    if truth.index.eval_sphere is not None:
+        return truth.index.eval_sphere, "gt eval_sphere"
+    if params.crop_margin > 0 and truth.center is not None and truth.radius:
+        return (np.asarray(truth.center, float), params.crop_margin * truth.radius), \
+            f"gt bounding sphere x {params.crop_margin:g}"
+    return None, None
+
+
 def _refine_by_icp(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundTruth,
                    gt_from_rec: np.ndarray) -> tuple[np.ndarray, dict]:
-    """Point-to-plane ICP from the camera alignment; info says how far ICP moved it."""
+    """Point-to-plane ICP from the camera alignment (on the reconstruction inside the crop sphere
+    grown by max_dist, when that holds any surface); info says how far ICP moved it."""
+    crop, _ = crop_sphere(params, truth)
+    if crop is not None:
+        f = crop_faces(transform(rec[0], gt_from_rec), rec[1], crop[0], crop[1] + params.max_dist_rel * truth.radius)
+        rec = (rec[0], f) if len(f) else rec
     pts, _ = sample_surface(*rec, params.icp_points, np.random.default_rng(params.seed + 1))
     refined, info = icp_refine(pts, *truth.mesh, gt_from_rec, params.max_dist_rel * truth.radius,
                                iters=params.icp_iters)
@@ -143,13 +167,16 @@ def _geometry(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundT
     """Chamfer / F1 block (and the arrays for the figures) of the reconstruction in the GT frame."""
     cull = cull_views(truth, masks, est_cams, gt_from_rec) if params.cull_masks else None
     size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
+    crop, crop_source = crop_sphere(params, truth)
     geo, arrays = compare_meshes(transform(rec[0], gt_from_rec), rec[1], *truth.mesh, truth.radius,
                                  spacing_rel=params.spacing_rel, max_dist_rel=params.max_dist_rel,
                                  taus_rel=tuple(params.taus_rel), tau_rel=params.tau_rel,
                                  outliers=params.outliers, seed=params.seed, cull_views=cull,
                                  cull_dilate_px=int(round(params.cull_dilate_rel * size)),
-                                 oversample=params.oversample)
+                                 oversample=params.oversample, crop=crop, max_points=params.max_points)
     geo["culled_by"] = None if not cull else ("gt masks" if truth.index.masks else "mask_set")
+    if geo["crop"] is not None:
+        geo["crop"]["source"] = crop_source
     return geo, arrays
 
 
@@ -161,7 +188,8 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
     timings: dict[str, float] = {}
     truth = read_ground_truth(gt)
     m: dict[str, Any] = {"schema": "metrics", "has_gt": truth.mesh is not None, **{k: None for k in GEOMETRY_KEYS},
-                         "tau_rel": params.tau_rel, "radius": truth.radius, "pose": None, "depth": None, "notes": []}
+                         "tau_rel": params.tau_rel, "radius": truth.radius, "pose": None, "depth": None, "crop": None,
+                         "notes": []}
     est_cams, world_from_unit = (read_camera_set(cameras)[:2] if cameras is not None else (None, np.eye(4)))
     pairs = match_cameras(est_cams, truth.cameras) if est_cams and truth.cameras else []
     mode = _alignment_mode(params, pairs, est_cams, truth, m["notes"])
@@ -184,6 +212,9 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
         geo, arrays = _geometry(params, rec, truth, masks, est_cams, gt_from_rec)
         timings["geometry_s"] = time.monotonic() - t0
         m.update(geo)
+        if (raised := geo["sampling"]["spacing_raised"]) is not None:
+            m["notes"].append(f"sampling spacing raised from {raised['from']:.4g} to {raised['to']:.4g} "
+                              f"({raised['reason']})")
     elif truth.mesh is not None:
         m["notes"].append("no reconstructed mesh: geometry metrics are null")
     if m.get("alignment") is not None or mode == "none":

@@ -4,7 +4,9 @@
 validates ``gt_mesh`` (PLY/OBJ -> PLY) and ``gt_cameras`` (transforms.json / cameras.npz / COLMAP,
 via stages.common.camera_formats; K rescaled to the downscaled images). ``source: synthetic``
 renders ``object`` / ``views`` / ``resolution`` / ``seed`` / ``distractors`` / ``background`` /
-``elevation`` (synthetic.py) and writes its exact GT (gt.py); with ``mesh: FILE`` (PLY/OBJ in the
+``elevation`` (synthetic.py) and writes its exact GT (gt.py; with ``background: room`` the GT mesh is
+the object plus the table top around it, and the gt index's ``eval_sphere`` the object's sphere that
+the evaluator crops to); with ``mesh: FILE`` (PLY/OBJ in the
 scene folder; ``up``: its up axis, default y) it renders that mesh instead of a built-in object,
 moved to the renderer's world (bounding-box centre at the origin, bounding radius 0.95, up to +z). Both give the same three artifacts: ``images``
 (image_set, per-image ``K`` when known), ``gt`` and ``figures`` (contact sheet, GT sheet).
@@ -27,7 +29,7 @@ from .gt import contact_sheet, gt_sheet, thumbnail, write_no_gt, write_photo_gt,
 from .objects import BUILTIN_OBJECTS
 from .photos import read_photos
 
-BACKGROUNDS = ("black", "white", "sky")
+BACKGROUNDS = ("black", "white", "sky", "room")   # == synthetic.BACKGROUNDS (kept here: no torch import)
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
 SYNTHETIC_KEYS = ("object", "mesh", "up", "views", "resolution", "seed", "elevation", "distractors", "background")
 # scene.yaml keys the runner accepts for synthetic scenes that this renderer does not use (yet)

@@ -3,8 +3,10 @@
 Layout (schema ``gt``): ``index.json`` + ``mesh.ply`` + ``cameras.json`` (camera_set layout,
 world_from_unit = identity) + ``depth/<id>.exr`` (z-depth, world units, 0 = background) +
 ``masks/<id>.png`` (object foreground 255) + ``distractor_masks/<id>.png`` (synthetic clutter, 255).
-Everything lives in the GT world frame; ``radius``/``center`` are the GT mesh's bounding sphere
-about its bounding-box centre. Figures: ``contact_sheet.png`` (inputs) and, for synthetic scenes,
+Everything lives in the GT world frame; ``radius``/``center`` are the GT object's bounding sphere
+about its bounding-box centre. ``eval_sphere`` ({center, radius} or null): when the GT mesh holds more
+than the object (a synthetic ``room`` scene: the object plus the table top it stands on), the sphere
+the evaluator crops both meshes to before scoring (the object's sphere). Figures: ``contact_sheet.png`` (inputs) and, for synthetic scenes,
 ``gt_sheet.png`` (image | GT depth | object mask | distractor mask for a few views).
 """
 from __future__ import annotations
@@ -35,10 +37,14 @@ def bounding(vertices: np.ndarray) -> tuple[list, float]:
 
 def write_no_gt(out: Path) -> dict:
     idx = {"schema": "gt", "available": False, "mesh": None, "cameras": None, "depths": None,
-           "masks": None, "radius": None, "center": None}
+           "masks": None, "radius": None, "center": None, "eval_sphere": None}
     Path(out).mkdir(parents=True, exist_ok=True)
     write_json(Path(out) / "index.json", idx)
     return idx
+
+
+def _sphere(s) -> dict | None:
+    return None if s is None else {"center": np.asarray(s[0], float).tolist(), "radius": float(s[1])}
 
 
 def write_synthetic_gt(out: Path, sc) -> dict:
@@ -46,7 +52,8 @@ def write_synthetic_gt(out: Path, sc) -> dict:
     out = Path(out)
     for sub in ("depth", "masks", "distractor_masks"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    write_ply(out / "mesh.ply", sc.vertices, sc.faces)
+    V, F = sc.gt_mesh()
+    write_ply(out / "mesh.ply", V, F)
     h, w = sc.depth.shape[1:]
     _cameras_json(out / "cameras.json", [Camera(i, w, h, sc.K, M) for i, M in zip(sc.ids, sc.cam_from_world)])
     depths, masks, dmasks = [], [], []
@@ -60,7 +67,8 @@ def write_synthetic_gt(out: Path, sc) -> dict:
     idx = {"schema": "gt", "available": True, "source": "synthetic", "object": sc.object, "units": "world",
            "mesh": "mesh.ply", "cameras": "cameras.json", "depths": depths, "masks": masks,
            "distractor_masks": dmasks, "background": sc.background,
-           "radius": float(sc.radius), "center": np.asarray(sc.center, float).tolist()}
+           "radius": float(sc.radius), "center": np.asarray(sc.center, float).tolist(),
+           "eval_sphere": _sphere(sc.eval_sphere)}
     write_json(out / "index.json", idx)
     return idx
 

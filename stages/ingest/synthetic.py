@@ -18,7 +18,12 @@ Open3D for ``mesh`` scenes)::
     sc.sdf(pts)          # [M] first-order signed distance f / |grad f| (exact to ~1e-4 near the surface)
     render_synthetic(obj, views, resolution, seed, distractors=False, background="black",
                      mesh=None, up="y", elevation=(-5, 55), gt_resolution=None, sphere=False)
-    background: "black" (DTU-like) | "white" | "sky" (a sky/ground backdrop at infinity).
+    background: "black" (DTU-like) | "white" | "sky" (a sky/ground backdrop at infinity) | "room" (the
+    object standing on a wooden table inside a textured room: room.py; cameras must be above the table).
+    sc.table_z           # room: world z of the table top (the object's lowest point); else None
+    sc.gt_mesh()         # the evaluation GT mesh: the object's, or (room) the object plus the table top
+                         # around it inside sc.eval_sphere (room.table_gt_mesh)
+    sc.eval_sphere       # room: (center, radius) the evaluator crops to (the object's sphere); else None
     mesh: a MeshFile (meshfile.py) to render instead of a built-in object (``obj`` then only names
     it and picks its photo tiles); up: its up axis; elevation: the camera orbit's range, degrees.
     sphere: views spread evenly by area over the whole sphere (a Fibonacci spiral; ``elevation`` is
@@ -36,6 +41,7 @@ views, resolution, seed, elevation).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -50,13 +56,15 @@ from .csg_objects import build_csg_object
 from .field import Field
 from .meshfile import MeshFile
 from .objects import BUILTIN_OBJECTS, THIN_OBJECTS, build_object
+from .room import Room
 from .surface import SurfaceField
 from .texture import add_distractors, linear_to_srgb, sky_colour
 
-__all__ = ["OBJECTS", "SyntheticScene", "render_synthetic", "orbit_cameras", "object_mesh", "scene_cameras",
+__all__ = ["BACKGROUNDS", "OBJECTS", "SyntheticScene", "render_synthetic", "orbit_cameras", "object_mesh", "scene_cameras",
            "make_field", "view_ids"]
 OBJECTS = BUILTIN_OBJECTS
 DEFAULT_ELEVATION = (-5.0, 55.0)
+BACKGROUNDS = ("black", "white", "sky", "room")
 LIGHT = np.array([0.55, -0.35, 0.76]) / np.linalg.norm([0.55, -0.35, 0.76])  # world, towards the light
 AMBIENT = 0.3
 
@@ -80,6 +88,25 @@ class SyntheticScene:
     radius: float
     background: str = "black"
     field: SurfaceField | None = field(default=None, repr=False)
+    table_z: float | None = None
+    _gt_mesh: tuple | None = dataclasses.field(default=None, repr=False)
+
+    @property
+    def eval_sphere(self) -> tuple[np.ndarray, float] | None:
+        """(center, radius) the evaluator crops to: the object's sphere when the GT surface holds more
+        than the object (the room's table top), else None."""
+        return (np.asarray(self.center, float), float(self.radius)) if self.background == "room" else None
+
+    def gt_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The evaluation GT mesh (vertices, faces): the object mesh, or with the room background the
+        object without its bottom faces plus the table-top disc inside ``eval_sphere`` (room.py)."""
+        if self.background != "room":
+            return self.vertices, self.faces
+        if self._gt_mesh is None:
+            from .room import table_gt_mesh
+            self._gt_mesh = table_gt_mesh(self.vertices, self.faces, self.implicit, self.center, self.radius,
+                                          self.table_z)
+        return self._gt_mesh
 
     def implicit(self, pts: np.ndarray) -> np.ndarray:
         return self.field.f_np(pts)
@@ -142,7 +169,7 @@ def make_field(object: str, seed: int = 0, mesh: MeshFile | None = None, up: str
 
 
 def _render_views(fld: SurfaceField, tex: torch.Tensor, K: np.ndarray, Ms: np.ndarray, res: int,
-                  background: str, seed: int):
+                  background: str, seed: int, room: Room | None = None):
     """A batch of views (one trace call, so per-op overhead is shared): lists of rgb linear
     [H,W,3], depth [H,W], normal [H,W,3], coverage [H,W]."""
     K2 = K.copy()
@@ -169,6 +196,8 @@ def _render_views(fld: SurfaceField, tex: torch.Tensor, K: np.ndarray, Ms: np.nd
         col[miss] = torch.from_numpy(sky_colour(D[miss].numpy(), seed))
     elif background == "white":
         col[miss] = 1.0
+    elif background == "room":
+        col[miss] = room.colour(O[miss], D[miss], LIGHT, AMBIENT)
     out = []
     for k, M in enumerate(Ms):
         s0 = k * per
@@ -192,8 +221,8 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
                      sphere: bool = False) -> SyntheticScene:
     """Render ``views`` images of ``object`` (one of OBJECTS, or the name of ``mesh``) at
     ``resolution`` px square, with GT (``gt_resolution``: see make_field; ``sphere``: see scene_cameras)."""
-    if background not in ("black", "white", "sky"):
-        raise ValueError(f"background {background!r}: choose black, white or sky")
+    if background not in BACKGROUNDS:
+        raise ValueError(f"background {background!r}: choose {', '.join(BACKGROUNDS)}")
     if views < 1 or resolution < 8:
         raise ValueError("views must be >= 1 and resolution >= 8")
     workers = max(1, threads or min(2, os.cpu_count() or 1))
@@ -203,12 +232,17 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
         fld = make_field(object, seed, mesh, up, gt_resolution)
         tex = fld.texture(resolution)
         K, Ms = scene_cameras(views, resolution, seed, elevation, sphere)
+        V, F = fld.mesh()                          # a CSG solid's marching cubes: torch, one thread too
+        room = None
+        if background == "room":                   # the table top at the object's lowest point
+            room = Room(float(V[:, 2].min()), seed)
+            room.check_cameras(np.array([-M[:3, :3].T @ M[:3, 3] for M in Ms]))
+            room.wood(), room.faces()              # build the (cached) textures once, before the workers
         batch = int(np.clip(1_200_000 // (5 * resolution * resolution), 1, max(1, -(-views // workers))))
         starts = list(range(0, views, batch))
-        job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed)  # noqa: E731
+        job = lambda b0: _render_views(fld, tex, K, Ms[b0:b0 + batch], resolution, background, seed, room)  # noqa: E731
         with ThreadPoolExecutor(workers) as ex:   # torch ops release the GIL
             results = [r for rs in ex.map(job, starts) for r in rs]
-        V, F = fld.mesh()                          # a CSG solid's marching cubes: torch, one thread too
     finally:
         torch.set_num_threads(old)
     imgs, deps, nors, covs = (list(x) for x in zip(*results))
@@ -225,4 +259,4 @@ def render_synthetic(object: str, views: int, resolution: int, seed: int = 0, di
         depth=depth, masks=depth > 0, normals=np.stack(nors).astype(np.float32),
         coverage=np.stack(covs).astype(np.float32), distractor_masks=dalpha >= 0.5, distractor_alpha=dalpha,
         vertices=V, faces=F, center=center, radius=float(np.linalg.norm(V - center, axis=1).max()),
-        background=background, field=fld)
+        background=background, field=fld, table_z=None if room is None else room.table_z)

@@ -311,3 +311,62 @@ def test_mask_set_culling_in_the_reconstruction_frame(tmp_path):
                    cameras=inputs["cameras"], masks=ms)
     assert cut["culled_by"] == "mask_set" and cut["sampling"]["rec_points_culled"] > 0
     assert raw["precision"] < 0.999 and cut["precision"] == 1.0
+
+
+def _with_far_slab(v, f, z=6.0, half=300.0):
+    """The mesh plus a huge square two-triangle slab far above it (a room the reconstruction also holds)."""
+    s = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
+    return np.concatenate([v, s]), np.concatenate([f, np.array([[0, 1, 2], [0, 2, 3]]) + len(v)])
+
+
+def test_crop_scores_only_inside_the_sphere():
+    v, f = icosphere(4)
+    rv, rf = _with_far_slab(v, f)
+    m, _ = compare_meshes(rv, rf, v, f, 1.0, crop=(np.zeros(3), 1.2), **FAST)
+    assert m["chamfer_rel"] < 1e-6 and m["f1"] == 1.0
+    assert m["crop"]["radius"] == 1.2 and m["crop"]["rec_faces"] == len(f) and m["crop"]["rec_faces_total"] == len(rf)
+    assert m["sampling"]["spacing_raised"] is None
+    # the crop is exact: a GT that holds more (a table top) only counts inside the sphere
+    tv, tf = _with_far_slab(v, f, z=-0.5, half=3.0)
+    m2, arr = compare_meshes(v, f, tv, tf, 1.0, crop=(np.zeros(3), 1.0), **FAST)
+    assert (np.linalg.norm(arr["gt_points"], axis=1) <= 1.0 + 1e-12).all()
+    assert 0.0 < m2["recall"] < 1.0                       # the disc inside the sphere is missing in rec
+
+
+def test_oversized_reconstruction_raises_the_spacing_instead_of_failing():
+    v, f = icosphere(4)
+    rv, rf = _with_far_slab(v, f)
+    m, _ = compare_meshes(rv, rf, v, f, 1.0, max_points=20_000, **FAST)   # no crop: the slab sets the budget
+    assert m["sampling"]["spacing_raised"]["to"] > 1.0 and m["chamfer"] is not None
+    big, bf = icosphere(4, radius=0.999)                                # inside the crop: a lot of area
+    m, _ = compare_meshes(np.concatenate([v, big]), np.concatenate([f, bf + len(v)]), v, f, 1.0,
+                          crop=(np.zeros(3), 1.5), max_points=20_000, **FAST)
+    r = m["sampling"]["spacing_raised"]
+    assert r is not None and r["from"] == pytest.approx(0.02) and r["to"] > 0.02
+    assert m["sampling"]["spacing"] == r["to"] and m["precision"] == 1.0
+
+
+def test_stage_crops_to_the_gt_eval_sphere_and_never_fails_on_a_room(tmp_path):
+    S = _known_sim3()
+    inputs = _scene(tmp_path, S)
+    from stages.common.io import read_ply
+    v, f, _ = read_ply(inputs["mesh"] / "mesh.ply")
+    gv, gf, _ = read_ply(inputs["gt"] / "mesh.ply")
+    rv, rf = _with_far_slab(*(transform(gv, np.eye(4)), gf), z=3.0, half=200.0)   # in the GT frame
+    write_ply(inputs["mesh"] / "mesh.ply", transform(rv, np.linalg.inv(S)), rf)
+    p = Params(spacing_rel=0.02, icp_points=3000, cull_masks=False)
+    kw = dict(mesh=inputs["mesh"], cameras=inputs["cameras"])
+    # no eval_sphere: cropped to the GT bounding sphere x 1.5; a tight sample budget: coarser, recorded
+    m = evaluate(inputs["gt"], tmp_path / "m0", tmp_path / "f0", Params(**{**p.__dict__, "max_points": 2000}), **kw)
+    _validate(m, "metrics")
+    assert m["crop"]["source"] == "gt bounding sphere x 1.5" and m["crop"]["radius"] == pytest.approx(0.75)
+    assert m["sampling"]["spacing_raised"]["to"] > m["sampling"]["spacing_raised"]["from"]
+    assert any("spacing raised" in n for n in m["notes"]) and m["chamfer_rel"] < 1e-3 and m["f1"] == 1.0
+    # with an eval_sphere in the GT index: that sphere, scored like the GT alone
+    gi = json.loads((inputs["gt"] / "index.json").read_text())
+    gi["eval_sphere"] = {"center": [0.0, 0.0, 0.0], "radius": 0.55}
+    write_json(inputs["gt"] / "index.json", gi)
+    _validate(gi, "gt")
+    m = evaluate(inputs["gt"], tmp_path / "m1", tmp_path / "f1", p, **kw)
+    assert m["crop"]["source"] == "gt eval_sphere" and m["crop"]["radius"] == 0.55
+    assert m["chamfer_rel"] < 2e-5 and m["f1"] == 1.0 and m["sampling"]["spacing_raised"] is None

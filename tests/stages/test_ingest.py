@@ -191,3 +191,26 @@ def test_photo_gt_mesh_and_cameras(tmp_path):
     assert got[3]["width"] == 32 and np.allclose(got[3]["K"], np.diag([0.5, 0.5, 1]) @ sc.K)
     with pytest.raises(StageInputError, match="outside the scene folder"):
         _run(tmp_path / "x", {"gt_mesh": "../gt.obj"})
+
+
+def test_synthetic_room_scene_writes_the_eval_sphere_and_table_gt(tmp_path):
+    from runner.scene import load_scene
+    from stages.common.io import GtIndex
+    from stages.ingest import synthetic_config
+    demo, room = load_scene(REPO, "demo").config, load_scene(REPO, "demo_room").config
+    assert room == {**demo, "background": "room"} and synthetic_config(room)["background"] == "room"
+    assert "masks" not in room                                       # the pipeline gets no masks for it
+    cfg = {"source": "synthetic", "object": "urn", "views": 3, "resolution": 32, "seed": 1, "background": "room"}
+    ctx = _run(tmp_path, cfg)
+    gt = _valid(ctx.output("gt"), "gt")
+    assert gt["background"] == "room"
+    es = gt["eval_sphere"]
+    assert es["radius"] == gt["radius"] and es["center"] == gt["center"]
+    assert GtIndex.read(ctx.output("gt")).eval_sphere[1] == es["radius"]
+    V, F, _ = read_ply(ctx.output("gt") / "mesh.ply")
+    z0 = V[:, 2].min()
+    on_table = (np.abs(V[F][:, :, 2] - z0) < 1e-6).all(1)
+    assert on_table.sum() > 1000                                     # the table-top disc around the urn
+    assert (read_rgb(ctx.output("images") / "view_000.png").max(-1) > 25).all()
+    for k in range(3):                                               # GT masks: the object only
+        assert 0 < (read_mask(ctx.output("gt") / gt["masks"][k]["file"]) > 0).mean() < 0.8

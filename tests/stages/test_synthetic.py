@@ -133,3 +133,73 @@ def test_every_object_renders(obj):
     assert sc.masks.any(axis=(1, 2)).all()
     assert 0.7 < sc.radius < 1.25
     assert np.abs(sc.implicit(sc.vertices[::97])).max() < 1e-5
+
+
+@pytest.fixture(scope="module")
+def room():
+    return render_synthetic("vase", views=4, resolution=64, seed=0, background="room")
+
+
+def test_room_background_has_no_black_and_keeps_the_object_gt(room):
+    black = render_synthetic("vase", views=4, resolution=64, seed=0)
+    assert (room.images.max(-1) > 25).all()                               # the room behind every pixel
+    assert np.array_equal(room.depth, black.depth) and np.array_equal(room.masks, black.masks)
+    assert np.array_equal(room.normals, black.normals) and np.array_equal(room.coverage, black.coverage)
+    full = room.coverage == 1                                             # object pixels are unchanged
+    assert np.array_equal(room.images[full], black.images[full])
+    assert room.table_z == pytest.approx(room.vertices[:, 2].min()) and black.table_z is None
+    assert black.eval_sphere is None and room.eval_sphere[1] == room.radius
+
+
+def test_room_table_top_is_where_expected(room):
+    import torch
+    from stages.common.cameras import pixel_rays
+    from stages.ingest.room import TABLE_RADIUS, Room
+    rm = Room(room.table_z, 0)
+    for k in range(len(room.ids)):
+        o, d = pixel_rays(room.K, room.cam_from_world[k], 64, 64)
+        t, n, alb = rm.hit(torch.from_numpy(o).float(), torch.from_numpy(d).float())
+        t = t.numpy()
+        tp = (room.table_z - o[:, 2]) / d[:, 2]                           # the analytic plane z = table_z
+        P = o + tp[:, None] * d
+        on_top = (tp > 0) & ((P[:, :2] ** 2).sum(1) < (TABLE_RADIUS - 0.01) ** 2)
+        assert on_top.mean() > 0.1                                        # the table fills part of the view
+        assert np.allclose(t[on_top], tp[on_top], rtol=1e-4)
+        assert np.allclose(n.numpy()[on_top], [0, 0, 1])
+        bg = (room.coverage[k] == 0).ravel() & on_top                     # wood: red > green > blue
+        rgb = room.images[k].reshape(-1, 3)[bg].astype(float).mean(0)
+        assert rgb[0] > rgb[1] > rgb[2]
+        assert np.isfinite(t).all() and (t > 0).all()                     # every ray meets the room
+
+
+def test_room_gt_mesh_is_object_plus_table_top_in_the_sphere(room):
+    V, F = room.gt_mesh()
+    c, r = room.eval_sphere
+    z0 = room.table_z
+    tri = V[F]
+    flat = (np.abs(tri[:, :, 2] - z0) < 1e-9).all(1)
+    nz = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2]
+    assert (nz[flat] > 0).all()                      # only the disc lies on the table; the object's bottom is gone
+    disc = tri[flat]
+    edges = np.linalg.norm(disc - np.roll(disc, 1, axis=1), axis=2)
+    assert edges.max() <= 0.005 * r * (1 + 1e-9)
+    cent = disc.mean(1)
+    assert (room.implicit(cent + [0, 0, 1e-4 * r]) >= 0).all()           # none under the object
+    assert (np.linalg.norm(disc - c, axis=2).min(1) <= r).all()          # clipped to the sphere
+    # every table-top point inside the sphere and clear of the object is covered by the disc
+    rng = np.random.default_rng(0)
+    rho = np.sqrt(r * r - (z0 - c[2]) ** 2)
+    q = np.c_[c[:2] + rng.uniform(-rho, rho, (4000, 2)), np.full(4000, z0)]
+    q = q[(np.linalg.norm(q - c, axis=1) < r) & (room.sdf(q + [0, 0, 1e-3]) > 0.01)]
+    assert len(q) > 500
+    from scipy.spatial import cKDTree
+    assert cKDTree(cent).query(q)[0].max() < 0.005 * r
+    # the object part: every object face off the table is kept
+    Vo, Fo = room.vertices, room.faces
+    n_bottom = ((np.abs(Vo[Fo][:, :, 2] - z0) < 1e-9).all(1)).sum()
+    assert n_bottom > 0 and len(F) - len(disc) == len(Fo) - n_bottom
+
+
+def test_room_needs_cameras_above_the_table():
+    with pytest.raises(ValueError, match="table top"):
+        render_synthetic("vase", views=3, resolution=32, seed=0, background="room", sphere=True)
