@@ -57,7 +57,7 @@ class Params:
     icp_iters: int = 20
     """Maximum ICP iterations."""
     cull_masks: bool = True
-    """Cull reconstruction samples outside the dilated masks (when masks exist)."""
+    """Cull reconstruction samples outside the dilated masks (when masks exist and the GT has no eval_sphere, which decides instead)."""
     cull_dilate_rel: float = 0.02
     """Mask dilation radius relative to the larger image side."""
     depth_conf_min: float = 0.5
@@ -165,7 +165,10 @@ def _refine_by_icp(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: Gr
 
 def _geometry(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundTruth, masks: Path | None, est_cams, gt_from_rec: np.ndarray) -> tuple[dict, dict]:
     """Chamfer / F1 block (and the arrays for the figures) of the reconstruction in the GT frame."""
-    cull = cull_views(truth, masks, est_cams, gt_from_rec) if params.cull_masks else None
+    # an eval_sphere says what is scored (the object and the table top around it): object-only masks
+    # would cull the reconstructed table that the GT holds, so the sphere replaces the masks there
+    by_sphere = truth.index.eval_sphere is not None
+    cull = cull_views(truth, masks, est_cams, gt_from_rec) if params.cull_masks and not by_sphere else None
     size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
     crop, crop_source = crop_sphere(params, truth)
     geo, arrays = compare_meshes(transform(rec[0], gt_from_rec), rec[1], *truth.mesh, truth.radius,

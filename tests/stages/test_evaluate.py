@@ -370,3 +370,6 @@ def test_stage_crops_to_the_gt_eval_sphere_and_never_fails_on_a_room(tmp_path):
     m = evaluate(inputs["gt"], tmp_path / "m1", tmp_path / "f1", p, **kw)
     assert m["crop"]["source"] == "gt eval_sphere" and m["crop"]["radius"] == 0.55
     assert m["chamfer_rel"] < 2e-5 and m["f1"] == 1.0 and m["sampling"]["spacing_raised"] is None
+    # the GT has masks, but with an eval_sphere the sphere decides what is scored: no mask culling
+    m = evaluate(inputs["gt"], tmp_path / "m2", tmp_path / "f2", Params(spacing_rel=0.02, icp_points=3000), **kw)
+    assert m["culled_by"] is None and m["chamfer_rel"] < 2e-5
