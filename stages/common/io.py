@@ -112,6 +112,13 @@ class MaskSet:
     def files(self, distractors: bool = False) -> dict[str, Path]:
         return {e.id: self.folder / e.file for e in (self.distractors if distractors else self.masks)}
 
+    @property
+    def outlines_object(self) -> bool:
+        """Whether the foreground masks outline the object: the user's masks, a dark backdrop the masks
+        stage found, or a mask_set that does not say. Where the stage found sky, a backdrop or nothing,
+        the scene goes on beyond the object: only the distractor masks are to be trusted."""
+        return self.raw.get("background") in (None, "dark", "user")
+
 
 @dataclass(frozen=True)
 class DepthSet:

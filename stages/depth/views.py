@@ -33,14 +33,18 @@ class View:
 
 
 def load_views(images: Path, cameras: Path, masks: Path | None) -> tuple[list[View], np.ndarray]:
-    """Views (posed, unit frame) for the images that have a camera, and world_from_unit [4, 4]."""
+    """Views (posed, unit frame) for the images that have a camera, and world_from_unit [4, 4]. A view's
+    mask is the object's where the masks outline it, else every pixel but the distractors."""
     try:
         cams, world_from_unit, _ = read_camera_set(cameras)
     except (OSError, KeyError, ValueError) as e:
         raise StageInputError(f"{cameras}/index.json: not a readable camera_set ({e}); rerun sfm") from e
     image_set = ImageSet.read(images)
     entries = image_set.by_id()
-    mask_files = MaskSet.read(masks).files() if masks is not None else {}
+    mset = MaskSet.read(masks) if masks is not None else None
+    mask_files = mset.files() if mset is not None else {}
+    # masks that do not outline the object (sky, a backdrop): depth everywhere but on the distractors
+    avoid = mset.files(distractors=True) if mset is not None and not mset.outlines_object else None
     views = []
     for c in cams:
         if c.id not in entries:
@@ -59,6 +63,8 @@ def load_views(images: Path, cameras: Path, masks: Path | None) -> tuple[list[Vi
                 raise StageInputError(f"{mask_files[c.id]}: mask is {m.shape[1]}x{m.shape[0]}, image "
                                       f"{c.id} is {im.shape[1]}x{im.shape[0]}; masks must match the sfm images")
             m = m > 127
+            if avoid is not None:
+                m = ~(read_mask(avoid[c.id]) > 127) if c.id in avoid else np.ones_like(m)
         views.append(View(c.id, im, c.K, cam_from_unit(c.cam_from_world, world_from_unit), m))
     if not views:
         raise StageInputError(f"{cameras}/index.json: no camera id matches an image id in {images}/index.json; "

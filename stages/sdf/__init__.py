@@ -125,8 +125,9 @@ def choose_background(p: Params, masks: Path | None) -> tuple[Params, str]:
     outside the sphere)."""
     if p.background != "auto":
         return p, f"{p.background} (set)"
-    found = MaskSet.read(masks).raw.get("background") if masks is not None else "no masks"
-    mode = "constant" if found in (None, "dark", "user") else "nerf"
+    mset = MaskSet.read(masks) if masks is not None else None
+    found = mset.raw.get("background") if mset is not None else "no masks"
+    mode = "constant" if mset is not None and mset.outlines_object else "nerf"
     return replace(p, background=mode), f"{mode} (auto: masks {found or 'given'})"
 
 
@@ -142,8 +143,10 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
         torch.set_num_threads(p.threads)
     torch.manual_seed(p.seed)
     p, bg_note = choose_background(p, masks)
+    # with the background model the background is rendered, not masked (NeuS w/o mask): of the masks
+    # only the distractors count, and there is no mask loss
     data, world_from_unit = load_inputs(images, cameras, None if p.no_depth else depth, masks, inpainted,
-                                        p.holdout_every)
+                                        p.holdout_every, distractors_only=p.background == "nerf")
     build_pools(data, RADIUS, beyond=p.background == "nerf")
     if data.fg_pool.numel() == 0:
         raise StageInputError(f"{masks or images}: no training pixel sees the unit sphere (empty masks?)")

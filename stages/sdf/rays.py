@@ -71,15 +71,19 @@ def _resized(a: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(a, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST)
 
 
-def _view_mask(masks: MaskSet, vid: str, hw: tuple[int, int]) -> np.ndarray:
-    """[H*W] float: 1 foreground, 0 background, -1 distractor pixels outside the foreground."""
+def _view_mask(masks: MaskSet, vid: str, hw: tuple[int, int], distractors_only: bool = False) -> np.ndarray:
+    """[H*W] float: 1 foreground, 0 background, -1 distractor pixels outside the foreground;
+    ``distractors_only``: 1 everywhere but the distractors, -1 (the background is rendered, not masked)."""
     files, distractors = masks.files(), masks.files(distractors=True)
     if vid not in files:
         raise StageInputError(f"{masks.folder}/index.json: no mask for image {vid}")
-    mv = (_resized(read_mask(files[vid]), hw).reshape(-1) > 127).astype(np.float32)
+    if distractors_only:
+        mv = np.ones(hw[0] * hw[1], np.float32)
+    else:
+        mv = (_resized(read_mask(files[vid]), hw).reshape(-1) > 127).astype(np.float32)
     if vid in distractors:
         dm = _resized(read_mask(distractors[vid]), hw).reshape(-1) > 127
-        mv[dm & (mv < 0.5)] = -1.0
+        mv[dm & ((mv < 0.5) | distractors_only)] = -1.0
     return mv
 
 
@@ -97,8 +101,9 @@ def _view_depth(depth: DepthSet, entry: Entry | None, hw: tuple[int, int]) -> tu
 
 
 def load_inputs(images: Path, cameras: Path, depth: Path | None, masks: Path | None,
-                inpainted: Path | None, holdout_every: int) -> tuple[RayData, np.ndarray]:
-    """Read the artifacts into flat per-pixel tensors in the unit frame -> (RayData, world_from_unit)."""
+                inpainted: Path | None, holdout_every: int, distractors_only: bool = False) -> tuple[RayData, np.ndarray]:
+    """Read the artifacts into flat per-pixel tensors in the unit frame -> (RayData, world_from_unit);
+    ``distractors_only``: of the masks, only the distractor pixels count (see ``_view_mask``)."""
     cams, world_from_unit, _ = read_camera_set(cameras)
     cam_by_id = {c.id: c for c in cams}
     imgs = ImageSet.read(images)
@@ -125,7 +130,7 @@ def load_inputs(images: Path, cameras: Path, depth: Path | None, masks: Path | N
         uvs.append(pixel_centers(w, h))
         rgbs.append(im.reshape(-1, 3).astype(np.float32) / 255.0)
         if mset is not None:
-            ms.append(_view_mask(mset, e.id, (h, w)))
+            ms.append(_view_mask(mset, e.id, (h, w), distractors_only))
         if dset is not None:
             z, cf = _view_depth(dset, dep.get(e.id), (h, w))
             ds.append(z)
@@ -157,8 +162,7 @@ def near_far_sphere(o: torch.Tensor, d: torch.Tensor, radius: float = 1.0) -> tu
 
 def build_pools(data: RayData, radius: float, beyond: bool = False) -> None:
     """Training pools: foreground (mask, or every sphere-hitting pixel) and background-in-sphere.
-    ``beyond`` (a background model outside the sphere): rays that pass the sphere by are kept too,
-    in the foreground pool without masks and in the background pool with them."""
+    ``beyond`` (a background model outside the sphere): rays that pass the sphere by are kept too."""
     train = torch.zeros(len(data.ids), dtype=torch.bool)
     train[data.train_views] = True
     keep = train[data.view]
@@ -169,7 +173,7 @@ def build_pools(data: RayData, radius: float, beyond: bool = False) -> None:
         hit[idx] = near_far_sphere(o, d, radius)[2]
     seen = torch.ones_like(hit) if beyond else hit
     if data.mask is not None:
-        data.fg_pool = torch.nonzero(keep & hit & (data.mask > 0.5))[:, 0]
+        data.fg_pool = torch.nonzero(keep & seen & (data.mask > 0.5))[:, 0]
         data.bg_pool = torch.nonzero(keep & seen & (data.mask <= 0.5) & (data.mask >= 0))[:, 0]  # -1: distractor
     else:
         data.fg_pool = torch.nonzero(keep & seen)[:, 0]

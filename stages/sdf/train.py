@@ -145,7 +145,7 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
     fg = slice(0, n_fg)
     lit = slice(0, p.rays) if net.background is not None else fg   # a background model explains bg pixels too
     terms = {"color": (L.color_l1 if p.no_ce else L.color_bce)(r.color[lit], rgb[lit])}
-    if data.mask is not None and p.w_mask > 0:
+    if data.mask is not None and p.w_mask > 0 and net.background is None:   # a rendered background: no mask loss
         terms["mask"] = (L.mask_l1 if p.no_ce else L.mask_bce)(r.opacity, data.mask[idx].to(dev))
     if p.w_eikonal > 0 and not p.no_eikonal:
         terms["eikonal"] = L.eikonal(r.eik_grad, r.eik_inside)

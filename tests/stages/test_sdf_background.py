@@ -125,3 +125,64 @@ def test_fit_with_the_background_nerf_runs_and_scores_the_whole_image(tmp_path):
     assert idx["config"]["params"]["background"] == "nerf" and idx["heldout"]["region"] == "image"
     sd = torch.load(tmp_path / "m" / "model.pt", weights_only=False)["state_dict"]
     assert any(k.startswith("background.") for k in sd)
+
+
+def _backdrop_masks(sc: dict) -> None:
+    """Turn the sphere scene's mask_set into one a masks stage wrote for a backdrop: the object masks
+    cover only half of each view (wrong on purpose) and a 4x4 block per view is a distractor."""
+    import numpy as np
+    from stages.common.io import write_mask
+    idx = read_index(sc["masks"])
+    dis = []
+    for e in idx["masks"]:
+        m = np.zeros((e["height"], e["width"]), bool)
+        m[:, : e["width"] // 2] = True
+        write_mask(sc["masks"] / e["file"], m)
+        d = np.zeros_like(m)
+        d[:4, -4:] = True
+        write_mask(sc["masks"] / f"{e['id']}.distractors.png", d)
+        dis.append({"id": e["id"], "file": f"{e['id']}.distractors.png", "width": e["width"], "height": e["height"]})
+    write_json(sc["masks"] / "index.json", {**idx, "distractors": dis, "background": "backdrop", "source": "computed"})
+
+
+def test_a_rendered_background_trusts_only_the_distractor_masks(tmp_path):
+    """With background nerf the masks' background is not masked: every pixel trains but the distractors,
+    and there is no mask loss; the depth stage likewise keeps every pixel but the distractors."""
+    from stages.common.io import MaskSet
+    from stages.depth.views import load_views
+    from stages.sdf.losses import PatchViews  # noqa: F401
+    from stages.sdf.render import OccupancyGrid
+    from stages.sdf.train import neus_step
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    _backdrop_masks(sc)
+    assert not MaskSet.read(sc["masks"]).outlines_object
+    data, _ = load_inputs(sc["images"], sc["cameras"], None, sc["masks"], None, 0, distractors_only=True)
+    m = data.mask.reshape(4, 16, 16)
+    assert bool((m[:, :4, -4:] == -1).all()) and int((m == 1).sum()) == 4 * (256 - 16)
+    build_pools(data, 1.0, beyond=True)
+    assert data.fg_pool.numel() == 4 * (256 - 16) and data.bg_pool.numel() == 0
+    p = Params(**{**QUICK, "background": "nerf", "w_patch": 0.0, "no_wavelet": True})
+    torch.manual_seed(0)
+    terms, _, _ = neus_step(SDFNetwork(p, 4), data, p, torch.Generator().manual_seed(0), torch.device("cpu"),
+                            1.0, OccupancyGrid(16), False, None)
+    assert "mask" not in terms and "color" in terms
+    # the constant background keeps the masks as they are, and their loss
+    data, _ = load_inputs(sc["images"], sc["cameras"], None, sc["masks"], None, 0)
+    assert int((data.mask == 0).sum()) > 0
+    build_pools(data, 1.0)
+    q = replace(p, background="constant")
+    terms, _, _ = neus_step(SDFNetwork(q, 4), data, q, torch.Generator().manual_seed(0), torch.device("cpu"),
+                            1.0, OccupancyGrid(16), False, None)
+    assert "mask" in terms
+    views, _ = load_views(sc["images"], sc["cameras"], sc["masks"])
+    assert all(int(v.mask.sum()) == 256 - 16 and not v.mask[:4, -4:].any() for v in views)
+
+
+def test_masks_outline_the_object_only_where_the_stage_says_so(tmp_path):
+    from stages.common.io import MaskSet
+    sc = make_sphere_scene(tmp_path / "scene", views=2, res=8)
+    idx = read_index(sc["masks"])
+    for found, want in ((None, True), ("dark", True), ("user", True), ("sky", False), ("backdrop", False),
+                        ("none", False)):
+        write_json(sc["masks"] / "index.json", {**idx, **({"background": found} if found else {})})
+        assert MaskSet.read(sc["masks"]).outlines_object is want, found
