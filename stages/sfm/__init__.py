@@ -6,7 +6,8 @@ per size/EXIF group; exhaustive matching up to ``exhaustive_max_images`` images,
 (a vocabulary tree of the scene's own SIFT descriptors, no order assumed; ``sequential`` is for video);
 incremental mapping inside a cascade of logged tries (cascade.py: wider matching, relaxed thresholds,
 small-image SIFT with guided matching, optional learned features and matcher from the user's ONNX
-files, the global mapper, merging of partial models) that stops at the first try registering
+files, the global mapper, the left-out images registered into the best model with their pairs matched again
+at a looser ratio test, merging of partial models) that stops at the first try registering
 ``target_registered_fraction`` of the images; the best model is kept and failed images are listed
 (``unregistered`` in the camera_set, and a figure); then points with reprojection error above 2x the
 median are dropped and the model bundle-adjusted again (COLMAP keeps up to 4 px). Principal-point

@@ -13,6 +13,15 @@ Steps (``Params.cascade`` picks and orders them; each reuses what an earlier one
 - ``learned``: only with ``features_onnx`` and ``matcher_onnx`` (the user's ALIKED/SuperPoint and
   LightGlue ONNX files, learned.py), their keypoints and matches in a third database;
 - ``global``: pycolmap's global mapper (GLOMAP) on the latest database;
+- ``leftovers`` (Lowe's ratio 0.85), then ``leftovers_wide`` (0.9): start from the best model so far and
+  register the images it left out (``colmap.continue_mapping``): every pair with such an image is
+  matched again with the looser ratio test, a RANSAC least inlier share of 0.1 instead of 0.25 and,
+  on small images, a 1 px verification threshold against the extra false matches; the model is
+  re-triangulated and pycolmap's incremental mapper continues from it with the relaxed thresholds.
+  Views over the whole sphere lie 40-55 deg apart and see the object differently: their few
+  matches that pass the 0.8 ratio test leave them out, or pose them on so few points that the
+  outlier filter leaves them under 12. Only the left-out images' pairs get the looser matching; a
+  whole database matched at 0.9 gave wrong models (0 of 19 within 5 deg of the truth on the bust);
 - ``merge``: partial models of one try that share >= 3 images, joined into one (``colmap.merge_models``).
 
 Each try's largest model is outlier-filtered and bundle-adjusted (``colmap.refine``) before it is
@@ -54,6 +63,7 @@ class Step:
     relaxed: bool = False              # relaxed incremental-mapper thresholds
     widen: bool = False                # twice the retrieval/sequential neighbours first
     merge: bool = False                # merge the partial models of an earlier try
+    leftovers: float = 0.0             # > 0: register the best model's left-out images, their pairs at this ratio
 
 
 STEPS: dict[str, Step] = {s.name: s for s in (
@@ -64,9 +74,16 @@ STEPS: dict[str, Step] = {s.name: s for s in (
     Step("tuned_relaxed", "small-image SIFT, relaxed thresholds", database="tuned", mapper="incremental", relaxed=True),
     Step("learned", "learned features + matcher (ONNX)", database="learned", mapper="incremental"),
     Step("global", "global mapper (GLOMAP)", database="latest", mapper="global"),
+    Step("leftovers", "left-out images' pairs matched again at ratio 0.85, mapping continued", relaxed=True,
+         leftovers=0.85),
+    Step("leftovers_wide", "left-out images' pairs matched again at ratio 0.9, mapping continued", relaxed=True,
+         leftovers=0.9),
     Step("merge", "partial models merged where they share images", merge=True),
 )}
-DEFAULT_CASCADE = ("first", "wider", "relaxed", "tuned", "tuned_relaxed", "learned", "global", "merge")
+DEFAULT_CASCADE = ("first", "wider", "relaxed", "tuned", "tuned_relaxed", "learned", "global", "leftovers",
+                   "leftovers_wide", "merge")
+LEFTOVER_MIN_INLIER_RATIO = 0.1   # RANSAC's least inlier share for the left-out images' pairs (COLMAP: 0.25)
+LEFTOVER_VERIFY_PX = 1.0          # their verification threshold on small images (the tuned database: 1.5)
 
 
 @dataclass(frozen=True)
@@ -169,6 +186,20 @@ def _load(folder: Path) -> tuple[Attempt, list[pycolmap.Reconstruction], Path] |
     return att, [pycolmap.Reconstruction(str(folder / "models" / str(k))) for k in range(n)], db
 
 
+def _best(tries: list[tuple[Attempt, list, Path]]) -> int | None:
+    """Index of the try with the most registered images (the earliest of equals), None without one."""
+    ok = [k for k, (a, ms, _) in enumerate(tries) if ms and a.registered]
+    return max(ok, key=lambda k: (tries[k][0].registered, -k)) if ok else None
+
+
+def _leftover_options(step: Step, built: SfmOptions, small: bool) -> SfmOptions:
+    """How the left-out images' pairs are matched: as their database was, with the looser ratio test,
+    the lower RANSAC inlier share, 1 px verification on small images, and the relaxed mapper thresholds."""
+    return replace(built, match_max_ratio=step.leftovers, verify_min_inlier_ratio=LEFTOVER_MIN_INLIER_RATIO,
+                   verify_max_error=LEFTOVER_VERIFY_PX if small else built.verify_max_error, thresholds=RELAXED,
+                   mapper="incremental")
+
+
 def _run_step(step: Step, opts: SfmOptions, db: Path, image_dir: Path, work: Path,
               earlier: list[tuple[Attempt, list, Path]]) -> tuple[list[pycolmap.Reconstruction], str]:
     """(models largest first, why skipped or "")."""
@@ -190,7 +221,7 @@ def _run_step(step: Step, opts: SfmOptions, db: Path, image_dir: Path, work: Pat
 
 
 def _why_not(step: Step, opts: SfmOptions, plan: Plan) -> str:
-    """Why ``step`` cannot map anything here ("" when it can)."""
+    """Why ``step`` cannot map anything here ("" when it can; the leftover steps are checked in run_cascade)."""
     if step.widen and opts.matching == "exhaustive":
         return "matching is exhaustive already"
     if step.database == "learned" and plan.learned is None:
@@ -246,12 +277,13 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
     timings: dict[str, float] = {}
     tries: list[tuple[Attempt, list, Path]] = []
     db, latest = work / "database.db", None
+    built: dict[str, SfmOptions] = {}  # database path -> the options it was built with
     for k, name in enumerate(plan.steps):
         step = STEPS[name]
         folder = work / "tries" / f"{k:02d}_{name}"
         o = step_options(step, opts, plan.small_images, latest)
-        why = "" if step.merge else _why_not(step, o, plan)
-        maps = not step.merge and not why
+        why = "" if step.merge or step.leftovers else _why_not(step, o, plan)
+        maps = not step.merge and not step.leftovers and not why
         if maps:
             latest = replace(o, mapper=opts.mapper, thresholds=opts.thresholds)
         done = _load(folder)
@@ -259,7 +291,12 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
             t = time.perf_counter()
             if maps:
                 db = _step_database(step, o, plan, image_dir, groups, work, db, timings, log)
-            models, why = ([], why) if why else _run_step(step, o, db, image_dir, work, tries)
+                built.setdefault(str(db), latest)
+            if step.leftovers:
+                models, why, copy = _leftovers(step, tries, built, plan, image_dir, work / name, log)
+                db = copy or db
+            else:
+                models, why = ([], why) if why else _run_step(step, o, db, image_dir, work, tries)
             refined = _refine_largest(models, o, db) if models else {}
             top = models[0] if models else None
             att = Attempt(name, step.what, top.num_reg_images() if top else 0, len(names),
@@ -268,6 +305,11 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
             _save(folder, att, models, db)
             done = (att, models, db)
         db = done[2]
+        if maps:
+            built.setdefault(str(db), latest)
+        k0 = _best(tries)
+        if step.leftovers and k0 is not None and str(tries[k0][2]) in built:  # the copy holds the same features
+            built.setdefault(str(db), built[str(tries[k0][2])])
         tries.append(done)
         log.info(done[0].line())
         if done[0].registered >= need:
@@ -276,6 +318,27 @@ def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts
             log.info("sfm: every matched pair shows no camera movement; no other try can help")
             break
     return _finish(work, names, tries, timings)
+
+
+def _leftovers(step: Step, tries: list[tuple[Attempt, list, Path]], built: dict[str, SfmOptions], plan: Plan,
+               image_dir: Path, work: Path, log: logging.Logger) -> tuple[list[pycolmap.Reconstruction], str, Path | None]:
+    """The leftover step: (its model or none, why skipped or "", the database copy it mapped or None)."""
+    k = _best(tries)
+    if k is None:
+        return [], "no earlier model to start from", None
+    att, models, db = tries[k]
+    if db.parent.name == "learned" or str(db) not in built:
+        return [], f"the best model (try {att.step}) has no SIFT database of this run", None
+    if att.registered >= att.images:
+        return [], "every image is registered", None
+    start = pycolmap.Reconstruction(models[0])
+    rec, db2, pairs = colmap.continue_mapping(start, db, image_dir, work, _leftover_options(step, built[str(db)],
+                                                                                            plan.small_images))
+    if rec is None or rec.num_reg_images() == 0:
+        return [], "", db2
+    log.info("sfm try %s: started from try %s (%d registered), %d pairs matched again", step.name, att.step,
+              att.registered, pairs)
+    return [rec], "", db2
 
 
 def _refine_largest(models: list[pycolmap.Reconstruction], opts: SfmOptions, db: Path) -> dict:

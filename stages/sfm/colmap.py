@@ -61,6 +61,8 @@ class SfmOptions:
     estimate_affine_shape: bool = False
     first_octave: int = -1            # -1: SIFT upsamples the image 2x first (COLMAP's default); -2: 4x
     verify_max_error: float = 4.0     # RANSAC threshold of the two-view verification, pixels
+    verify_min_inlier_ratio: float = 0.25  # RANSAC: least inlier share of a pair's matches (COLMAP's default)
+    match_max_ratio: float = 0.8      # SIFT matching: Lowe's ratio test (COLMAP's default)
     retrieval_neighbors: int = 30     # retrieval: images matched per image
     refine_outlier_factor: float = 2.0  # after mapping: drop points with error > this x median, re-run BA; 0: off
     refine_rounds: int = 3
@@ -128,8 +130,10 @@ def _matching_options(opts: SfmOptions) -> tuple[pycolmap.FeatureMatchingOptions
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opts.num_threads
     mo.guided_matching = opts.guided_matching
+    mo.sift.max_ratio = opts.match_max_ratio
     vo = pycolmap.TwoViewGeometryOptions()
     vo.ransac.max_error = opts.verify_max_error
+    vo.ransac.min_inlier_ratio = opts.verify_min_inlier_ratio
     return mo, vo
 
 
@@ -272,22 +276,73 @@ def map_images(db: Path, image_dir: Path, out: Path, opts: SfmOptions) -> list[p
             go.mapper.bundle_adjustment.refine_extra_params = False
         models = pycolmap.global_mapping(db, image_dir, out, go)
     else:
-        th = opts.thresholds
-        io = pycolmap.IncrementalPipelineOptions()
-        io.random_seed = opts.seed
-        io.num_threads = opts.num_threads
-        io.ba_refine_principal_point = opts.refine_principal_point
-        io.constant_cameras = fixed
-        io.mapper.constant_cameras = fixed
-        io.min_model_size = th.min_model_size
-        io.mapper.init_min_num_inliers = th.init_min_num_inliers
-        io.mapper.init_min_tri_angle = th.init_min_tri_angle
-        io.mapper.abs_pose_min_num_inliers = th.abs_pose_min_num_inliers
-        io.mapper.abs_pose_min_inlier_ratio = th.abs_pose_min_inlier_ratio
-        models = pycolmap.incremental_mapping(db, image_dir, out, io)
+        models = pycolmap.incremental_mapping(db, image_dir, out, _incremental_options(opts, fixed))
     for m in models.values():
         drop_weak_images(m)
     return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def continue_mapping(rec: pycolmap.Reconstruction, db: Path, image_dir: Path, work: Path,
+                     opts: SfmOptions) -> tuple[pycolmap.Reconstruction | None, Path, int]:
+    """Register the images that ``rec`` (mapped from ``db``) left out: a copy of ``db`` in ``work``
+    where every pair with an unregistered image is matched and verified again with ``opts``
+    (pycolmap's matcher on imported pairs; the other pairs keep their matches), the model's points
+    re-triangulated from it (pycolmap's triangulator: the outlier filter may have taken the points
+    the left-out images see), then pycolmap's incremental mapper continued from the model with
+    ``opts.thresholds``. Returns (the model or None, the copy's path, how many pairs were matched again)."""
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    db2 = work / "database.db"
+    shutil.copyfile(db, db2)
+    reg = {rec.images[i].name for i in rec.reg_image_ids()}
+    d = pycolmap.Database.open(db2)
+    try:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+        left = sorted(set(ids) - reg)
+        pairs = sorted({tuple(sorted((a, b))) for a in left for b in ids if b != a})
+        for a, b in pairs:
+            if d.exists_matches(ids[a], ids[b]):
+                d.delete_matches(ids[a], ids[b])
+            if d.exists_two_view_geometry(ids[a], ids[b]):
+                d.delete_two_view_geometry(ids[a], ids[b])
+    finally:
+        d.close()
+    if not pairs:
+        return None, db2, 0
+    (work / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    mo, vo = _matching_options(opts)
+    po = pycolmap.ImportedPairingOptions()
+    po.match_list_path = str(work / "pairs.txt")
+    pycolmap.match_image_pairs(db2, matching_options=mo, pairing_options=po, verification_options=vo,
+                               device=pycolmap.Device.auto)
+    io = _incremental_options(opts, known_camera_ids(db2))
+    (work / "triangulated").mkdir()
+    rec = pycolmap.triangulate_points(rec, db2, image_dir, work / "triangulated", options=io)
+    (work / "start").mkdir()
+    rec.write_binary(str(work / "start"))
+    (work / "mapped").mkdir()
+    models = pycolmap.incremental_mapping(db2, image_dir, work / "mapped", io, input_path=work / "start")
+    for m in models.values():
+        drop_weak_images(m)
+    best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+    return best, db2, len(pairs)
+
+
+def _incremental_options(opts: SfmOptions, fixed: set[int]) -> pycolmap.IncrementalPipelineOptions:
+    """pycolmap's incremental mapper options with ``opts.thresholds``; ``fixed``: camera ids held constant."""
+    th = opts.thresholds
+    io = pycolmap.IncrementalPipelineOptions()
+    io.random_seed = opts.seed
+    io.num_threads = opts.num_threads
+    io.ba_refine_principal_point = opts.refine_principal_point
+    io.constant_cameras = fixed
+    io.mapper.constant_cameras = fixed
+    io.min_model_size = th.min_model_size
+    io.mapper.init_min_num_inliers = th.init_min_num_inliers
+    io.mapper.init_min_tri_angle = th.init_min_tri_angle
+    io.mapper.abs_pose_min_num_inliers = th.abs_pose_min_num_inliers
+    io.mapper.abs_pose_min_inlier_ratio = th.abs_pose_min_inlier_ratio
+    return io
 
 
 def _bundle_adjust(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> None:

@@ -116,6 +116,24 @@ def test_merge_joins_partial_models_that_share_images(tmp_path):
     assert colmap.merge_models([a, c], work / "database.db", tmp_path, tmp_path / "m2", colmap.SfmOptions()) is None
 
 
+def test_continue_mapping_registers_the_images_a_model_left_out(tmp_path):
+    """A model of 9 of 12 images (3 de-registered): their pairs are matched again in a copy of the
+    database and pycolmap's mapper, continued from the model, registers all 12 at the true rotations;
+    the other pairs keep their matches."""
+    work, gt = _prepared_work(tmp_path, points=60)
+    names = _names(gt)
+    start = pycolmap.Reconstruction(gt)
+    for i in list(start.reg_image_ids()):
+        if start.images[i].name in names[9:]:
+            start.deregister_frame(start.images[i].frame_id)
+    assert start.num_reg_images() == 9
+    opts = colmap.SfmOptions(num_threads=1, match_max_ratio=0.85, verify_min_inlier_ratio=0.1,
+                             thresholds=colmap.RELAXED)
+    rec, db2, pairs = colmap.continue_mapping(start, work / "database.db", tmp_path, tmp_path / "left", opts)
+    assert pairs == 3 * 11 - 3 and db2.parent == tmp_path / "left" and (work / "database.db").exists()
+    assert rec is not None and rec.num_reg_images() == 12 and _max_rotation_error(rec, gt) < 0.05
+
+
 def test_refine_drops_images_the_outlier_filter_leaves_with_too_few_points(tmp_path):
     """One image observes only 14 of 60 points and 6 of those are gross outliers: the outlier filter
     deletes them, and the image, left with fewer than 12 points, is de-registered instead of keeping
@@ -187,7 +205,7 @@ def test_everything_failing_is_one_line_naming_every_try(tmp_path):
     with pytest.raises(StageInputError) as e:
         run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=1))
     msg = str(e.value)
-    assert "\n" not in msg and "of 4 images registered after 8 tries" in msg, msg
+    assert "\n" not in msg and "of 4 images registered after 10 tries" in msg, msg
     for step in cascade.DEFAULT_CASCADE:
         assert step in msg, (step, msg)
 
