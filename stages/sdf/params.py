@@ -86,7 +86,7 @@ class Params:
     """What rays see beyond the unit sphere: one learned colour (turntable on black, masked objects), a NeRF on the inverted sphere (x/|x|, 1/|x|) composited behind the SDF (photos of a room, a street, the sky), or auto: nerf unless the masks are the user's or found a dark backdrop."""
     bg_samples: int = 16
     """Background samples per ray, evenly spaced in 1/|x| from the sphere out to infinity."""
-    bg_hidden: int = 64
+    bg_hidden: int = 128
     """Width of the background NeRF."""
     bg_layers: int = 3
     """Hidden layers of the background NeRF's trunk."""

@@ -36,6 +36,7 @@ class RayData:
     heldout_views: list[int]
     fg_pool: torch.Tensor = field(default=None)   # [Pf] pixel indices: training rays (mask & hit)
     bg_pool: torch.Tensor = field(default=None)   # [Pb] training background rays inside the sphere
+    out_pool: torch.Tensor = field(default=None)  # [Po] training rays that pass the sphere by (with ``beyond``)
 
 
 def view_pixels(data: RayData, v: int) -> slice:
@@ -172,6 +173,8 @@ def build_pools(data: RayData, radius: float, beyond: bool = False) -> None:
         o, d, _ = rays_for(data, idx)
         hit[idx] = near_far_sphere(o, d, radius)[2]
     seen = torch.ones_like(hit) if beyond else hit
+    usable = keep if data.mask is None else keep & (data.mask >= 0)
+    data.out_pool = torch.nonzero(usable & ~hit)[:, 0] if beyond else torch.zeros(0, dtype=torch.long)
     if data.mask is not None:
         data.fg_pool = torch.nonzero(keep & seen & (data.mask > 0.5))[:, 0]
         data.bg_pool = torch.nonzero(keep & seen & (data.mask <= 0.5) & (data.mask >= 0))[:, 0]  # -1: distractor

@@ -30,6 +30,7 @@ class RenderOut:
     color: torch.Tensor          # [N, 3] in (0, 1), background composited
     opacity: torch.Tensor        # [N]
     depth_t: torch.Tensor        # [N] ray distance, opacity-normalised
+    depth_full: torch.Tensor     # [N] ray distance of the composite: sum w t + (1 - opacity) x sphere exit
     normal: torch.Tensor         # [N, 3] weighted, unit frame (not normalised)
     grad: torch.Tensor           # [N S, 3] SDF gradients at the samples (detached unless Params.normal_grad)
     eik_grad: torch.Tensor       # [K, 3] SDF gradients (second-order graph) at the Eikonal points
@@ -212,8 +213,9 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
         bg = const.expand(n, 3)
     color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * bg.float()
     depth_t = (w * tm).sum(-1) / opacity.clamp_min(1e-4)
+    depth_full = (w * tm).sum(-1) + (1.0 - opacity) * far   # what is not the SDF's lies beyond the sphere
     nrm = (w[..., None] * normal.reshape(n, -1, 3)).sum(1)
-    return RenderOut(color=color, opacity=opacity, depth_t=depth_t, normal=nrm, grad=grad, eik_grad=eik_grad,
+    return RenderOut(color=color, opacity=opacity, depth_t=depth_t, depth_full=depth_full, normal=nrm, grad=grad, eik_grad=eik_grad,
                      eik_inside=eik_inside, weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit)
 
 

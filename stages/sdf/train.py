@@ -27,7 +27,8 @@ from stages.common.evaluation import psnr
 
 from .model import SDFNetwork
 from .params import Params
-from .rays import RayData, rays_for
+from .background import render_background, start_distance
+from .rays import RayData, near_far_sphere, rays_for
 from .render import RADIUS, OccupancyGrid, render_rays, surface_points
 from .warmstart import TSDFVolume, warm_loss, warm_targets
 
@@ -106,10 +107,12 @@ def snapshot(st: TrainState, net: SDFNetwork, opt: torch.optim.Optimizer, gen: t
 
 
 # -- one step of each phase -----------------------------------------------------------------------
-def warm_step(net: SDFNetwork, vol: TSDFVolume, p: Params, gen: torch.Generator, dev: torch.device,
+def warm_step(net: SDFNetwork, vol: TSDFVolume, data: RayData, p: Params, gen: torch.Generator, dev: torch.device,
               bf16: bool) -> dict[str, torch.Tensor]:
     """Loss terms of one warm-start step: TSDF regression (+ hinge), and the Eikonal term on points
-    near the surface and in the whole ball (beyond the truncation only the Eikonal term shapes f)."""
+    near the surface and in the whole ball (beyond the truncation only the Eikonal term shapes f);
+    with a background model, its colour on a batch of rays that pass the sphere by (it has no SDF in
+    front of it there, so it can learn the room while the SDF learns the object)."""
     x, target, fused_target = warm_targets(vol, p.warm_points, gen)
     x, target, fused_target = x.to(dev), target.to(dev), fused_target.to(dev)
     n = x.shape[0]
@@ -122,6 +125,14 @@ def warm_step(net: SDFNetwork, vol: TSDFVolume, p: Params, gen: torch.Generator,
         fe = net.sdf_only(fused, xe).float()            # separate calls: only these get a second-order graph
         f = torch.cat([fe, net.sdf_only(fused, x[2 * ne:]).float()])
     terms = {"tsdf": warm_loss(f, target, fused_target, vol.trunc)}
+    if net.background is not None and data.out_pool.numel():
+        idx = data.out_pool[torch.randint(0, data.out_pool.numel(), (p.rays,), generator=gen)]
+        o, d, _ = (a.to(dev) for a in rays_for(data, idx))
+        near, far, hit = near_far_sphere(o, d, RADIUS)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+            col = render_background(net.background, o, d, start_distance(o, d, far, hit), p.bg_samples,
+                                    torch.sigmoid(net.bg_color), gen, False)
+        terms["background"] = (L.color_l1 if p.no_ce else L.color_bce)(col.float(), data.rgb[idx].to(dev))
     if ne:
         g = torch.autograd.grad(fe, xe, torch.ones_like(fe), create_graph=True)[0]
         terms["eikonal"] = L.eikonal(g.float())
@@ -151,7 +162,12 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
         terms["eikonal"] = L.eikonal(r.eik_grad, r.eik_inside)
     if data.depth is not None and p.w_depth > 0 and not p.no_depth:
         cf = data.conf[idx].to(dev) if data.conf is not None else torch.ones(idx.shape[0], device=dev)
-        terms["depth"] = L.depth_mse((r.depth_t * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg])
+        # with a rendered background nothing else asks for opacity where the prior sees a surface (no
+        # mask loss, and the background could paint it): the composite's depth puts what is missing
+        # at the sphere's exit, so a missing surface costs what its depth error does
+        pred = r.depth_full if net.background is not None else r.depth_t
+        cf = cf * r.hit                                   # a ray that passes the sphere by has no SDF depth
+        terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg])
     if p.w_patch > 0:
         terms["patch"] = patch_loss(net, fused, data, p, gen, dev, occ, patch)
     return terms, psnr(rgb[fg].numpy(), r.color[fg].detach().float().cpu().numpy()), r.inv_s.detach()
@@ -171,7 +187,7 @@ def patch_loss(net: SDFNetwork, fused: torch.Tensor | None, data: RayData, p: Pa
 
 
 def weighted(terms: dict[str, torch.Tensor], p: Params) -> torch.Tensor:
-    w = {"tsdf": 1.0, "color": 1.0, "mask": p.w_mask, "eikonal": p.w_eikonal, "depth": p.w_depth,
+    w = {"tsdf": 1.0, "color": 1.0, "background": 1.0, "mask": p.w_mask, "eikonal": p.w_eikonal, "depth": p.w_depth,
          "patch": p.w_patch}
     return sum(w[k] * v for k, v in terms.items())
 
@@ -221,7 +237,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
         if step >= warm and (step - warm) % OCC_EVERY == 0:
             refresh_occupancy(net, occ, dev, gen)
         if step < warm:
-            terms, psnr, s = warm_step(net, vol, p, gen, dev, p.bf16), float("nan"), net.inv_s().detach()
+            terms, psnr, s = warm_step(net, vol, data, p, gen, dev, p.bf16), float("nan"), net.inv_s().detach()
         else:
             terms, psnr, s = neus_step(net, data, p, gen, dev, cos_anneal(step - warm, p, warm > 0), occ, p.bf16,
                                        patch)

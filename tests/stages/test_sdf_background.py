@@ -186,3 +186,37 @@ def test_masks_outline_the_object_only_where_the_stage_says_so(tmp_path):
                         ("none", False)):
         write_json(sc["masks"] / "index.json", {**idx, **({"background": found} if found else {})})
         assert MaskSet.read(sc["masks"]).outlines_object is want, found
+
+
+def test_composite_depth_puts_a_missing_surface_at_the_sphere_exit():
+    """depth_full = sum w t + (1 - opacity) far: the surface's distance where the SDF is opaque, the
+    sphere's exit where it is empty, so the depth prior asks for opacity (no mask loss with a NeRF)."""
+    from .test_sdf import _Plane
+    net = _Plane(2000.0)                      # the plane x = 0.2, inside for x > 0.2
+    p = Params(**{**QUICK, "n_coarse": 64, "n_importance": 32})
+    o = torch.tensor([[-2.0, 0.0, 0.0], [-0.5, -2.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    r = render_rays(net, None, o, d, p, None, deterministic=True, need_graph=False)
+    assert float(r.opacity[0]) > 0.99 and abs(float(r.depth_full[0]) - 2.2) < 0.02
+    _, far, _ = near_far_sphere(o, d, 1.0)
+    assert float(r.opacity[1]) < 1e-3 and abs(float(r.depth_full[1]) - float(far[1])) < 1e-3
+
+
+def test_warm_start_fits_the_background_on_rays_that_pass_the_sphere_by(tmp_path):
+    from stages.sdf.train import warm_step
+    from stages.sdf.warmstart import fuse_tsdf
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], None, None, 0)
+    build_pools(data, 0.6, beyond=True)
+    assert data.out_pool.numel() > 0
+    p = Params(**{**QUICK, "background": "nerf", "no_wavelet": True})
+    torch.manual_seed(0)
+    net = SDFNetwork(p, 4)
+    vol = fuse_tsdf(data, p)
+    terms = warm_step(net, vol, data, p, torch.Generator().manual_seed(0), torch.device("cpu"), False)
+    assert "background" in terms and "tsdf" in terms
+    terms["background"].backward()
+    assert net.background.sigma.weight.grad.abs().sum() > 0
+    q = replace(p, background="constant")
+    assert "background" not in warm_step(SDFNetwork(q, 4), vol, data, q, torch.Generator().manual_seed(0),
+                                         torch.device("cpu"), False)
