@@ -23,10 +23,7 @@ def upstream_stages(sr: SceneRun, stage: str) -> list[str]:
 
 def unaffected_stages(sr: SceneRun, changed: Iterable[str]) -> list[str]:
     """Stages, in DAG order, that neither are in ``changed`` nor read (directly or not) from one."""
-    hit = set()
-    for s in changed:
-        if s in sr.pipe.stages:
-            hit |= {s} | sr.pipe.downstream(s)
+    hit = set().union(*({s} | sr.pipe.downstream(s) for s in changed if s in sr.pipe.stages))
     return [s for s in sr.pipe.order if s not in hit]
 
 
@@ -51,6 +48,5 @@ def adopt_stage(src: SceneRun, dst: SceneRun, stage: str) -> bool:
         if dst.receipt(stage) == rec:
             return True
         shutil.rmtree(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src.stage_dir(stage), target, copy_function=shutil.copy2)
     return True

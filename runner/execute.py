@@ -281,16 +281,14 @@ def _route_output(log_path: str, stage: str) -> tuple[logging.Logger, IO[str]]:
     """Fds 1 and 2, every logger and captured warnings into the log file (appended); the stage's own
     warnings also to the console, a line-buffered stream on the old stderr. Returns (log, console)."""
     console = os.fdopen(os.dup(2), "w", buffering=1)
-    sys.stdout.flush()
-    sys.stderr.flush()
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+        os.dup2(fd, stream.fileno())
     os.close(fd)
     sys.stdout.reconfigure(line_buffering=True)
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    logging.basicConfig(level=logging.INFO, handlers=[handler], force=True)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        force=True)
     logging.captureWarnings(True)
     log = logging.getLogger(f"stage.{stage}")
     shown = logging.StreamHandler(console)

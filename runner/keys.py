@@ -78,13 +78,8 @@ class CacheKeys:
     def code_digest(self, stage: str) -> tuple[str, dict[str, str]]:
         if stage not in self._code:
             spec = self.pipe.stages[stage]
-            per = {}
-            for f in code_files(spec, self.repo):
-                try:
-                    rel = f.resolve().relative_to(self.repo).as_posix()
-                except ValueError:
-                    rel = str(f)
-                per[rel] = file_sha(f)
+            per = {(r.relative_to(self.repo).as_posix() if (r := f.resolve()).is_relative_to(self.repo) else str(f)):
+                   file_sha(f) for f in code_files(spec, self.repo)}
             extra = canonical_json([spec.kind, spec.target if spec.kind != "file" else "file"])
             self._code[stage] = (text_digest(extra, canonical_json(per)), per)
         return self._code[stage]
@@ -152,17 +147,14 @@ class CacheKeys:
         """Why ``kp`` differs from the receipt ``rec``: code files, params and inputs, one line each."""
         out = []
         if kp.code != rec.get("code_digest"):
-            old = rec.get("code_files", {})
-            changed = sorted(f for f in set(old) | set(kp.code_files) if old.get(f) != kp.code_files.get(f))
-            out.append(f"code changed: {', '.join(changed) or 'stage definition'}")
-        old_p = rec.get("params", {})
-        for k in sorted(set(old_p) | set(kp.params)):
-            a, b = old_p.get(k, "<unset>"), kp.params.get(k, "<unset>")
-            if a != b:
-                out.append(f"param {k}: {json.dumps(a)} -> {json.dumps(b)}")
-        old_i = rec.get("inputs", {})
-        for k in sorted(set(old_i) | set(kp.inputs)):
-            if old_i.get(k) != kp.inputs.get(k):
-                ref = self.pipe.stages[stage].inputs.get(k)
-                out.append(f"input {k} ({ref.label if ref else k}) changed content")
-        return out
+            out.append(f"code changed: {', '.join(_changed(rec.get('code_files', {}), kp.code_files)) or 'stage definition'}")
+        old_p, refs = rec.get("params", {}), self.pipe.stages[stage].inputs
+        out += [f"param {k}: {json.dumps(old_p.get(k, '<unset>'))} -> {json.dumps(kp.params.get(k, '<unset>'))}"
+                for k in _changed(old_p, kp.params)]
+        return out + [f"input {k} ({refs[k].label if k in refs else k}) changed content"
+                      for k in _changed(rec.get("inputs", {}), kp.inputs)]
+
+
+def _changed(old: dict, new: dict) -> list[str]:
+    """The keys set differently (or on one side only) in ``old`` and ``new``, sorted."""
+    return sorted(k for k in old.keys() | new.keys() if k not in old or k not in new or old[k] != new[k])
