@@ -7,13 +7,14 @@ import json
 import os
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 from .engine import DONE, SceneRun, StageResult
 from .errors import RunError, SpecError
 from .files import SceneLock
 from .params import did_you_mean, field_docs
-from .spec import load_params_class, load_pipeline, module_available
+from .spec import SOURCE_STAGE, load_params_class, load_pipeline, module_available
 
 REPO = Path(os.environ.get("RUNNER_REPO") or Path(__file__).resolve().parents[1])
 SCENES = Path(os.environ["RUNNER_SCENES_DIR"]) if os.environ.get("RUNNER_SCENES_DIR") else None
@@ -102,7 +103,7 @@ def _selected(sr: SceneRun, args) -> list[str]:
     sr.validate(stages)
     for s in stages if args.only else []:
         for r in sr.pipe.stages[s].inputs.values():
-            if r.stage != "scene" and r.stage not in stages and not r.optional and sr.receipt(r.stage) is None:
+            if r.stage != SOURCE_STAGE and r.stage not in stages and not r.optional and sr.receipt(r.stage) is None:
                 raise RunError(f"stage {s} needs {r.stage}.{r.output}, which has not been run; run "
                                f"'python -m runner run {sr.scene.name} --until {r.stage}' first")
     return stages
@@ -138,7 +139,7 @@ def cmd_status(args) -> int:
     sr = _scene_run(args.name, args.profile)
     rows = sr.states()
     if args.json:
-        print(json.dumps({"scene": args.name, "profile": sr.profile, "stages": [r.to_dict() for r in rows]}, indent=1))
+        print(json.dumps({"scene": args.name, "profile": sr.profile, "stages": [asdict(r) for r in rows]}, indent=1))
         return 0
     print(f"scene {args.name} (profile {sr.profile}, runs in {os.path.relpath(sr.runs)}/)")
     print(f"{'stage':<12} {'state':<16} {'key':<13} {'time':>8}  reason")

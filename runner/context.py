@@ -155,10 +155,8 @@ class StageContext:
         scene = SceneInfo(name="test", dir=Path(scene_dir or tmp / "scene"),
                           config=MappingProxyType(dict(scene_config or {})), profile=profile)
         outs = {n: tmp / "out" / n for n in outputs}
-        ck = tmp / "checkpoints"
-        ck.mkdir(parents=True, exist_ok=True)
-        return cls(stage, scene, dict(inputs or {}), outs, ck, device="cpu", receipts=receipts,
-                   progress_every_s=5.0)
+        (ck := tmp / "checkpoints").mkdir(parents=True, exist_ok=True)
+        return cls(stage, scene, dict(inputs or {}), outs, ck, receipts=receipts, progress_every_s=5.0)
 
 
 def pick_device(allow_gpu: bool) -> str:

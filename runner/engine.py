@@ -5,7 +5,7 @@ plans; its parts do the rest: ``CacheKeys`` (keys.py: params, digests, why a key
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,9 +31,6 @@ class StatusRow:
 
     def __getitem__(self, name: str) -> Any:   # rows read by key (bench/run.py) keep working
         return getattr(self, name)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class SceneRun:
@@ -86,8 +83,7 @@ class SceneRun:
         for s in self.pipe.order:
             rec = self.receipt(s) or {}
             rows[s] = StatusRow(s, *self._state(s, rec or None, rows), key=rec.get("key", "")[:12],
-                                duration_s=rec.get("duration_s"), finished=rec.get("finished"),
-                                peak_mem_mb=rec.get("peak_mem_mb"))
+                                **{k: rec.get(k) for k in ("duration_s", "finished", "peak_mem_mb")})
         return list(rows.values())
 
     def _state(self, s: str, rec: dict | None, rows: dict[str, StatusRow]) -> tuple[str, str]:

@@ -57,12 +57,12 @@ def write_json(path: Path, data: Any, default: Callable[[Any], Any] | None = Non
         f.write("\n")
 
 
-def read_json(path: Path, default: Any = None) -> Any:
-    """Parsed JSON, or ``default`` when the file is missing or not JSON (caches, receipts)."""
+def read_json(path: Path) -> Any:
+    """Parsed JSON, or None when the file is missing or not JSON (caches, receipts)."""
     try:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        return default
+        return None
 
 
 def fingerprint(folder: Path) -> Fingerprint:

@@ -108,9 +108,8 @@ class CacheKeys:
         up = self.runs.receipt(ref.stage)
         available = module_available(self.pipe.stages[ref.stage])
         if up is None:
-            if ref.optional and not available:
-                return None, ""
-            return None, f"needs {ref.stage}.{ref.output}, which is {'not run yet' if available else 'not implemented yet'}"
+            absent = "not run yet" if available else "not implemented yet"
+            return None, "" if ref.optional and not available else f"needs {ref.stage}.{ref.output}, which is {absent}"
         o = up.get("outputs", {}).get(ref.output)
         if o is None:
             return None, f"needs {ref.stage}.{ref.output}, which {ref.stage}'s receipt does not list"

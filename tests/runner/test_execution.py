@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 
 from tests.runner.fake_repo import PIPELINE, REPO, cli, cli_env, make_repo, run_all, scene_run
 
@@ -214,4 +215,4 @@ def test_status_rows_are_typed_and_read_by_key(tmp_path):
     make_repo(tmp_path)
     run_all(tmp_path)
     row = scene_run(tmp_path).states()[0]
-    assert (row.stage, row.state) == ("a", "done") and row["state"] == "done" and row.to_dict()["key"] == row.key
+    assert (row.stage, row.state) == ("a", "done") and row["state"] == "done" and asdict(row)["key"] == row.key
