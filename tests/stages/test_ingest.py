@@ -194,7 +194,7 @@ def test_photo_gt_mesh_and_cameras(tmp_path):
 
 
 def test_synthetic_room_scene_writes_the_eval_sphere_and_table_gt(tmp_path):
-    from runner.scene import load_scene
+    from runner.spec import load_scene
     from stages.common.io import GtIndex
     from stages.ingest import synthetic_config
     demo, room = load_scene(REPO, "demo").config, load_scene(REPO, "demo_room").config
