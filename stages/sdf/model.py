@@ -167,7 +167,7 @@ class SDFNetwork(nn.Module):
         self.variance = nn.Parameter(torch.tensor(0.3))
         self.bg_color = nn.Parameter(torch.zeros(3))
         # beyond the sphere: a NeRF on the inverted sphere ("nerf"), else the constant colour alone
-        self.background = BackgroundNeRF(p.bg_hidden, p.bg_layers) if p.background == "nerf" else None
+        self.background = BackgroundNeRF(p.bg_hidden, p.bg_layers, p.bg_freqs) if p.background == "nerf" else None
 
     # -- planes ----------------------------------------------------------------------------------
     def fused_planes(self) -> torch.Tensor | None:

@@ -90,6 +90,8 @@ class Params:
     """Width of the background NeRF."""
     bg_layers: int = 3
     """Hidden layers of the background NeRF's trunk."""
+    bg_freqs: int = 6
+    """Positional-encoding frequencies of the background's inverted-sphere coordinates (NeRF++ uses 10)."""
     # -- geometric warm start -----------------------------------------------------------------------
     warm_start: bool = True
     """Fit the SDF to a TSDF fused from the confident depth maps before volume rendering."""
