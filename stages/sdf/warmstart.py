@@ -4,9 +4,13 @@
    cube [-1, 1]^3) integrates the training views' depth maps, foreground-masked and
    confidence-thresholded. Voxels carry a truncated signed distance in [-1, 1] (truncation units)
    and a weight; weight 0 means no view saw the voxel in front of, or near, a surface.
-   Every voxel gets a value to regress to: the TSDF where some depth observed it; elsewhere +1 where
-   the masks' background rays pass (a second integration of those rays at a depth
-   beyond the sphere: the visual hull), else -1 (solid: behind every surface seen).
+   Every voxel gets a value to regress to: the TSDF where some depth observed it; elsewhere, with
+   masks that outline the object, +1 where the masks' background rays pass (a second integration of
+   those rays at a depth beyond the sphere: the visual hull), else -1 (solid: behind every surface
+   seen). With a background model (no outlining masks) a second integration of the confident depth
+   pixels' rays marks what some view looks at: unobserved voxels there lie behind a seen surface
+   (-1), while voxels no view looks at stay free (+1), so the field does not close into a ball at
+   the sphere where no camera looks.
 3. ``warm_targets``: each warm-start step draws points near the fused surface (jittered band voxels)
    and uniformly in the sphere; targets are the trilinear sign volume times the truncation.
    The loss (train.py) is L1 to the targets where |target| < truncation, a hinge beyond it
@@ -16,6 +20,7 @@ The rendering loop then refines a surface instead of discovering one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -38,17 +43,23 @@ class TSDFVolume:
     observed_share: float         # share of voxels with weight > 0
 
 
-def _integrate(data: RayData, res: int, trunc: float, conf_min: float, carve: bool) -> tuple[torch.Tensor, torch.Tensor, int]:
+Fusion = Literal["surface", "carve", "reach"]
+"""What one integration fuses: the confident depth (surface); the masks' background pixels at a depth
+beyond the sphere, so their rays mark free space (carve: the visual hull); or the confident depth
+pixels at a depth beyond the sphere, so their rays mark what some view looks at (reach)."""
+
+
+def _integrate(data: RayData, res: int, trunc: float, conf_min: float, mode: Fusion
+               ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Open3D UniformTSDFVolume over [-1, 1]^3 of the training views -> (tsdf, weight) [R, R, R]
-    ([z, y, x]) and the views integrated. ``carve``: integrate only the masks' background pixels, at a
-    depth beyond the sphere, so their rays mark free space (the visual hull)."""
+    ([z, y, x]) and the views integrated; ``mode`` says which pixels at which depth (``Fusion``)."""
     import open3d as o3d
     vol = o3d.pipelines.integration.UniformTSDFVolume(
         length=2.0, resolution=res, sdf_trunc=trunc,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=[-1.0, -1.0, -1.0])
     used = 0
     for v in data.train_views:
-        z = _fusion_depth(data, v, conf_min, carve)
+        z = _fusion_depth(data, v, conf_min, mode)
         if z is None:
             continue
         h, w = z.shape
@@ -68,16 +79,20 @@ def _integrate(data: RayData, res: int, trunc: float, conf_min: float, carve: bo
 def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
     """The training views' confident, foreground depth fused into a TSDF (Open3D) -> TSDFVolume.
 
-    Voxels no depth observed are solid (-1) unless the masks' background rays carve them (+1): the
-    carving runs as a second integration so it never biases the fused distances."""
+    Voxels no depth observed are solid (-1) unless the masks' background rays carve them (+1), or,
+    with the background model, unless no confident depth ray reaches them (+1). Either runs as a
+    second integration so it never biases the fused distances."""
     res = p.tsdf_voxels
     voxel = 2.0 / res
     trunc = p.tsdf_trunc_voxels * voxel
-    tsdf, weight, used = _integrate(data, res, trunc, p.tsdf_conf_min, carve=False)
+    tsdf, weight, used = _integrate(data, res, trunc, p.tsdf_conf_min, "surface")
     observed = weight > 0
     unseen = torch.full_like(tsdf, -1.0)
-    if data.mask is not None:
-        _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, carve=True)
+    if p.background == "nerf":
+        _, reached, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "reach")
+        unseen = torch.where(reached > 0, -1.0, 1.0)
+    elif data.mask is not None:
+        _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "carve")
         unseen = torch.where(carved > 0, 1.0, -1.0)
     values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
     band_zyx = torch.nonzero(observed & (tsdf.abs() < 1.0))
@@ -86,15 +101,15 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
                       voxel=voxel, trunc=trunc, views=used, observed_share=float(observed.float().mean()))
 
 
-def _fusion_depth(data: RayData, v: int, conf_min: float, carve: bool) -> np.ndarray | None:
-    """[H, W] float32 z-depth to integrate for view v (0 = skipped): confident foreground depth, or with
-    ``carve`` a depth beyond the bounding sphere on the masks' background pixels. None: nothing."""
+def _fusion_depth(data: RayData, v: int, conf_min: float, mode: Fusion) -> np.ndarray | None:
+    """[H, W] float32 z-depth to integrate for view v (0 = skipped), as ``mode`` says. None: nothing."""
     sel = view_pixels(data, v)
     h, w = data.sizes[v]
-    if carve:
+    centre = -(data.cam[v, :3, :3].T @ data.cam[v, :3, 3])
+    beyond = float(centre.norm()) + 2.0          # past the unit sphere along every ray of the view
+    if mode == "carve":
         keep = data.mask[sel] == 0
-        centre = -(data.cam[v, :3, :3].T @ data.cam[v, :3, 3])
-        z = torch.full_like(data.mask[sel], float(centre.norm()) + 2.0)
+        z = torch.full_like(data.mask[sel], beyond)
     else:
         z = data.depth[sel]
         keep = z > 0
@@ -102,6 +117,8 @@ def _fusion_depth(data: RayData, v: int, conf_min: float, carve: bool) -> np.nda
             keep &= data.conf[sel] >= conf_min
         if data.mask is not None:
             keep &= data.mask[sel] > 0.5
+        if mode == "reach":
+            z = torch.full_like(z, beyond)
     if not bool(keep.any()):
         return None
     return torch.where(keep, z, torch.zeros_like(z)).reshape(h, w).numpy().astype(np.float32)

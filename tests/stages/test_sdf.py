@@ -450,6 +450,23 @@ def test_tsdf_warm_start_targets_on_an_exact_sphere(tmp_path):
     assert float(vals[0]) == -1.0 and float(vals[1]) == 1.0 and float(vals[2]) == 1.0
 
 
+def test_tsdf_unseen_voxels_are_free_unless_behind_a_seen_surface_with_a_background_model(tmp_path):
+    """No outlining masks, one view: what lies behind the sphere in that view is solid; what no
+    confident depth ray reaches (beside the sphere, in sky pixels) is solid for the constant
+    background (the old rule) and free with the background model, so no ball closes at the sphere."""
+    from stages.sdf.rays import load_inputs
+    from stages.sdf.warmstart import fuse_tsdf, sample_volume
+    sc = make_sphere_scene(tmp_path, views=8, res=48)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], None, None, 0)
+    data.train_views = [0]                                         # the camera at (2.4, 0, 0)
+    pts = torch.tensor([[-0.7, 0.0, 0.0], [0.0, 0.0, 0.9], [0.0, 0.85, 0.0]])
+    old = sample_volume(fuse_tsdf(data, Params(tsdf_voxels=64, background="constant")), pts)
+    new = sample_volume(fuse_tsdf(data, Params(tsdf_voxels=64, background="nerf")), pts)
+    assert float(old[0]) == -1.0 and float(new[0]) == -1.0        # in the sphere's shadow
+    assert float(old[1]) == -1.0 and float(old[2]) == -1.0
+    assert float(new[1]) == 1.0 and float(new[2]) == 1.0          # no depth ray reaches them
+
+
 def test_occupancy_refresh_rechecks_only_near_the_surface():
     occ = OccupancyGrid(32)
     occ.refresh(_Ball(0.5), band=0.02)
