@@ -7,7 +7,6 @@ GT object pixels not hidden by a distractor).
 """
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -15,26 +14,23 @@ import numpy as np
 
 
 def mask_scores(run_dir: Path) -> dict:
-    from stages.common.io import read_mask
+    from stages.common.io import GtIndex, MaskSet, read_mask
     run_dir = Path(run_dir)
     gt_dir, m_dir = run_dir / "ingest" / "gt", run_dir / "masks" / "masks"
-    gt = json.loads((gt_dir / "index.json").read_text())
-    if not gt.get("distractor_masks"):
+    gt = GtIndex.read(gt_dir)
+    if not gt.distractor_masks:
         raise SystemExit(f"{gt_dir}/index.json: no distractor_masks (not a synthetic distractor scene)")
-    gd = {e["id"]: gt_dir / e["file"] for e in gt["distractor_masks"]}
-    go = {e["id"]: gt_dir / e["file"] for e in gt["masks"]}
-    idx = json.loads((m_dir / "index.json").read_text())
-    dist = {e["id"]: m_dir / e["file"] for e in idx.get("distractors") or []}
+    found = MaskSet.read(m_dir)
+    dist = found.files(distractors=True)
     c = dict(di=0, du=0, dgt=0, oi=0, ou=0)
-    for e in idx["masks"]:
-        i = e["id"]
-        g_d = read_mask(gd[i]) > 127
-        g_o = (read_mask(go[i]) > 127) & ~g_d
+    for i, fg_file in found.files().items():
+        g_d = read_mask(gt.path(gt.distractor_masks[i])) > 127
+        g_o = (read_mask(gt.path(gt.masks[i])) > 127) & ~g_d
         d = read_mask(dist[i]) > 127 if i in dist else np.zeros_like(g_d)
-        fg = read_mask(m_dir / e["file"]) >= 128
+        fg = read_mask(fg_file) >= 128
         c["di"] += int((d & g_d).sum()); c["du"] += int((d | g_d).sum()); c["dgt"] += int(g_d.sum())
         c["oi"] += int((fg & g_o).sum()); c["ou"] += int((fg | g_o).sum())
-    return {"views": len(idx["masks"]), "distractor_iou": c["di"] / max(c["du"], 1),
+    return {"views": len(found.masks), "distractor_iou": c["di"] / max(c["du"], 1),
             "distractor_recall": c["di"] / max(c["dgt"], 1), "object_iou": c["oi"] / max(c["ou"], 1)}
 
 

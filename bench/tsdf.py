@@ -13,22 +13,23 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.cameras import cam_from_unit, read_camera_set
-from stages.common.io import read_exr, read_image_set, read_index, read_mask_set, write_json, write_ply
+from stages.common.io import DepthSet, GtIndex, ImageSet, read_exr, read_mask_set, read_rgb, write_json, write_ply
 
 
 def _depth_maps(depth_dir: Path, gt_depth: bool = False) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], str]:
-    """id -> depth [H, W] and id -> confidence; gt_depth reads ingest's GT depth (world frame)."""
-    idx = read_index(depth_dir)
-    d, c = {}, {}
+    """id -> depth [H, W] and id -> confidence, and the depth's frame; gt_depth reads ingest's GT depth
+    (GT world frame) through the gt index, else a depth_set (unit frame)."""
     if gt_depth:
-        for e in idx.get("depths", []):
-            d[e["id"]] = np.asarray(read_exr(Path(depth_dir) / e["file"]), np.float32).squeeze()
-        return d, c, idx.get("depth_frame", "world")
-    for e in idx["depths"]:
-        d[e["id"]] = np.asarray(read_exr(Path(depth_dir) / e["depth"]), np.float32).squeeze()
-        if e.get("confidence"):
-            c[e["id"]] = np.asarray(read_exr(Path(depth_dir) / e["confidence"]), np.float32).squeeze()
-    return d, c, idx.get("frame", "unit")
+        gt = GtIndex.read(depth_dir)
+        return {i: np.asarray(read_exr(gt.path(f)), np.float32).squeeze() for i, f in gt.depths.items()}, {}, "world"
+    ds = DepthSet.read(depth_dir)
+    d, c = {}, {}
+    for e in ds.depths:
+        d[e.id] = np.asarray(read_exr(ds.depth_path(e)), np.float32).squeeze()
+        conf = ds.confidence_path(e)
+        if conf is not None:
+            c[e.id] = np.asarray(read_exr(conf), np.float32).squeeze()
+    return d, c, ds.frame
 
 
 def fuse(images: Path, cameras: Path, depth: Path, masks: Path | None, out_mesh: Path, voxel: float = 2.0 / 256,
@@ -39,20 +40,15 @@ def fuse(images: Path, cameras: Path, depth: Path, masks: Path | None, out_mesh:
     t0 = time.perf_counter()
     cams, wfu, _ = read_camera_set(cameras)
     if gt_depth:   # GT depth is in the GT world frame: fuse with the GT cameras in that frame
-        from stages.common.cameras import Camera
-        gi = read_index(depth)
-        craw = read_index(depth, gi["cameras"])["cameras"]
-        cams = [Camera(c["id"], int(c["width"]), int(c["height"]), np.array(c["K"], float),
-                       np.array(c["cam_from_world"], float)) for c in craw]
-        r = float(gi.get("radius") or 1.0)
+        gt = GtIndex.read(depth)
+        cams = read_camera_set(depth, gt.cameras)[0]
+        r = gt.radius or 1.0
         wfu = np.diag([r, r, r, 1.0])
-        if gi.get("center") is not None:
-            wfu[:3, 3] = gi["center"]
+        if gt.center is not None:
+            wfu[:3, 3] = gt.center
     s = float(np.cbrt(abs(np.linalg.det(wfu[:3, :3]))))
-    _, imgs = read_image_set(images)
-    iidx = read_index(images)
-    ids = [e["id"] for e in iidx.get("images", [])] or [c.id for c in cams]
-    rgb = dict(zip(ids, imgs))
+    iset = ImageSet.read(images)
+    rgb = {e.id: read_rgb(iset.path(e)) for e in iset.images}
     dmaps, confs, frame = _depth_maps(depth, gt_depth)
     mk = read_mask_set(masks)[1] if masks is not None else {}
     if gt_depth:

@@ -4,6 +4,8 @@ from __future__ import annotations
 import os
 import time
 
+import numpy as np
+
 import pytest
 
 from bench.run import Ctx, _merge, _row_params, ablation_ordering, ablation_summary, fit_exponent, make_variant, md_table, run_pipeline
@@ -253,3 +255,17 @@ def test_md_table_reads_nested_keys_that_hold_dots():
     rows = [{"scene": "a", "tsdf": {"f1_0.5pct": 0.58, "x": {"y": 2}}}]
     out = md_table(rows, [("scene", "scene"), ("TSDF F1@0.5%", "tsdf.f1_0.5pct"), ("deep", "tsdf.x.y"), ("none", "tsdf.q")])
     assert out.splitlines()[2] == "| a | 0.58 | 2 | - |"
+
+
+def test_tsdf_peer_fuses_an_exact_sphere_at_its_radius(tmp_path):
+    """bench/tsdf.py reads the depth_set, image_set and mask_set through the typed readers and puts
+    the fused surface of exact depth on the sphere, in the world frame (within a voxel)."""
+    from bench.tsdf import fuse
+    from stages.common.io import read_ply
+    from tests.stages.test_sdf import WORLD_FROM_UNIT, make_sphere_scene
+    sc = make_sphere_scene(tmp_path, views=8, res=64)
+    stats = fuse(sc["images"], sc["cameras"], sc["depth"], sc["masks"], tmp_path / "mesh", voxel=2.0 / 128)
+    v, f, _ = read_ply(tmp_path / "mesh" / "mesh.ply")
+    assert stats["views_fused"] == 8 and len(f) > 1000
+    r = np.linalg.norm(v - WORLD_FROM_UNIT[:3, 3], axis=1) / 2.0          # back to unit-frame radius
+    assert abs(float(np.median(r)) - sc["radius_unit"]) < 0.5 * 2.0 / 128, float(np.median(r))

@@ -151,6 +151,8 @@ class GtIndex:
     cameras: str | None = None
     depths: Mapping[str, str] = field(default_factory=dict)
     masks: Mapping[str, str] = field(default_factory=dict)
+    distractor_masks: Mapping[str, str] = field(default_factory=dict)
+    """Synthetic clutter masks (255 = distractor) by view id; empty without distractors."""
     radius: float | None = None
     center: np.ndarray | None = None
     eval_sphere: tuple[np.ndarray, float] | None = None
@@ -166,6 +168,7 @@ class GtIndex:
         return cls(Path(folder), bool(idx.get("available")), idx.get("mesh"), idx.get("cameras"),
                    {e.id: e.file for e in _entries(idx, "depths", where)},
                    {e.id: e.file for e in _entries(idx, "masks", where)},
+                   {e.id: e.file for e in _entries(idx, "distractor_masks", where)},
                    float(idx["radius"]) if idx.get("radius") else None,
                    None if center is None else np.asarray(center, dtype=np.float64),
                    None if es is None else (np.asarray(es["center"], dtype=np.float64), float(es["radius"])))

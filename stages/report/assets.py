@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.common.io import read_index, read_json, read_rgb, write_rgb
+from stages.common.cameras import read_camera_set
+from stages.common.io import GtIndex, ImageSet, read_index, read_rgb, write_rgb
 from stages.common.render import orbit_views, render_normals, up_from_cameras
 
 from .view3d import read_mesh
@@ -17,21 +18,21 @@ from .view3d import read_mesh
 def thumbnails(images_dir: Path, assets: Path, max_count: int, size: int) -> list[dict]:
     """Downscaled copies of up to ``max_count`` input images (evenly picked) -> [{file, id}]."""
     import cv2
-    idx = read_index(images_dir)
-    ims = idx.get("images", [])
+    iset = ImageSet.read(images_dir)
+    ims = iset.images
     pick = np.unique(np.linspace(0, len(ims) - 1, min(max_count, len(ims))).round().astype(int)) if ims else []
     out = []
     (assets / "inputs").mkdir(parents=True, exist_ok=True)
     for i in pick:
         e = ims[i]
-        rgb = read_rgb(Path(images_dir) / e["file"])
+        rgb = read_rgb(iset.path(e))
         s = size / max(rgb.shape[:2])
         if s < 1:
             rgb = cv2.resize(rgb, (max(1, round(rgb.shape[1] * s)), max(1, round(rgb.shape[0] * s))),
                              interpolation=cv2.INTER_AREA)
-        name = f"inputs/{e['id']}.png"
+        name = f"inputs/{e.id}.png"
         write_rgb(assets / name, rgb)
-        out.append({"file": f"assets/{name}", "id": e["id"]})
+        out.append({"file": f"assets/{name}", "id": e.id})
     return out
 
 
@@ -60,14 +61,13 @@ def mesh_renders(assets: Path, mesh_dir: Path | None, gt_dir: Path | None, gt_fr
     gt = None
     up = None
     if cameras_dir is not None:
-        up = up_from_cameras([np.array(c["cam_from_world"]) for c in read_index(cameras_dir)["cameras"]])
+        up = up_from_cameras([c.cam_from_world for c in read_camera_set(cameras_dir)[0]])
     if gt_dir is not None:
-        gi = read_index(gt_dir)
-        if gi.get("available") and gi.get("mesh"):
-            gt = read_mesh(gt_dir, gi["mesh"])
-        if gi.get("available") and gi.get("cameras"):
-            cams = read_json(Path(gt_dir) / gi["cameras"])["cameras"]
-            up = up_from_cameras([np.array(c["cam_from_world"]) for c in cams])
+        gi = GtIndex.read(gt_dir)
+        if gi.available and gi.mesh:
+            gt = read_mesh(gt_dir, gi.mesh)
+        if gi.available and gi.cameras:
+            up = up_from_cameras([c.cam_from_world for c in read_camera_set(gt_dir, gi.cameras)[0]])
     if rec is None and gt is None:
         return []
     if rec is not None and gt is not None and gt_from_rec is not None:
