@@ -9,7 +9,9 @@ again, so such a mesh ends open at the sphere as sdfstudio's or Neuralangelo's d
 lies inside the sphere is unchanged (``open_at_bound``). Coarse pass + exact values only near the surface, chunk by chunk
 (extract.py). Cleanup (cleanup.py): remove small components by diameter or keep the largest,
 optional hole closing, quadric decimation to a face budget and Taubin smoothing, and optional
-DTU/IDR-style culling of faces outside the (dilated) masks. Vertices go to the world frame with
+DTU/IDR-style culling of faces outside the (dilated) masks, and visibility culling of the faces no
+camera sees, on by default where the sdf stage modelled a background beyond the sphere (the scene
+goes on: what lies behind its walls is no reconstruction). Vertices go to the world frame with
 world_from_unit (orientation kept outward, flipped if the map reflects).
 """
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 
@@ -25,7 +27,7 @@ from runner.context import StageContext, StageInputError
 from stages.common.cameras import cam_from_unit, read_camera_set
 from stages.common.io import FileIndex, read_mask_set, write_json, write_ply
 
-from .cleanup import cleanup, cull_by_masks, drop_bound_cap, mesh_stats, normal_figures
+from .cleanup import cleanup, cull_by_masks, cull_unseen, drop_bound_cap, mesh_stats, normal_figures
 from .extract import bounded, sparse_marching_cubes
 
 __all__ = ["Params", "run", "make_mesh", "load_sdf"]
@@ -59,6 +61,8 @@ class Params:
     """Drop faces that project outside the (dilated) mask of some view (DTU/IDR-style)."""
     cull_dilate: int = 12
     """Mask dilation in pixels before culling."""
+    cull_unseen: Literal["auto", "on", "off"] = "auto"
+    """Drop faces no camera sees (rendered into every view); auto: on where the sdf stage modelled a background (photos without outlining masks), off for masked objects."""
     batch: int = 262144
     """Points per SDF evaluation batch."""
     threads: int = 0
@@ -104,7 +108,9 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
         torch.set_num_threads(params.threads)
     t0 = time.perf_counter()
     cams, wfu_cams, _ = read_camera_set(cameras)
-    wfu = np.array(FileIndex.read(model, "sdf_model", "weights").fields.get("world_from_unit", wfu_cams), np.float64)
+    fitted = FileIndex.read(model, "sdf_model", "weights").fields
+    wfu = np.array(fitted.get("world_from_unit", wfu_cams), np.float64)
+    background = ((fitted.get("config") or {}).get("params") or {}).get("background", "constant")
     sdf = bounded(load_sdf(model, device, params.batch), params.bound if params.clip_sphere else None)
     v, f, ext = sparse_marching_cubes(sdf, params.resolution, params.coarse_resolution, params.bound,
                                       params.chunk, log=log)
@@ -120,6 +126,12 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
         _, mk = read_mask_set(masks)
         cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]
         v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate)
+    unseen = 0
+    if (params.cull_unseen == "on" or (params.cull_unseen == "auto" and background == "nerf")) and len(f):
+        t = time.perf_counter()
+        cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]
+        v, f, unseen = cull_unseen(v, f, cu)
+        log(f"mesh: dropped {unseen} faces no camera sees ({len(cu)} views, {time.perf_counter() - t:.1f} s)")
     v, f = cleanup(v, f, params.keep_largest, params.min_component_diameter, params.close_holes,
                    params.target_faces, params.taubin_steps)
     vw, fw = to_world(v, f, wfu)
@@ -130,7 +142,7 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     figs = normal_figures(vw, fw, [(c.id, c.K, c.cam_from_world, c.width, c.height) for c in cams], out_figures)
     write_json(out_figures / "index.json", {"schema": "figures", "figures": figs})
     idx = {"schema": "mesh", "file": "mesh.ply", "frame": "world", **st,
-           "extraction": {**ext, "raw": raw, "bound_cap_faces": cap, "culled_faces": culled, "seconds": round(t_mc, 2)},
+           "extraction": {**ext, "raw": raw, "bound_cap_faces": cap, "culled_faces": culled, "unseen_faces": unseen, "seconds": round(t_mc, 2)},
            "seconds": round(time.perf_counter() - t0, 2)}
     write_json(out_mesh / "index.json", idx)
     log(f"mesh: {st['vertices']} vertices, {st['faces']} faces, {st['components']} components, "

@@ -1,4 +1,4 @@
-"""Mesh cleanup (pymeshlab, headless), DTU-style mask culling, stats, and normal-shaded figures."""
+"""Mesh cleanup (pymeshlab, headless), DTU-style mask culling, visibility culling, stats, and normal-shaded figures."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.meshlab import arrays, meshset
-from stages.common.render import render_normals
+from stages.common.render import rasterize, render_normals
 
 
 def cleanup(v: np.ndarray, f: np.ndarray, keep_largest: bool = False, min_component_diameter: float = 0.0,
@@ -81,6 +81,29 @@ def cull_by_masks(v: np.ndarray, f: np.ndarray, cams: list, masks: dict, dilate:
         out[inside] = m[vi[inside], ui[inside]] == 0
         bad |= out
     keep = ~bad[f].any(1)
+    n_removed = int((~keep).sum())
+    v2, f2 = compact(v, f[keep]) if keep.any() else (v[:0], f[:0])
+    return v2, f2, n_removed
+
+
+def cull_unseen(v: np.ndarray, f: np.ndarray, cams: list, depth_tol: float = 0.01) -> tuple[np.ndarray, np.ndarray, int]:
+    """Visibility culling (as MonoSDF's and Neuralangelo's scripts do for scenes without masks): render
+    the mesh's depth into every camera and keep the faces with a vertex that some view sees, i.e. that
+    projects into its image no deeper than the rendered depth there x (1 + depth_tol). What no camera
+    sees (the closure behind walls, under a table, inside the ground) is not a reconstruction.
+    cams: [(id, K [3,3], cam_from_unit [4,4], W, H)]; v [N, 3] unit frame."""
+    seen = np.zeros(len(v), bool)
+    for _, K, M, w, h in cams:
+        zbuf = rasterize(v, f, K, M, w, h)[2]
+        pc = v @ M[:3, :3].T + M[:3, 3]
+        z = pc[:, 2]
+        uv = (pc @ K.T)[:, :2] / np.where(z > 1e-9, z, 1.0)[:, None]
+        ui, vi = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        inside = (z > 1e-9) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        ok = np.zeros(len(v), bool)
+        ok[inside] = z[inside] <= zbuf[vi[inside], ui[inside]] * (1.0 + depth_tol)
+        seen |= ok
+    keep = seen[f].any(1)
     n_removed = int((~keep).sum())
     v2, f2 = compact(v, f[keep]) if keep.any() else (v[:0], f[:0])
     return v2, f2, n_removed

@@ -9,7 +9,7 @@ from stages.common.cameras import Camera, look_at, write_camera_set
 from stages.common.io import read_index, read_ply, write_json, write_mask
 
 from stages.mesh import Params, run
-from stages.mesh.cleanup import cull_by_masks
+from stages.mesh.cleanup import cull_by_masks, cull_unseen
 from stages.mesh.extract import sparse_marching_cubes
 
 A = np.array([[0.0, -2.0, 0, 1.0], [2.0, 0, 0, -0.5], [0, 0, 2.0, 0.25], [0, 0, 0, 1]])  # rotate + scale 2
@@ -86,6 +86,47 @@ def test_mask_culling_removes_faces_outside_masks():
     m = np.zeros((32, 32), np.uint8); m[12:20, 12:20] = 255
     v2, f2, n = cull_by_masks(v, f, [("a", K, M, 32, 32)], {"a": m}, dilate=0)
     assert n == 1 and len(f2) == 1 and np.allclose(v2[f2[0]].mean(0), v[f[0]].mean(0))
+
+
+def test_visibility_culling_drops_what_no_camera_sees():
+    """A triangle in view stays; one hidden behind it and one outside the frustum go."""
+    near = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0, 0.5, 0]])
+    v = np.concatenate([near, near * 0.5 + [0, 0, -1.0], near * 0.1 + [5.0, 0, 0]])
+    f = np.arange(9).reshape(3, 3)
+    K = np.array([[20.0, 0, 16], [0, 20.0, 16], [0, 0, 1]])
+    M = look_at(np.array([0, 0, 3.0]), np.zeros(3), up=np.array([0, 1.0, 0]))
+    v2, f2, n = cull_unseen(v, f, [("a", K, M, 32, 32)])
+    assert n == 2 and len(f2) == 1 and np.allclose(v2[f2[0]], near)
+
+
+def test_cull_unseen_auto_follows_the_sdf_stage_background(tmp_path):
+    """A ball with a cavity: no camera sees the cavity's wall. auto culls it when the sdf stage
+    modelled a background (nerf), keeps everything for a masked object (constant)."""
+    from stages.mesh import make_mesh
+    import stages.mesh as M
+    shell = lambda x: np.maximum(np.linalg.norm(x, axis=1) - 0.7, 0.4 - np.linalg.norm(x, axis=1))
+    orig = M.load_sdf
+    M.load_sdf = lambda *a, **k: shell
+    out = {}
+    try:
+        for bg in ("constant", "nerf"):
+            model = _model(tmp_path / bg, extra={"config": {"params": {"background": bg}}})
+            k = np.arange(16) + 0.5                                  # 16 wide cameras all around (Fibonacci)
+            el, az = np.arcsin(1 - 2 * k / 16), np.pi * (1 + 5 ** 0.5) * k
+            dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+            K = np.array([[24.0, 0, 32], [0, 24.0, 32], [0, 0, 1]])
+            write_camera_set(tmp_path / bg / "cameras", [Camera(f"v{i}", 64, 64, K, look_at(A[:3, 3] + 4.0 * d, A[:3, 3]))
+                                                         for i, d in enumerate(dirs)], A)
+            make_mesh(model, tmp_path / bg / "cameras", None, tmp_path / bg / "m", tmp_path / bg / "fg",
+                      Params(resolution=64, coarse_resolution=16))
+            v, f, _ = read_ply(tmp_path / bg / "m" / "mesh.ply")
+            r = np.linalg.norm((v - A[:3, 3]) @ np.linalg.inv(A[:3, :3]).T, axis=1)[f].mean(1)
+            out[bg] = (int((r < 0.55).sum()), int((r > 0.55).sum()), read_index(tmp_path / bg / "m"))
+    finally:
+        M.load_sdf = orig
+    (inner_c, outer_c, ic), (inner_n, outer_n, inn) = out["constant"], out["nerf"]
+    assert inner_c > 1000 and ic["extraction"]["unseen_faces"] == 0
+    assert inner_n == 0 and outer_n > 0.98 * outer_c and inn["extraction"]["unseen_faces"] >= inner_c
 
 
 def test_open_at_bound_drops_the_sphere_cap_under_a_plane(tmp_path):
