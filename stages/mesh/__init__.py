@@ -121,15 +121,13 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
         v, f, cap = drop_bound_cap(v, f, params.bound, 2.0 * params.bound / params.resolution)
         if cap:
             log(f"mesh: dropped {cap} faces of the bounding sphere's cap (the scene leaves the sphere)")
-    culled = 0
+    culled = unseen = 0
+    cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]   # unit frame
     if params.cull_masks and masks is not None and len(f):
         _, mk = read_mask_set(masks)
-        cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]
         v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate)
-    unseen = 0
     if (params.cull_unseen == "on" or (params.cull_unseen == "auto" and background == "nerf")) and len(f):
         t = time.perf_counter()
-        cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]
         v, f, unseen = cull_unseen(v, f, cu)
         log(f"mesh: dropped {unseen} faces no camera sees ({len(cu)} views, {time.perf_counter() - t:.1f} s)")
     v, f = cleanup(v, f, params.keep_largest, params.min_component_diameter, params.close_holes,
