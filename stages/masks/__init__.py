@@ -39,8 +39,6 @@ class Params:
     """DTU recipe: keep background components larger than this share of the image."""
     dark_hole_area: float = 0.002
     """Dark holes (background components off the image border) at least this share of the image stay background: the gaps of chairs, handles, lattices (0 = the recipe: every small component is foreground)."""
-    dark_edge_coverage: float = 0.5
-    """Object pixels next to the dark background stay object only where at least this share as bright as their brightest object neighbour: the anti-aliased rim, which the threshold alone adds as ~1 px all round (0 = the recipe: every pixel above the threshold)."""
     sky_bright: float = 0.55
     """Sky: minimum mean brightness in [0, 1] (blue pixels pass regardless)."""
     sky_texture: float = 0.035

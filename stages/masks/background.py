@@ -29,16 +29,15 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
 
 
 def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 0, min_area: float = 0.10,
-                    hole_area: float = 0.0, edge_coverage: float = 0.0) -> np.ndarray:
+                    hole_area: float = 0.0) -> np.ndarray:
     """SparseNeuS DTU recipe -> background [H, W] bool. ``kernel`` 0: 5 px per 1200 px of the shorter
     side (the recipe's kernel at DTU's resolution), odd, at least 1. ``hole_area`` > 0: components that
     do not touch the image border (holes in the silhouette) and cover at least that share of the image
-    stay background too. ``edge_coverage`` > 0: see ``half_covered_rim``."""
+    stay background too."""
     import cv2
     if kernel <= 0:
         kernel = max(1, int(round(5 * min(rgb.shape[:2]) / 1200))) | 1
-    gray = _gray(rgb)
-    bg = (gray < tau).astype(np.uint8)
+    bg = (_gray(rgb) < tau).astype(np.uint8)
     if kernel > 1:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
         bg = cv2.erode(cv2.dilate(bg, k), k)
@@ -57,22 +56,7 @@ def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 0, min_area: f
     n, lab, stats, _ = cv2.connectedComponentsWithStats((~out).astype(np.uint8), connectivity=8)
     speck = stats[:, cv2.CC_STAT_AREA] < max(4, int(1e-4 * out.size))
     speck[0] = False
-    out = out | speck[lab]
-    return half_covered_rim(gray, out, edge_coverage) if edge_coverage > 0 else out
-
-
-def half_covered_rim(gray: np.ndarray, bg: np.ndarray, coverage: float = 0.5) -> np.ndarray:
-    """Background [H, W] bool with the object's anti-aliased rim resolved: an object pixel next to the
-    background (8-neighbours) stays object only where it is at least ``coverage`` as bright as its
-    brightest object neighbour (itself included), i.e. where the object covers about that share of it.
-    Any pixel above the dark threshold counts as object otherwise, so the silhouette grows by the
-    ~1 px rim; thin parts (every pixel a rim pixel, each as bright as the next along the part) stay."""
-    import cv2
-    k = np.ones((3, 3), np.uint8)
-    g = np.where(bg, 0, gray).astype(np.uint8)
-    rim = ~bg & (cv2.dilate(bg.astype(np.uint8), k) > 0)
-    brightest = cv2.dilate(g, k)
-    return bg | (rim & (g.astype(np.float32) < coverage * brightest.astype(np.float32)))
+    return out | speck[lab]
 
 
 def dark_fraction(rgb: np.ndarray, tau: int = 10) -> float:

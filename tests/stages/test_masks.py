@@ -76,19 +76,6 @@ def test_dark_recipe_keeps_thin_parts_and_the_holes_between_them():
     assert not B.dark_background(im, kernel=5)[160:240, 82].all()      # DTU's 5 px at 256 px erases the legs
 
 
-def test_dark_recipe_drops_the_anti_aliased_rim_but_keeps_1px_parts():
-    im = np.full((64, 64, 3), 0, np.uint8)
-    im[10:30, 10:50] = 200                     # a block
-    im[9, 10:50] = 60                          # its top rim, 30 % covered: background
-    im[30, 10:50] = 140                        # its bottom rim, 70 % covered: object
-    im[31:60, 20] = 90                         # a 1-px leg, every pixel a rim pixel as bright as the next
-    plain = B.dark_background(im, hole_area=0.002)
-    rim = B.dark_background(im, hole_area=0.002, edge_coverage=0.5)
-    assert not plain[9, 10:50].any()           # the threshold alone grows the silhouette by the rim
-    assert rim[9, 10:50].all() and not rim[30, 10:50].any() and not rim[31:60, 20].any()
-    assert not rim[10:30, 10:50].any() and rim[:8].all()
-
-
 def test_written_mask_keeps_1px_parts_and_feathers_only_distractor_borders():
     """The feather ramp softens the border of removed distractors; a background edge stays hard, so a
     1-px leg is still foreground (> 127) in the mask every later stage reads."""
