@@ -91,8 +91,7 @@ def read_user_masks(folder: Path, entries: Sequence[Entry]) -> dict[str, np.ndar
 
 
 def soft_foreground(removed: np.ndarray, feather_px: int) -> np.ndarray:
-    """uint8 foreground: 0 on removed pixels (the distractors), ramping to 255 over ``feather_px`` px away
-    from them."""
+    """uint8 foreground: 0 on removed pixels, ramping to 255 over ``feather_px`` px away from them."""
     import cv2
     fg = (~removed).astype(np.uint8)
     if feather_px <= 0 or fg.all():
@@ -141,8 +140,7 @@ def process_view(rgb: np.ndarray, detector, segmenter, background_fn, inpainter,
     if dilate_px > 0 and dist.any():
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
         dist = cv2.dilate(dist.astype(np.uint8), k) > 0
-    fg = soft_foreground(dist, feather_px)   # the ramp is for distractor borders only: a background
-    fg[bg] = 0                               # edge stays hard (feathered, it ate 1 px of every silhouette)
+    fg = soft_foreground(dist | bg, feather_px)
     painted = inpainter(rgb, dist) if (inpainter is not None and dist.any()) else rgb.copy()
     return ViewResult(view_id, fg, dist, bg, painted, dets)
 

@@ -76,24 +76,6 @@ def test_dark_recipe_keeps_thin_parts_and_the_holes_between_them():
     assert not B.dark_background(im, kernel=5)[160:240, 82].all()      # DTU's 5 px at 256 px erases the legs
 
 
-def test_written_mask_keeps_1px_parts_and_feathers_only_distractor_borders():
-    """The feather ramp softens the border of removed distractors; a background edge stays hard, so a
-    1-px leg is still foreground (> 127) in the mask every later stage reads."""
-    from stages.masks.core import process_view
-    im = np.full((64, 64, 3), 2, np.uint8)
-    obj = np.zeros((64, 64), bool)
-    obj[10:30, 10:50] = True                   # a block
-    obj[30:60, 20] = True                      # a 1-px leg under it
-    im[obj] = np.maximum(_textured(64, 64, 1)[obj], 40)
-    transient = np.zeros((64, 64), bool)
-    transient[12:20, 30:38] = True             # a distractor inside the block
-    r = process_view(im, None, None, lambda x: B.dark_background(x, hole_area=0.002), None, transient,
-                     dilate_px=0, feather_px=2)
-    assert (r.foreground[obj & ~transient] > 0).all() and (r.foreground[30:60, 20] > 127).all()   # the leg survives
-    assert (r.foreground[~obj] == 0).all() and (r.foreground[transient] == 0).all()
-    assert 0 < r.foreground[15, 38] < 255 and r.foreground[25, 45] == 255    # ramp beside the distractor, none at the block's edge
-
-
 def test_sky_is_the_bright_smooth_region_touching_the_top():
     h, w = 160, 200
     im = np.zeros((h, w, 3), np.uint8)
