@@ -1,5 +1,4 @@
-"""What tools outside the runner (bench/run.py) may ask of a scene's runs, so they never rebuild the
-DAG order or the cache layout themselves."""
+"""What tools outside the runner (bench/run.py) ask of a scene's runs, not to rebuild DAG order or cache layout."""
 from __future__ import annotations
 
 import shutil
@@ -28,8 +27,7 @@ def unaffected_stages(sr: SceneRun, changed: Iterable[str]) -> list[str]:
 
 
 def input_dir(sr: SceneRun, stage: str, name: str) -> Path | None:
-    """The published folder ``stage``'s input ``name`` is wired to (the scene folder for
-    ``scene.dir``); None while the producing stage has no published outputs."""
+    """The published folder ``stage``'s input ``name`` reads (``scene.dir``: the scene folder); None if unpublished."""
     ref = sr.pipe.stages[stage].inputs[name]
     if ref.stage == SOURCE_STAGE:
         return sr.scene.dir
@@ -37,9 +35,8 @@ def input_dir(sr: SceneRun, stage: str, name: str) -> Path | None:
 
 
 def adopt_stage(src: SceneRun, dst: SceneRun, stage: str) -> bool:
-    """Copy ``src``'s published ``stage`` (mtimes kept, so the receipt's fingerprints still match) into
-    ``dst``'s runs, where ``dst.states()`` sees it as cached when ``dst`` computes the same key.
-    False when ``src`` has not published ``stage``."""
+    """Copy ``src``'s published ``stage`` into ``dst``'s runs, mtimes kept so the receipt's fingerprints match and
+    ``dst`` sees it cached when it computes the same key; False when ``src`` has not published ``stage``."""
     rec = src.receipt(stage)
     if rec is None:
         return False

@@ -31,8 +31,7 @@ def outcome(res: StageResult) -> str:
 
 
 def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[StageResult]:
-    """Run the stages in order; a stage whose required upstream did not complete is skipped, and the
-    first failure stops the scene. Prints one line per stage (two when it runs)."""
+    """Run the stages in order, a console line each (two if it runs); skip when upstream failed, stop at a failure."""
     results, incomplete = [], set()
     for i, s in enumerate(stages, 1):
         tag = f"[{i}/{len(stages)}] {sr.scene.name}/{s}"
@@ -55,9 +54,8 @@ def _dask_task(repo: str, name: str, profile: str | None, stage: str, force: boo
 
 
 def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: str | None) -> list[list[StageResult]]:
-    """Each stage a Dask task, so scenes and independent stages run in parallel: on a LocalCluster
-    (127.0.0.1) or on DASK_SCHEDULER_ADDRESS's cluster (runs/ on storage every worker sees). Stage
-    ``resources`` (``gpu: 1``) become worker resources where the workers advertise them."""
+    """Each stage a Dask task on a LocalCluster (127.0.0.1) or DASK_SCHEDULER_ADDRESS's cluster (runs/ shared by
+    all workers), so scenes and independent stages run in parallel; ``resources`` become worker resources."""
     from dask.distributed import Client, LocalCluster
     addr = os.environ.get("DASK_SCHEDULER_ADDRESS")
     cluster = None if addr else LocalCluster(n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1,
@@ -75,14 +73,11 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: s
                 futs[s] = client.submit(_dask_task, str(REPO), sr.scene.name, profile, s, s in force, str(sr.runs.parent),
                                         sr.scenes_root and str(sr.scenes_root), *deps, resources=res or None,
                                         key=f"{sr.scene.name}-{s}-{os.getpid()}", pure=False)
-            futures.append((sr, stages, futs))
-        out = []
-        for sr, stages, futs in futures:
-            out.append([])
-            for i, s in enumerate(stages, 1):
-                out[-1].append(r := futs[s].result())
-                print(f"[{i}/{len(stages)}] {sr.scene.name}/{s}: {outcome(r)}", flush=True)
-        return out
+            futures.append((sr, futs))
+        for sr, futs in futures:
+            for i, (s, f) in enumerate(futs.items(), 1):
+                print(f"[{i}/{len(futs)}] {sr.scene.name}/{s}: {outcome(f.result())}", flush=True)
+        return [[f.result() for f in futs.values()] for _, futs in futures]
     finally:
         client.close()
         if cluster is not None:
@@ -90,13 +85,11 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: s
 
 
 def _selected(sr: SceneRun, args) -> list[str]:
-    """The stages ``args`` select, checked: known, implemented when named, params valid, and with
-    ``--only`` the upstream of the selection already run."""
+    """The stages ``args`` select: known, implemented if named, valid params, with --only their upstream run."""
     stages = sr.select(args.only, args.from_, args.until)
-    for s in args.force or []:
-        if s not in sr.pipe.stages:
-            raise SpecError(f"--force {s}: unknown stage")
     for s in set(args.only or []) | set(args.until or []) | set(args.force or []):
+        if s not in sr.pipe.stages:   # a --force name: select checked the others
+            raise SpecError(f"--force {s}: unknown stage{did_you_mean(s, sr.pipe.stages)}")
         if not sr.available(s):
             raise SpecError(f"stage {s!r} is not implemented yet (no module {sr.pipe.stages[s].target}); "
                             "it cannot be run on its own")

@@ -25,10 +25,8 @@ def within(root: Path, rel: str | Path) -> Path | None:
 
 
 def resolve_param_path(value: str, scene_dir: Path, repo: Path) -> Path | None:
-    """The one rule for params that name a file or folder (models, pretrained weights, extra data):
-    ``~`` is expanded, an absolute path is taken as it is, a relative one is looked up in the scene
-    folder first, then in the repository, and may not leave the folder it is found in. None when
-    nothing exists there."""
+    """The one rule for params naming a file or folder: ``~`` expanded, absolute as is, relative in the scene folder
+    then the repository, never leaving the folder it is found in; None when nothing exists there."""
     p = Path(value).expanduser()
     for base in ([None] if p.is_absolute() else [Path(scene_dir).resolve(), Path(repo).resolve()]):
         try:
@@ -83,8 +81,7 @@ class StageContext:
         self.repo = Path(repo) if repo else Path.cwd()
 
     def input(self, name: str) -> Path:
-        """Folder of a declared input artifact. Raises KeyError for an undeclared name and
-        StageInputError for an optional input that is absent (see ``optional_input``)."""
+        """Folder of a declared input (KeyError if undeclared, StageInputError if optional and absent)."""
         if name not in self._inputs:
             raise KeyError(f"stage {self.stage!r} declares no input {name!r}; declared: {sorted(self._inputs)}")
         p = self._inputs[name]

@@ -1,7 +1,5 @@
-"""One scene under one pipeline: which stages to run, their states, and running them. ``SceneRun``
-plans; its parts do the rest: ``CacheKeys`` (keys.py: params, digests, why a key changed),
-``Executor`` (a stage in a subprocess) and ``RunsFolder`` (receipts, publish by rename; execute.py).
-"""
+"""One scene under one pipeline: ``SceneRun`` plans; ``CacheKeys`` (keys.py: params, digests, why a key changed),
+``Executor`` (a stage in a subprocess) and ``RunsFolder`` (receipts, publish by rename; execute.py) do the rest."""
 from __future__ import annotations
 
 import os
@@ -65,8 +63,7 @@ class SceneRun:
                 self.params(s)
 
     def select(self, only=None, from_=None, until=None) -> list[str]:
-        """Stages in DAG order: ``only`` these, ``from_`` these and their downstream, ``until`` these
-        and their upstream (intersected)."""
+        """Stages in DAG order that are in ``only``, ``from_`` or downstream, ``until`` or upstream (each given)."""
         sel = set(self.pipe.order)
         for flag, names, grow in (("--only", only, lambda s: set()), ("--from", from_, self.pipe.downstream),
                                   ("--until", until, self.pipe.upstream)):

@@ -117,8 +117,7 @@ class RunsFolder:
         return f if isinstance(f, dict) and (not rec or f.get("time", 0) > rec.get("finished_ts", 0)) else None
 
     def outputs_changed(self, stage: str, receipt: dict) -> str:
-        """How the published outputs no longer match the receipt ('' when they do): by fingerprint,
-        then by content hash where the fingerprint differs."""
+        """How the published outputs differ from the receipt ('' if not): by fingerprint, then content hash."""
         for name, o in receipt.get("outputs", {}).items():
             folder = self.stage_dir(stage) / name
             if fingerprint(folder) == o.get("files"):
@@ -199,10 +198,8 @@ class Executor:
         returncode, peak_mb = self._spawn(scratch / "_job.json")
         duration = time.monotonic() - t0
         res = read_json(job.result) or {}
-        cause = None
-        if returncode != 0 or not res.get("ok"):
-            cause = res.get("cause") or (f"killed by signal {-returncode}" if returncode < 0
-                                         else f"exited with code {returncode}")
+        cause = None if returncode == 0 and res.get("ok") else res.get("cause") or (
+            f"killed by signal {-returncode}" if returncode < 0 else f"exited with code {returncode}")
         cause = cause or self._stray_writes(before) or self._check_outputs(stage)
         if cause is None:
             try:

@@ -116,8 +116,7 @@ class CacheKeys:
         return o["digest"], ""
 
     def param_file_digests(self, params: dict[str, Any]) -> dict[str, str]:
-        """Content digests of files or folders that string params name (``resolve_param_path``),
-        so replacing such a file reruns the stage."""
+        """Content digests of the files or folders string params name, so replacing such a file reruns the stage."""
         out: dict[str, str] = {}
         for k, v in params.items():
             vals = v if isinstance(v, list) else [v]

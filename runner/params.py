@@ -1,9 +1,6 @@
-"""Resolve and check stage params against the stage's frozen ``Params`` dataclass.
-
-Precedence: dataclass defaults < pipeline.yaml ``params`` < profile < scene.yaml ``params``.
-Unknown keys are refused with "did you mean"; values are type-checked (int, float, bool, str,
-``X | None``, ``Literal``, ``tuple``/``list``) and normalised to canonical JSON values.
-"""
+"""Check stage params against the stage's frozen ``Params`` dataclass (keys.py layers them): unknown keys refused
+with "did you mean", values type-checked (int, float, bool, str, ``X | None``, ``Literal``, ``tuple``/``list``)
+and normalised to canonical JSON values."""
 from __future__ import annotations
 
 import ast

@@ -42,9 +42,8 @@ class Where:
 
 
 def load_yaml(path: Path, label: str) -> tuple[Any, Where]:
-    """Parse ``path`` with the safe constructor only, remembering the line of every key path (e.g.
-    ("stages", "depth", "inputs")). Python-object tags, merge keys, duplicate keys and non-string
-    keys are refused with ``label:LINE``."""
+    """Parse ``path`` safely, with the line of every key path (e.g. ("stages", "depth", "inputs")); refuse
+    Python-object tags, merge keys, duplicate and non-string keys with ``label:LINE``."""
     loader = yaml.SafeLoader(Path(path).read_text())
     lines: dict[tuple, int] = {}
 
