@@ -1,8 +1,6 @@
 """Files: written so that a reader or a kill never sees half of one (``atomic_write``, the one rule
-for the runner and the stages), digested cheaply on rerun, and the scene lock.
-
-A folder's digest is sha256 over (relative path, sha256 of content) of every file, sorted. Its
-fingerprint (relative path -> [size, mtime_ns]) tells an unchanged folder without reading it."""
+for the runner and the stages), digested cheaply on rerun, and the scene lock. A folder's digest is
+sha256 over (relative path, sha256 of content) of every file, sorted; its fingerprint tells it unchanged."""
 from __future__ import annotations
 
 import contextlib

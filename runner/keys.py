@@ -1,8 +1,6 @@
-"""What a stage's cache key is made of, and why it changed.
-
-key(stage) = hash(stage id, digest of its code files, its resolved params as canonical JSON, the
-content digest of every input artifact and of every file or folder a string param names).
-"""
+"""What a stage's cache key is made of, and why it changed: key(stage) = hash(stage id, digest of its code
+files, its resolved params as canonical JSON, the content digest of every input artifact and of every file or
+folder a string param names)."""
 from __future__ import annotations
 
 import json

@@ -125,7 +125,7 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
         elif (sdir / "images").is_dir():
             data, where = {}, Where(f"scenes/{name}/scene.yaml")
         else:
-            known = sorted(list(builtins) + [p.name for p in root.glob("*") if p.is_dir()]) if root.is_dir() else sorted(builtins)
+            known = sorted([*builtins, *(p.name for p in root.glob("*") if p.is_dir())])   # no folder: no names
             raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
                             f"built-in scene of that name{did_you_mean(name, known)}; put photos in scenes/{name}/images/")
     data = {} if data is None else data
