@@ -113,7 +113,6 @@ def cmd_run(args) -> int:
             summaries = run_dask(runs, force, args.profile)
         else:
             summaries = [run_scene_local(sr, st, force) for sr, st in runs]
-    rc = 0
     for (sr, _), results in zip(runs, summaries):
         for f in (r for r in results if r.state == "failed"):
             log = os.path.relpath(sr.stage_dir(f.stage) / "log.txt")
@@ -121,11 +120,10 @@ def cmd_run(args) -> int:
             profile = f" --profile {args.profile}" if args.profile else ""
             print(f"  upstream stays cached; after fixing, resume with: python -m runner run {sr.scene.name}{profile}"
                   f"   (or: make scene NAME={sr.scene.name})", file=sys.stderr)
-            rc = 1
         n = {k: sum(r.state == k for r in results) for k in ("ran", "cached", "failed")}
         print(f"{sr.scene.name}: {n['ran']} stage(s) ran, {n['cached']} cached, {n['failed']} failed "
               f"in {time.monotonic() - t0:.1f} s; outputs in {os.path.relpath(sr.runs)}/")
-    return rc
+    return int(any(r.state == "failed" for results in summaries for r in results))
 
 
 def cmd_status(args) -> int:
