@@ -199,6 +199,16 @@ def refresh_occupancy(net: SDFNetwork, occ: OccupancyGrid, dev: torch.device, ge
     return occ.refresh(lambda x: net.sdf_only(fused, x.to(dev)).cpu(), max(8.0 / float(net.inv_s()), 0.01), gen)
 
 
+def fast_bf16(dev: torch.device) -> bool:
+    """Whether bfloat16 autocast runs natively on ``dev`` (elsewhere it is emulated, and slower)."""
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        return dev.type == "cpu" and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 # -- the loop -------------------------------------------------------------------------------------
 def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckpt_path: Path | None,
           digest: str, device: str = "cpu", log: Callable[[str], None] = print,
@@ -225,6 +235,9 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
     it = progress(steps, "fit") if progress else steps
     patch = L.PatchViews.build(data) if p.w_patch > 0 else None
     c2f_span = int(p.coarse_to_fine_frac * (warm if warm else p.iterations))
+    bf16 = p.bf16 and fast_bf16(dev)
+    if p.bf16 and not bf16:
+        log(f"sdf: bf16 asked for, but {dev} has no native bfloat16: the fit runs in fp32")
     t_start, c_start, t0 = time.perf_counter(), time.process_time(), time.perf_counter()
     for step in it:
         net.level_weights.copy_(level_weights(step, c2f_span, len(net.fine.levels)))
@@ -237,9 +250,9 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
         if step >= warm and (step - warm) % OCC_EVERY == 0:
             refresh_occupancy(net, occ, dev, gen)
         if step < warm:
-            terms, psnr, s = warm_step(net, vol, data, p, gen, dev, p.bf16), float("nan"), net.inv_s().detach()
+            terms, psnr, s = warm_step(net, vol, data, p, gen, dev, bf16), float("nan"), net.inv_s().detach()
         else:
-            terms, psnr, s = neus_step(net, data, p, gen, dev, cos_anneal(step - warm, p, warm > 0), occ, p.bf16,
+            terms, psnr, s = neus_step(net, data, p, gen, dev, cos_anneal(step - warm, p, warm > 0), occ, bf16,
                                        patch)
         loss = weighted(terms, p)
         opt.zero_grad(set_to_none=True)
