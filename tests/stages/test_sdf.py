@@ -216,6 +216,24 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
         assert float(exported(x)) < 0  # the origin is inside
 
 
+def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
+    import importlib
+    T = importlib.import_module("stages.sdf.train")   # the package re-exports the function train
+    assert isinstance(T.fast_bf16(torch.device("cpu")), bool)
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
+    seen = []
+    monkeypatch.setattr(T, "fast_bf16", lambda dev: False)
+    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
+                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=seen.append)
+    fit_sdf(out_model=tmp_path / "m", out_figures=tmp_path / "f", params=Params(**{**QUICK, "bf16": True}),
+            stop_after=2, **args)
+    assert any("no native bfloat16" in s for s in seen)
+    seen.clear()
+    fit_sdf(out_model=tmp_path / "m2", out_figures=tmp_path / "f2", params=Params(**{**QUICK, "bf16": False}),
+            stop_after=2, **args)
+    assert not any("bfloat16" in s for s in seen)
+
+
 def _one_step_terms(data, p, net, vol=None):
     """Loss terms of the first rendering step of ``net`` under ``p`` (same draws for every p)."""
     from stages.sdf.losses import PatchViews
