@@ -10,7 +10,7 @@ from stages.common.cameras import pixel_centers
 from stages.common.evaluation import psnr
 
 from .params import Params
-from .rays import RayData, camera_rays, view_pixels
+from .rays import RayData, rays_through_pixels, view_pixels
 from .render import OccupancyGrid, render_image
 
 
@@ -41,7 +41,7 @@ def render_view(net, data: RayData, v: int, p: Params, scale: float, occ: Occupa
     K[0] *= ws / w
     K[1] *= hs / h
     uv = torch.tensor(pixel_centers(ws, hs), dtype=torch.float32)
-    o, d, zc = camera_rays(K, data.cam[v], uv)
+    o, d, zc = rays_through_pixels(K, data.cam[v], uv)
     r = render_image(net, o, d, p, occ)
     n_cam = r["normal"] @ data.cam[v, :3, :3].T
     return {"rgb": r["color"].reshape(hs, ws, 3).numpy(), "normal": n_cam.reshape(hs, ws, 3).numpy(),

@@ -2,7 +2,7 @@
 
 Pixels are stored view after view (``offsets[v]:offsets[v + 1]`` are view v's, row-major), so a
 view's pixels are a slice, never a search. Every ray of the stage (training batches, held-out
-renders, the wavelet splat, the TSDF) comes from ``camera_rays``.
+renders, the wavelet splat, the TSDF) comes from ``rays_through_pixels``.
 """
 from __future__ import annotations
 
@@ -44,7 +44,8 @@ def view_pixels(data: RayData, v: int) -> slice:
     return slice(data.offsets[v], data.offsets[v + 1])
 
 
-def camera_rays(K: torch.Tensor, cam: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def rays_through_pixels(K: torch.Tensor, cam: torch.Tensor, uv: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pixels uv [B, 2] of cameras K [B, 3, 3] / cam_from_unit [B, 4, 4] (or one [3, 3] / [4, 4] for
     all) -> origins [B, 3], unit directions [B, 3] (unit frame), camera z per unit of ray length [B]."""
     if K.dim() == 2:
@@ -62,7 +63,7 @@ def camera_rays(K: torch.Tensor, cam: torch.Tensor, uv: torch.Tensor) -> tuple[t
 def rays_for(data: RayData, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pixel indices [B] -> origins [B, 3], unit directions [B, 3] (unit frame), cam-z per unit t [B]."""
     v = data.view[idx]
-    return camera_rays(data.K[v], data.cam[v], data.uv[idx])
+    return rays_through_pixels(data.K[v], data.cam[v], data.uv[idx])
 
 
 def _resized(a: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
