@@ -344,7 +344,7 @@ def _leftovers(step: Step, tries: list[tuple[Attempt, list, Path]], built: dict[
 def _refine_largest(models: list[pycolmap.Reconstruction], opts: SfmOptions, db: Path) -> dict:
     """``colmap.refine`` on the largest model (in place; ``models`` re-sorted, largest first); its figures."""
     t = time.perf_counter()
-    out = colmap.refine(models[0], opts, bool(colmap.known_camera_ids(db)))
+    out = colmap.refine(models[0], opts, bool(colmap.known_camera_ids(db)), db)
     models.sort(key=lambda r: r.num_reg_images(), reverse=True)
     return {**out, "refine_s": round(time.perf_counter() - t, 2)}
 

@@ -353,12 +353,13 @@ def _bundle_adjust(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) 
     pycolmap.bundle_adjustment(rec, bo)
 
 
-def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
+def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool, db: Path | None = None) -> dict:
     """Drop points whose reprojection error exceeds ``refine_outlier_factor`` x the median, then the
     images left observing fewer than ``drop_weak_images``' minimum of points (their poses would float
     in the adjustment), then a global bundle adjustment; ``refine_rounds`` times. COLMAP keeps points
     up to 4 px, which on small images biases the poses (synthetic 256 px demo: median rotation error
-    0.64 -> 0.19 deg)."""
+    0.64 -> 0.19 deg). With the model's database ``db``, then the images whose poses its verified
+    pairs contradict are de-registered (``drop_inconsistent_images``) and the rest adjusted again."""
     before = rec.compute_mean_reprojection_error()
     removed = dropped = 0
     for _ in range(opts.refine_rounds if opts.refine_outlier_factor > 0 else 0):
@@ -374,8 +375,15 @@ def refine(rec: pycolmap.Reconstruction, opts: SfmOptions, fixed: bool) -> dict:
         if rec.num_reg_images() < 2:
             break
         _bundle_adjust(rec, opts, fixed)
+    bad = drop_inconsistent_images(rec, db) if db is not None and Path(db).exists() and rec.num_reg_images() > 2 else []
+    if bad:
+        log_.info("sfm: %d image(s) de-registered, their verified pairs contradict their poses: %s", len(bad),
+                  ", ".join(bad))
+        dropped += drop_weak_images(rec)
+        if rec.num_reg_images() >= 2:
+            _bundle_adjust(rec, opts, fixed)
     rec.update_point_3d_errors()
-    return {"refine_removed_points": removed, "refine_dropped_images": dropped,
+    return {"refine_removed_points": removed, "refine_dropped_images": dropped, "refine_inconsistent_images": len(bad),
             "refine_error_before_px": float(before), "refine_error_after_px": float(rec.compute_mean_reprojection_error())}
 
 
@@ -386,6 +394,147 @@ def drop_weak_images(rec: pycolmap.Reconstruction, min_points: int = 12) -> int:
     for f in set(weak):
         rec.deregister_frame(f)
     return len(weak)
+
+
+EPIPOLAR_MIN_PX = 1.0        # least Sampson-error tolerance of the epipolar check, pixels
+EPIPOLAR_ERROR_FACTOR = 5.0  # ... else this x the model's median reprojection error per observation
+EPIPOLAR_FIT_RATIO = 0.5     # a pair contradicts the model when the model's pose fits < this x the matches its own fits
+EPIPOLAR_OWN_MIN = 0.25      # ... and its own calibrated pose fits at least this share of them (else: no evidence)
+EPIPOLAR_MIN_SHARE = 0.5     # an image keeps its pose when this share of its checked inlier matches agrees
+EPIPOLAR_MIN_PARALLAX = 0.02  # pairs whose model baseline is under this x the scene depth are not checked
+HOMOGRAPHY = (pycolmap.TwoViewGeometryConfiguration.PLANAR, pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
+              pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC)
+
+
+def _sampson_px(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, focal: float) -> np.ndarray:
+    """Sampson distances (pixels, via ``focal``) of normalised homogeneous points ``x1`` <-> ``x2`` to ``E``."""
+    Ex1, Etx2 = x1 @ E.T, x2 @ E
+    num = np.sum(x2 * Ex1, 1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return focal * np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def _essential(rel: pycolmap.Rigid3d) -> np.ndarray:
+    t = np.asarray(rel.translation, dtype=np.float64)
+    t = t / np.linalg.norm(t)
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ rel.rotation.matrix()
+
+
+@dataclass(frozen=True)
+class PairCheck:
+    """One verified pair of registered images under the model's poses."""
+    a: str
+    b: str
+    inliers: int                  # the pair's verified inlier matches
+    model_fit: float              # share of them within the tolerance of the model's epipolar geometry
+    own_fit: float | None         # ... of the pair's own calibrated relative pose (None: not needed)
+    verdict: str                  # agrees | contradicts | unclear (no calibrated pose fits them)
+
+
+def epipolar_checks(rec: pycolmap.Reconstruction, db: Path, min_inliers: int = 15) -> tuple[list[PairCheck], float]:
+    """The model's relative pose of every verified pair of its registered images (>= ``min_inliers``
+    inlier matches in ``db``) checked against the pair's inlier matches: the share of them whose
+    Sampson error under the essential matrix of the model's two poses lies within the tolerance,
+    max(EPIPOLAR_MIN_PX, EPIPOLAR_ERROR_FACTOR x the model's median reprojection error per
+    observation), against the
+    share that a calibrated relative pose of the pair's own fits (pycolmap's estimate_relative_pose
+    with the model's cameras, LO-RANSAC at the tolerance). The pair ``contradicts`` the model when the
+    model fits under EPIPOLAR_FIT_RATIO x what its own pose fits, and is ``unclear`` when its own pose
+    fits under EPIPOLAR_OWN_MIN of them (matches that fit no rigid motion); else it ``agrees``. Left
+    out: pairs verified by a homography (PLANAR / PANORAMIC: a plane's matches fit two relative poses,
+    so a flipped pose fits them too) and pairs whose model baseline is under EPIPOLAR_MIN_PARALLAX x
+    the depth of their points (no epipolar geometry to check). Returns (checks, tolerance px)."""
+    reg = {rec.images[i].name: i for i in rec.reg_image_ids()}
+    d = pycolmap.Database.open(db)
+    try:
+        names = {im.image_id: im.name for im in d.read_all_images()}
+        pair_ids, geoms = d.read_two_view_geometries()
+        todo = []
+        for p, g in zip(pair_ids, geoms):
+            ia, ib = pycolmap.pair_id_to_image_pair(p)
+            a, b = names.get(ia), names.get(ib)
+            if a in reg and b in reg and len(g.inlier_matches) >= min_inliers and g.config not in HOMOGRAPHY:
+                todo.append((a, b, ia, ib, np.asarray(g.inlier_matches)))
+        kps = {i: np.asarray(d.read_keypoints(i), dtype=np.float64)[:, :2] for i in {x for t in todo for x in t[2:4]}}
+    finally:
+        d.close()
+    depth: dict[str, float] = {}
+    errors = [np.zeros(0)]
+    for n, i in reg.items():
+        im = rec.images[i]
+        seen = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
+        x = np.array([a for a, _ in seen], dtype=np.float64).reshape(-1, 2)
+        X = np.array([b for _, b in seen], dtype=np.float64).reshape(-1, 3)
+        Xc = X @ im.cam_from_world().rotation.matrix().T + im.cam_from_world().translation
+        depth[n] = float(np.median(Xc[:, 2])) if len(Xc) else 0.0
+        front = Xc[:, 2] > 0
+        if front.any():
+            errors.append(np.linalg.norm(rec.cameras[im.camera_id].img_from_cam(Xc[front]) - x[front], axis=1))
+    # per observation, not per point (a point's error is its track's mean: one mis-posed image raises them all)
+    e = np.concatenate(errors)
+    tol = max(EPIPOLAR_MIN_PX, EPIPOLAR_ERROR_FACTOR * float(np.median(e)) if len(e) else 0.0)
+    ro = pycolmap.RANSACOptions()
+    ro.max_error, ro.random_seed, ro.max_num_trials = tol, 0, 10000
+    out = []
+    for a, b, ia, ib, m in todo:
+        A, B = rec.images[reg[a]], rec.images[reg[b]]
+        rel = B.cam_from_world() * A.cam_from_world().inverse()
+        if not float(np.linalg.norm(rel.translation)) > EPIPOLAR_MIN_PARALLAX * max(depth[a], depth[b]):
+            continue
+        ca, cb = rec.cameras[A.camera_id], rec.cameras[B.camera_id]
+        p1, p2 = kps[ia][m[:, 0]], kps[ib][m[:, 1]]
+        x1, x2 = np.c_[ca.cam_from_img(p1), np.ones(len(m))], np.c_[cb.cam_from_img(p2), np.ones(len(m))]
+        f = 0.5 * (ca.mean_focal_length() + cb.mean_focal_length())
+        fit = float(np.mean(_sampson_px(_essential(rel), x1, x2, f) <= tol))
+        own, verdict = None, "agrees"
+        if fit < EPIPOLAR_FIT_RATIO:  # else it fits at least that share of what any pose could
+            est = pycolmap.estimate_relative_pose(ca, p1, cb, p2, ro)
+            own = 0.0 if est is None else float(np.mean(_sampson_px(_essential(est["cam2_from_cam1"]), x1, x2, f) <= tol))
+            verdict = ("unclear" if own < EPIPOLAR_OWN_MIN else
+                       "contradicts" if fit < EPIPOLAR_FIT_RATIO * own else "agrees")
+        out.append(PairCheck(a, b, len(m), fit, own, verdict))
+    return out, tol
+
+
+def inconsistent_images(checks: Sequence[PairCheck], min_share: float = EPIPOLAR_MIN_SHARE) -> list[str]:
+    """The images whose poses the verified pairs contradict (``unclear`` pairs are left out). First the
+    groups linked by agreeing pairs: every group but the largest that a pair to the largest
+    contradicts (a part of the model posed apart from the rest, or one image that every pair to the
+    rest contradicts); then each image left whose agreeing pairs carry under ``min_share`` of the
+    inlier matches of its checked pairs with the images kept. Images without such pairs stay."""
+    used = [c for c in checks if c.verdict != "unclear"]
+    names = sorted({n for c in used for n in (c.a, c.b)})
+    if not names:
+        return []
+    pos = {n: k for k, n in enumerate(names)}
+    agree = [c for c in used if c.verdict == "agrees"]
+    groups = [{names[k] for k in g} for g in graph_groups(len(names), [(pos[c.a], pos[c.b]) for c in agree])]
+    # the largest group; of equals, the one whose agreeing pairs hold the most inlier matches
+    main = max(groups, key=lambda g: (len(g), sum(c.inliers for c in agree if c.a in g)))
+    apart = [g for g in groups if g is not main and any(
+        c.verdict == "contradicts" and ((c.a in g and c.b in main) or (c.b in g and c.a in main)) for c in used)]
+    out = set().union(*apart) if apart else set()
+    good = {n: 0 for n in names}
+    total = {n: 0 for n in names}
+    for c in used:
+        if c.a not in out and c.b not in out:
+            for n in (c.a, c.b):
+                total[n] += c.inliers
+                good[n] += c.inliers * (c.verdict == "agrees")
+    return sorted(out) + sorted(n for n in names if n not in out and good[n] < min_share * total[n])
+
+
+def drop_inconsistent_images(rec: pycolmap.Reconstruction, db: Path) -> list[str]:
+    """De-register the images whose poses the verified two-view geometries of ``db`` contradict
+    (``epipolar_checks``, ``inconsistent_images``): an image posed on a few points can take a wrong
+    pose that those points fit (a near-planar set has two), but its pairs' many inlier matches do not
+    fit it. Returns their names."""
+    checks, _ = epipolar_checks(rec, db)
+    bad = inconsistent_images(checks)
+    ids = {rec.images[i].name: i for i in rec.reg_image_ids()}
+    for n in bad:
+        rec.deregister_frame(rec.images[ids[n]].frame_id)
+    return bad
 
 
 def median_error(rec: pycolmap.Reconstruction) -> float | None:

@@ -156,6 +156,59 @@ def test_refine_drops_images_the_outlier_filter_leaves_with_too_few_points(tmp_p
     assert min(rec.images[i].num_points3D for i in rec.reg_image_ids()) >= 12
 
 
+def _turned(rec: pycolmap.Reconstruction, ids, deg: float, about_centre: bool) -> None:
+    """Turn the poses of images ``ids`` by ``deg`` about the x axis: each about its own centre
+    (``about_centre``; its relative poses to every other image change) or all together about the
+    world origin (their poses among themselves stay, those to the rest change)."""
+    q = pycolmap.Rotation3d(np.array([math.sin(math.radians(deg) / 2), 0.0, 0.0, math.cos(math.radians(deg) / 2)]))
+    turn = pycolmap.Rigid3d(q, np.zeros(3))
+    for i in ids:
+        im = rec.images[i]
+        c = im.projection_center()
+        pose = turn * im.cam_from_world() if about_centre else im.cam_from_world() * turn.inverse()
+        if about_centre:  # keep the centre where it was
+            pose = pycolmap.Rigid3d(pose.rotation, -(pose.rotation.matrix() @ c))
+        rec.frames[im.frame_id].set_cam_from_world(im.camera_id, pose)
+
+
+def test_epipolar_check_de_registers_images_their_verified_pairs_contradict(tmp_path):
+    """pycolmap's synthetic model and its verified pairs: every pair agrees with the true poses. One
+    image turned 30 deg about its own centre (the vase's top view posed on a few near-planar points
+    took a pose 36-44 deg off that those points fit): all its pairs contradict it and it alone is
+    de-registered. Three images turned 40 deg together about the origin (the totem's global model
+    posed 4 images apart): they agree among themselves, their pairs to the rest contradict, and the
+    three are de-registered; an image whose only checked pair contradicts one of them stays."""
+    gt = synthetic_db(tmp_path / "database.db", points=60)
+    db = tmp_path / "database.db"
+    checks, tol = colmap.epipolar_checks(gt, db)
+    assert tol == colmap.EPIPOLAR_MIN_PX and len(checks) == 66 and {c.verdict for c in checks} == {"agrees"}
+    assert colmap.inconsistent_images(checks) == []
+    ids = sorted(gt.reg_image_ids())
+    one = pycolmap.Reconstruction(gt)
+    _turned(one, [ids[4]], 30.0, about_centre=True)
+    checks, _ = colmap.epipolar_checks(one, db)
+    assert {c.verdict for c in checks if one.images[ids[4]].name in (c.a, c.b)} == {"contradicts"}
+    assert {c.verdict for c in checks if one.images[ids[4]].name not in (c.a, c.b)} == {"agrees"}
+    assert colmap.drop_inconsistent_images(one, db) == [one.images[ids[4]].name]
+    assert sorted(one.reg_image_ids()) == ids[:4] + ids[5:]
+    group = pycolmap.Reconstruction(gt)
+    _turned(group, ids[:3], 40.0, about_centre=False)
+    checks, _ = colmap.epipolar_checks(group, db)
+    names = {group.images[i].name for i in ids[:3]}
+    assert all((c.verdict == "agrees") == ((c.a in names) == (c.b in names)) for c in checks)
+    assert colmap.drop_inconsistent_images(group, db) == sorted(names) and group.num_reg_images() == 9
+    # group rule: only groups contradicted by the largest go; an image linked only to them stays
+    P = colmap.PairCheck
+    checks = [P("a", "b", 50, 1.0, None, "agrees"), P("b", "c", 50, 1.0, None, "agrees"),
+              P("c", "a", 50, 1.0, None, "agrees"), P("x", "y", 40, 1.0, None, "agrees"),
+              P("x", "a", 30, 0.1, 0.9, "contradicts"), P("z", "y", 30, 0.1, 0.9, "contradicts"),
+              P("q", "b", 99, 0.1, 0.1, "unclear")]
+    assert colmap.inconsistent_images(checks) == ["x", "y"]
+    # per image: agreeing pairs under half of its checked inlier matches
+    checks += [P("w", "a", 20, 1.0, None, "agrees"), P("w", "c", 30, 0.2, 0.9, "contradicts")]
+    assert colmap.inconsistent_images(checks) == ["x", "y", "w"]
+
+
 def test_retrieval_matches_a_subset_of_pairs_with_a_vocabulary_of_the_scenes_own_descriptors(tmp_path):
     """Retrieval: a vocabulary tree built from the database (nothing downloaded), each image matched
     with its nearest images only; the pair graph is linked."""
