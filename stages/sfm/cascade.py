@@ -29,7 +29,10 @@ counted. A try that registers ``ceil(target_fraction x images)`` images ends the
 the try with the most registered images wins. Every try's models leave out images that observe
 fewer than 12 points, after mapping and again after each round of the outlier filter (the global
 mapper, a relaxed threshold or a merge can pose an image on a handful of matches, and the filter
-can leave it fewer), so a try's count is what it delivers. Every try is an ``Attempt`` record (registered count, model sizes, median reprojection
+can leave it fewer), so a try's count is what it delivers. The largest model also leaves out the images
+whose verified pairs contradict their poses (``colmap.drop_inconsistent_images``: a view posed on a
+dozen near-planar points can take the flipped pose those points also fit; sphere vase, top view
+36-44 deg off), so such a try counts them as missing and the cascade goes on. Every try is an ``Attempt`` record (registered count, model sizes, median reprojection
 error, seconds), logged as it finishes, stored in the camera_set's stats and named in the failure
 message. Tries and their models are checkpointed in the work folder, so a killed run
 resumes after the last finished try.
