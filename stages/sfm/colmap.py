@@ -401,6 +401,7 @@ EPIPOLAR_ERROR_FACTOR = 5.0  # ... else this x the model's median reprojection e
 EPIPOLAR_FIT_RATIO = 0.5     # a pair contradicts the model when the model's pose fits < this x the matches its own fits
 EPIPOLAR_OWN_MIN = 0.25      # ... and its own calibrated pose fits at least this share of them (else: no evidence)
 EPIPOLAR_MIN_SHARE = 0.5     # an image keeps its pose when this share of its checked inlier matches agrees
+EPIPOLAR_WEAK_SHARE = 0.5    # the per-image rule judges only images observing under this x the median points
 EPIPOLAR_MIN_PARALLAX = 0.02  # pairs whose model baseline is under this x the scene depth are not checked
 HOMOGRAPHY = (pycolmap.TwoViewGeometryConfiguration.PLANAR, pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
               pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC)
@@ -496,12 +497,15 @@ def epipolar_checks(rec: pycolmap.Reconstruction, db: Path, min_inliers: int = 1
     return out, tol
 
 
-def inconsistent_images(checks: Sequence[PairCheck], min_share: float = EPIPOLAR_MIN_SHARE) -> list[str]:
+def inconsistent_images(checks: Sequence[PairCheck], min_share: float = EPIPOLAR_MIN_SHARE,
+                        weak: set[str] | None = None) -> list[str]:
     """The images whose poses the verified pairs contradict (``unclear`` pairs are left out). First the
     groups linked by agreeing pairs: every group but the largest that a pair to the largest
     contradicts (a part of the model posed apart from the rest, or one image that every pair to the
-    rest contradicts); then each image left whose agreeing pairs carry under ``min_share`` of the
-    inlier matches of its checked pairs with the images kept. Images without such pairs stay."""
+    rest contradicts); then each image left, of ``weak`` if given, whose agreeing pairs carry under
+    ``min_share`` of the inlier matches of its checked pairs with the images kept. Images without such
+    pairs stay. (A well-supported pose that some pairs contradict says more about those pairs: fox's
+    far-apart frames verify wrong geometries on ~50 inliers.)"""
     used = [c for c in checks if c.verdict != "unclear"]
     names = sorted({n for c in used for n in (c.a, c.b)})
     if not names:
@@ -521,7 +525,8 @@ def inconsistent_images(checks: Sequence[PairCheck], min_share: float = EPIPOLAR
             for n in (c.a, c.b):
                 total[n] += c.inliers
                 good[n] += c.inliers * (c.verdict == "agrees")
-    return sorted(out) + sorted(n for n in names if n not in out and good[n] < min_share * total[n])
+    return sorted(out) + sorted(n for n in names if n not in out and (weak is None or n in weak)
+                                and good[n] < min_share * total[n])
 
 
 def drop_inconsistent_images(rec: pycolmap.Reconstruction, db: Path) -> list[str]:
@@ -530,8 +535,10 @@ def drop_inconsistent_images(rec: pycolmap.Reconstruction, db: Path) -> list[str
     pose that those points fit (a near-planar set has two), but its pairs' many inlier matches do not
     fit it. Returns their names."""
     checks, _ = epipolar_checks(rec, db)
-    bad = inconsistent_images(checks)
     ids = {rec.images[i].name: i for i in rec.reg_image_ids()}
+    npts = {n: rec.images[i].num_points3D for n, i in ids.items()}
+    median = float(np.median(list(npts.values()))) if npts else 0.0
+    bad = inconsistent_images(checks, weak={n for n, k in npts.items() if k < EPIPOLAR_WEAK_SHARE * median})
     for n in bad:
         rec.deregister_frame(rec.images[ids[n]].frame_id)
     return bad

@@ -207,6 +207,7 @@ def test_epipolar_check_de_registers_images_their_verified_pairs_contradict(tmp_
     # per image: agreeing pairs under half of its checked inlier matches
     checks += [P("w", "a", 20, 1.0, None, "agrees"), P("w", "c", 30, 0.2, 0.9, "contradicts")]
     assert colmap.inconsistent_images(checks) == ["x", "y", "w"]
+    assert colmap.inconsistent_images(checks, weak={"x", "y"}) == ["x", "y"]   # w's pose is well supported
 
 
 def test_retrieval_matches_a_subset_of_pairs_with_a_vocabulary_of_the_scenes_own_descriptors(tmp_path):
