@@ -134,7 +134,7 @@ class Params:
     normal_grad: bool = False
     """Let the losses reach the geometry through the normals at every ray sample too (NeuS cosine, colour head): second derivatives everywhere, ~3x the cost of a step; off, the Eikonal points carry them."""
     bf16: bool = False
-    """Run the SDF and colour MLPs of the fit under bfloat16 autocast where the device has native bfloat16 (CPU AVX512-BF16 / AMX, CUDA; fp32 elsewhere): about 1.4x faster, thin parts about 8 % worse in chamfer; sums, the NeuS alpha, held-out renders and meshing stay fp32."""
+    """Run the SDF and colour MLPs of the fit under bfloat16 autocast where the device has native bfloat16 (CPU AVX512-BF16 / AMX, CUDA; fp32 elsewhere): faster, less precise on thin parts; sums, the NeuS alpha, held-out renders and meshing stay fp32."""
     threads: int = 1
     """torch CPU threads (0 = torch's default; 1 ran faster than 2 on a shared 2-core machine)."""
 
