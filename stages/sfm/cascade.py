@@ -264,9 +264,8 @@ def _learned_database(folder: Path, image_dir: Path, groups: Sequence[CameraGrou
 
 
 def _static(db: Path) -> bool:
-    """True when every verified pair of ``db`` shows no camera movement (so no other features can help)."""
-    g = colmap.pair_graph(db) if db.exists() else colmap.PairGraph()
-    return g.pairs > 0 and g.static_pairs == g.pairs
+    """True when the verified pairs of ``db`` show no camera movement (``PairGraph.shows_no_movement``: no other features can help)."""
+    return (colmap.pair_graph(db) if db.exists() else colmap.PairGraph()).shows_no_movement()
 
 
 def run_cascade(image_dir: Path, groups: Sequence[CameraGroup], work: Path, opts: SfmOptions,
@@ -391,7 +390,7 @@ def failure_reason(res: SfmResult, matching: str, neighbors: int) -> str:
     if groups and max(groups) == 1:
         return ("no image pair has 15 verified matches: take more overlapping photos of one textured scene from "
                 "varied viewpoints (not identical shots), or give a larger max_image_size")
-    if res.graph.pairs and res.graph.static_pairs == res.graph.pairs:
+    if res.graph.shows_no_movement():
         return ("every matched pair shows no camera movement (identical shots, or a camera turning on one spot): "
                 "take overlapping photos of one textured scene from varied viewpoints")
     if len(groups) > 1 and matching == "exhaustive":

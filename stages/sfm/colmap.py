@@ -191,6 +191,12 @@ class PairGraph:
     pairs: int = 0
     static_pairs: int = 0
 
+    def shows_no_movement(self) -> bool:
+        """Every verified pair is static and they link most of the images (>= 3, >= half): one static
+        pair among 20 wide-baseline views (the tower over the sphere) says nothing about the others."""
+        linked = self.groups[0] if self.groups else 0
+        return self.pairs > 0 and self.static_pairs == self.pairs and linked >= max(3, sum(self.groups) / 2)
+
 
 STATIC = (pycolmap.TwoViewGeometryConfiguration.PANORAMIC, pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC)
 

@@ -22,6 +22,7 @@ import stages.sfm as sfm
 from runner.context import StageInputError
 from stages.common.align import rotation_error_deg
 from stages.common.cameras import Camera
+from stages.ingest.objects import BUILTIN_OBJECTS, THIN_OBJECTS
 from stages.sfm import cascade, colmap, learned
 from bench.sfm import pose_summary, synthetic_image_set
 from tests.stages.test_sfm import run_stage
@@ -251,6 +252,19 @@ def test_failure_reason_blames_the_photos_only_after_exhaustive_matching():
     assert cascade.tries_summary(res) == "first 3, wider skipped"
 
 
+def test_one_static_pair_among_many_views_is_no_evidence_of_a_still_camera():
+    """The tower over the sphere: the first try verified 1 pair of 20 views, PLANAR_OR_PANORAMIC; the
+    cascade stopped and blamed the photos. Only static pairs that link most images say so."""
+    tower = colmap.PairGraph((2,) + (1,) * 18, 1, 1)
+    assert not tower.shows_no_movement()
+    assert "no camera movement" not in cascade.failure_reason(
+        colmap.SfmResult(pycolmap.Reconstruction(), [], [], [], {}, [], tower, 0), "exhaustive", 30)
+    assert colmap.PairGraph((9,), 12, 12).shows_no_movement()
+    assert colmap.PairGraph((5, 4), 8, 8).shows_no_movement()          # 5 of 9 linked, all static
+    assert not colmap.PairGraph((9,), 12, 11).shows_no_movement()      # one pair moves
+    assert not colmap.PairGraph((2, 1), 1, 1).shows_no_movement()      # fewer than 3 linked
+
+
 def test_everything_failing_is_one_line_naming_every_try(tmp_path):
     """Noise images: every try registers nothing; the error lists each try and what it registered."""
     from stages.common.io import write_image_set
@@ -422,8 +436,14 @@ def test_demo_distractors(tmp_path):
     assert k >= 38 and e["within_5deg"] >= 38
 
 
+# The thin CSG objects fail (2026-12-20): chair 14 of 20 and creature 11 of 20 registered with no pose
+# within 5 deg, tower 17 of 20 likewise; their verified pairs' own relative poses are off too (chair at 40
+# views: median 7 deg from GT on pairs the model poses right). Left as the target, not met.
+_THIN_FAILS = pytest.mark.xfail(reason="thin objects over the sphere: the cascade's models are wrong (issue 18)", strict=False)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("obj", ["vase", "column", "bust", "totem", "urn"])
+@pytest.mark.parametrize("obj", [pytest.param(o, marks=_THIN_FAILS) if o in THIN_OBJECTS else o for o in BUILTIN_OBJECTS])
 def test_every_object_at_20_views_over_the_sphere(tmp_path, obj):
     gt = synthetic_input(tmp_path, obj, 20, 256, 1, sphere=True)
     k, e, _, _ = report(f"{obj} 20 views sphere 256 px", tmp_path, gt, sfm.Params(num_threads=2))
