@@ -436,9 +436,9 @@ def test_demo_distractors(tmp_path):
     assert k >= 38 and e["within_5deg"] >= 38
 
 
-# The thin CSG objects fail (2026-12-20): chair 14 of 20 and creature 11 of 20 registered with no pose
-# within 5 deg, tower 17 of 20 likewise; their verified pairs' own relative poses are off too (chair at 40
-# views: median 7 deg from GT on pairs the model poses right). Left as the target, not met.
+# The thin CSG objects fail (2026-12-20, two runs): chair 14-15 of 20, creature 11-13 and tower 17 registered
+# with no pose within 5 deg; their verified pairs' own relative poses are off too (chair at 40 views: median
+# 7 deg from GT on pairs the model poses right). Left as the target, not met.
 _THIN_FAILS = pytest.mark.xfail(reason="thin objects over the sphere: the cascade's models are wrong (issue 18)", strict=False)
 
 
