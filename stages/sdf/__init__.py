@@ -36,12 +36,13 @@ from stages.common.io import MaskSet, WaveletFeatures, write_json
 from .model import ExportedSDF, SDFNetwork
 from .params import Params
 from .planes import project_wavelet
-from .rays import RayData, build_pools, load_inputs, rays_for
+from .rays import RayData, build_pools, load_inputs, rays_for, view_pixels
 from .render import RADIUS, OccupancyGrid
 from .train import OCC_RES, config_digest, train, warm_steps
 from .warmstart import fuse_tsdf
+from .wavelet_lookup import PixelWavelet, splat_fine
 
-__all__ = ["Params", "run", "fit_sdf", "load_inputs", "build_wavelet_planes"]
+__all__ = ["Params", "run", "fit_sdf", "load_inputs", "build_wavelet_planes", "build_fine_wavelet", "build_pixel_lookup"]
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -79,11 +80,11 @@ def read_wavelet_features(wavelet: Path, single_scale: bool) -> tuple[dict[str, 
     return out, sorted(sel), note
 
 
-def build_wavelet_planes(data: RayData, feats: dict[str, np.ndarray], res: int, stride: int,
-                         radius: float = 1.0) -> torch.Tensor:
-    """Back-project the selected training views' depth (mask & prior > 0), carry each pixel's Z_wave
-    (bilinear in the low-res map) and splat with |cos| weights (Eq. 6) -> Z [3, Cw, R, R], each
-    channel standardised over the occupied cells (0 elsewhere)."""
+def wavelet_points(data: RayData, feats: dict[str, np.ndarray], stride: int, radius: float = 1.0
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """Back-project the selected training views' depth (mask & prior > 0), every ``stride``-th pixel,
+    and carry each pixel's Z_wave (bilinear in the low-res map) -> points [N, 3] inside the sphere,
+    features [N, Cw], unit ray directions [N, 3]; None when no pixel qualifies."""
     import torch.nn.functional as F
     pts, fts, drs = [], [], []
     for v in data.train_views:
@@ -106,16 +107,61 @@ def build_wavelet_planes(data: RayData, feats: dict[str, np.ndarray], res: int, 
         g = torch.stack([uv[:, 0] / w * 2 - 1, uv[:, 1] / h * 2 - 1], -1)[None, None]
         f = F.grid_sample(fm, g, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T
         pts.append(p[inside]); fts.append(f[inside]); drs.append(d[inside])
-    cw = next(iter(feats.values())).shape[0] if feats else 0
     if not pts:
+        return None
+    return torch.cat(pts), torch.cat(fts), torch.cat(drs)
+
+
+def build_wavelet_planes(data: RayData, feats: dict[str, np.ndarray], res: int, stride: int,
+                         radius: float = 1.0) -> torch.Tensor:
+    """The back-projected Z_wave splatted with |cos| weights (Eq. 6) -> Z [3, Cw, R, R], each channel
+    standardised over the occupied cells (0 elsewhere)."""
+    cw = next(iter(feats.values())).shape[0] if feats else 0
+    got = wavelet_points(data, feats, stride, radius)
+    if got is None:
         return torch.zeros(3, cw, res, res)
-    z = project_wavelet(torch.cat(pts), torch.cat(fts), torch.cat(drs), res)
+    z = project_wavelet(*got, res)
     occ = z.abs().sum(1, keepdim=True) > 0                                       # [3, 1, R, R]
     for c in range(cw):
         vals = z[:, c:c + 1][occ]
         if vals.numel() > 1:
             z[:, c:c + 1] = torch.where(occ, (z[:, c:c + 1] - vals.mean()) / (vals.std() + 1e-6), 0.0)
     return z
+
+
+def build_fine_wavelet(data: RayData, feats: dict[str, np.ndarray], res: int, stride: int,
+                       radius: float = 1.0) -> torch.Tensor | None:
+    """The fine splat level with coverage and rim cleaning [3, Cw + 1, R, R] (None without points)."""
+    got = wavelet_points(data, feats, stride, radius)
+    return splat_fine(*got, res) if got is not None else None
+
+
+def build_pixel_lookup(data: RayData, feats: dict[str, np.ndarray], band: float) -> PixelWavelet | None:
+    """The pixel-aligned lookup over the training views that have features and a depth prior."""
+    import torch.nn.functional as F
+    views = [v for v in data.train_views if data.ids[v] in feats]
+    if not views or data.depth is None:
+        return None
+    fh, fw = feats[data.ids[views[0]]].shape[1:]
+    h0, w0 = data.sizes[views[0]]
+    proj, zm, dm = [], [], []
+    for v in views:
+        h, w = data.sizes[v]
+        n = torch.tensor([[2.0 / w, 0.0, -1.0], [0.0, 2.0 / h, -1.0], [0.0, 0.0, 1.0]])   # pixels -> grid coords
+        proj.append(n @ data.K[v] @ data.cam[v, :3, :])
+        z = torch.from_numpy(feats[data.ids[v]])[None]
+        zm.append(F.interpolate(z, size=(fh, fw), mode="bilinear", align_corners=False)[0])
+        pix = view_pixels(data, v)
+        conf = data.conf[pix] if data.conf is not None else torch.ones(h * w)
+        d = torch.stack([data.depth[pix], conf]).reshape(1, 2, h, w)
+        dm.append(F.interpolate(d, size=(h0, w0), mode="nearest")[0])
+    zmaps, depth = torch.stack(zm), torch.stack(dm)
+    valid = F.interpolate(depth[:, :1], size=(fh, fw), mode="nearest") > 0    # [V, 1, fh, fw]
+    for c in range(zmaps.shape[1]):
+        vals = zmaps[:, c:c + 1][valid]
+        if vals.numel() > 1:
+            zmaps[:, c:c + 1] = (zmaps[:, c:c + 1] - vals.mean()) / (vals.std() + 1e-6)
+    return PixelWavelet(torch.stack(proj), zmaps, depth, band)
 
 
 def choose_background(p: Params, masks: Path | None) -> tuple[Params, str]:
@@ -157,13 +203,15 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
         log("no wavelet features for any training view: the wavelet planes are empty")
     cw = next(iter(feats.values())).shape[0] if feats else 4
     t0 = time.perf_counter()
-    z = build_wavelet_planes(data, feats, p.plane_res, p.wavelet_stride, RADIUS) if p.use_wavelet else None
+    z = build_wavelet_planes(data, feats, p.plane_res, p.wavelet_stride, RADIUS) if p.wavelet_splat else None
+    zf = build_fine_wavelet(data, feats, p.wavelet_fine, p.wavelet_stride, RADIUS) if p.wavelet_fine else None
+    pixel = build_pixel_lookup(data, feats, p.pixel_band) if p.wavelet_pixel else None
     t_proj = time.perf_counter() - t0
     t0 = time.perf_counter()
     vol = fuse_tsdf(data, p) if (p.warm_start and data.depth is not None) else None
     t_tsdf = time.perf_counter() - t0
     torch.manual_seed(p.seed)
-    net = SDFNetwork(p, cw, z)
+    net = SDFNetwork(p, cw, z, zf, pixel)
     digest = config_digest({"params": asdict(p), "ids": data.ids, "n": int(data.view.numel())})
     ckpt = Path(checkpoint_dir) / "sdf_train.pt" if checkpoint_dir else None
     log(f"sdf: {len(data.train_views)} training views, {len(data.heldout_views)} held out, "

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from .background import BackgroundNeRF
 from .params import Params
 from .planes import FineLevels, sample_planes
+from .wavelet_lookup import PixelWavelet, empty_pixel_lookup
 
 
 def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -137,14 +138,18 @@ class SDFNetwork(nn.Module):
     """Triplane F + projected wavelet planes Z -> U-Net fusion, fine levels -> g; colour head; NeuS s.
 
     ``wavelet_channels`` is the channel count of Z (0 when the branch is off); ``wavelet_planes``
-    [3, Cw, R, R] the frozen splat (zeros when None)."""
+    [3, Cw, R, R] the frozen splat (zeros when None). The variants of issue 16 (wavelet_lookup.py):
+    ``wavelet_fine`` [3, Cw + 1, Rf, Rf], the fine splat with coverage (``p.wavelet_fine``), and
+    ``pixel``, the pixel-aligned lookup (``p.wavelet_pixel``); both read beside the planes, their
+    decoder weights starting at 0 as Z's do."""
 
-    def __init__(self, p: Params, wavelet_channels: int, wavelet_planes: torch.Tensor | None = None):
+    def __init__(self, p: Params, wavelet_channels: int, wavelet_planes: torch.Tensor | None = None,
+                 wavelet_fine: torch.Tensor | None = None, pixel: PixelWavelet | None = None):
         super().__init__()
         self.params = p
         c, r = p.plane_channels, p.plane_res
-        cw = wavelet_channels if p.use_wavelet else 0
-        self.wavelet_channels = cw
+        self.wavelet_channels = wavelet_channels if p.use_wavelet else 0
+        cw = self.wavelet_channels if p.wavelet_splat else 0
         if not p.no_triplane:
             self.planes = nn.Parameter(torch.empty(3, c, r, r).uniform_(-1e-4, 1e-4))
             z = wavelet_planes if (cw and wavelet_planes is not None) else torch.zeros(3, cw, r, r)
@@ -159,7 +164,12 @@ class SDFNetwork(nn.Module):
             mask = torch.zeros(0)
         self.fine = FineLevels(p.fine, p.fine_channels, p.fine_combine == "product")
         self.register_buffer("level_weights", torch.ones(len(p.fine)))      # coarse-to-fine, set by the loop
-        mask = torch.cat([mask, torch.ones(self.fine.out_dim)])
+        rf = p.wavelet_fine
+        if wavelet_fine is None or not rf:
+            wavelet_fine = torch.zeros(3, self.wavelet_channels + 1 if rf else 0, rf or 1, rf or 1)
+        self.register_buffer("wavelet_fine", wavelet_fine.float().clone())  # [3, Cw + 1, Rf, Rf], frozen
+        self.pixel = pixel if (p.wavelet_pixel and pixel is not None) else empty_pixel_lookup(self.wavelet_channels)
+        mask = torch.cat([mask, torch.ones(self.fine.out_dim), torch.zeros(3 * self.wavelet_fine.shape[1] + self.pixel.out_dim)])
         feat_in = int(mask.numel())
         self.sdf = SDFDecoder(feat_in, mask if feat_in else None, p.pe_freqs, p.hidden, p.sdf_layers,
                               p.feature_dim, p.init_radius)
@@ -180,12 +190,16 @@ class SDFNetwork(nn.Module):
         return fz
 
     def features(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
-        """x [N, 3] -> [N, 3 (C + Cw) + 3 C_fine L]."""
+        """x [N, 3] -> [N, 3 (C + Cw) + 3 C_fine L (+ 3 (Cw + 1) fine splat) (+ Cw + 1 pixel lookup)]."""
         parts = []
         if fused is not None:
             parts.append(sample_planes(fused, x))
         if self.fine.levels:
             parts.append(self.fine(x, self.level_weights))
+        if self.wavelet_fine.shape[1] > 0:
+            parts.append(sample_planes(self.wavelet_fine, x))
+        if self.pixel.out_dim > 0:
+            parts.append(self.pixel(x))
         return torch.cat(parts, -1) if parts else x.new_zeros(x.shape[0], 0)
 
     def sdf_and_feature(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
@@ -239,6 +253,9 @@ class ExportedSDF(nn.Module):
         self.register_buffer("level_weights", net.level_weights.detach().clone())
         self.product = net.fine.product
         self.channels = net.fine.channels
+        self.register_buffer("wavelet_fine", net.wavelet_fine.detach().clone())
+        self.pixel = net.pixel
+        self.has_pixel = net.pixel.out_dim > 0
         self.decoder = net.sdf
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -253,5 +270,9 @@ class ExportedSDF(nn.Module):
                 f = f3[:, 0] * f3[:, 1] * f3[:, 2] - 1.0
             feats.append(f * self.level_weights[i])
             i += 1
+        if self.wavelet_fine.shape[1] > 0:
+            feats.append(sample_planes(self.wavelet_fine, x))
+        if self.has_pixel:
+            feats.append(self.pixel(x))
         feat = torch.cat(feats, -1) if len(feats) > 0 else x.new_zeros(x.shape[0], 0)
         return self.decoder(x, feat)[:, 0]

@@ -81,6 +81,12 @@ class Params:
     """Radius of the geometric-init sphere (unit frame)."""
     wavelet_stride: int = 2
     """Pixel stride when back-projecting depth for the wavelet splat."""
+    wavelet_lookup: Literal["splat", "pixel", "splat+pixel"] = "splat"
+    """How Z_wave reaches the SDF: the paper's Eq. 6 splat on the triplane (fused by the U-Net); our depth-aware pixel-aligned lookup (Z_wave averaged over the training views whose prior depth at x's pixel is within pixel_band of x's depth, plus a coverage channel; read beside the planes); or both."""
+    pixel_band: float = 0.02
+    """Width (unit-frame distance, the scene's radius is 1) of the depth agreement that lets a view count in the pixel lookup."""
+    wavelet_fine_res: int = 0
+    """Resolution of a frozen plane level with the Eq. 6 splat of Z_wave, a coverage channel and the rim cells cleaned, read beside the fine levels (0 = off)."""
     # -- background outside the bounding sphere ---------------------------------------------------
     background: Literal["auto", "constant", "nerf"] = "auto"
     """What rays see beyond the unit sphere: one learned colour (turntable on black, masked objects), a NeRF on the inverted sphere (x/|x|, 1/|x|) composited behind the SDF (photos of a room, a street, the sky), or auto: nerf unless the masks are the user's or found a dark backdrop."""
@@ -141,6 +147,21 @@ class Params:
     @property
     def use_wavelet(self) -> bool:
         return not (self.no_wavelet or self.no_triplane)
+
+    @property
+    def wavelet_splat(self) -> bool:
+        """Z_wave splatted on the triplane (the paper's Eq. 6 path)."""
+        return self.use_wavelet and self.wavelet_lookup != "pixel"
+
+    @property
+    def wavelet_pixel(self) -> bool:
+        """Z_wave read by the pixel-aligned lookup."""
+        return self.use_wavelet and "pixel" in self.wavelet_lookup
+
+    @property
+    def wavelet_fine(self) -> int:
+        """Resolution of the fine wavelet splat level in use (0 = none)."""
+        return self.wavelet_fine_res if self.use_wavelet else 0
 
     @property
     def fine(self) -> tuple[int, ...]:

@@ -29,15 +29,17 @@ def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, res: int,
-                    eps: float = 1e-8) -> torch.Tensor:
+                    eps: float = 1e-8, with_weights: bool = False):
     """Eq. 6 splat. points [N, 3] unit frame; feats [N, Cw]; dirs [N, 3] unit ray directions.
 
     Each point adds ``|cos(ray, plane normal)| * bilinear weight * feature`` to the four cells around
     its projection on each plane; cells hold the weighted average (0 where nothing landed).
-    Returns Z [3, Cw, R, R], same cell layout as ``sample_planes``.
+    Returns Z [3, Cw, R, R], same cell layout as ``sample_planes`` (and, ``with_weights``, the
+    summed weight of each cell [3, R, R]).
     """
     n, c = feats.shape
     out = torch.zeros(3, c, res * res, dtype=feats.dtype)
+    dens = torch.zeros(3, res * res, dtype=feats.dtype)
     for p, ((a, b), nrm) in enumerate(zip(PLANE_AXES, PLANE_NORMAL)):
         w_cos = dirs[:, nrm].abs()                                          # [N]
         u = (points[:, a] + 1) * 0.5 * res - 0.5                            # continuous cell coords
@@ -55,7 +57,9 @@ def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tenso
                 num.index_add_(0, idx, feats[ok] * w[:, None])
                 den.index_add_(0, idx, w)
         out[p] = (num / den.clamp_min(eps)[:, None]).T * (den > eps)
-    return out.reshape(3, c, res, res)
+        dens[p] = den * (den > eps)
+    z = out.reshape(3, c, res, res)
+    return (z, dens.reshape(3, res, res)) if with_weights else z
 
 
 class FineLevels(nn.Module):
