@@ -280,8 +280,12 @@ def _iters_params(iters) -> dict:
 
 
 def _row_params(row: str) -> dict:
-    """'full' -> {}; 'no_depth+no_wavelet' -> {"sdf": {"no_depth": True, "no_wavelet": True}}."""
-    return {} if row == "full" else {"sdf": {r: True for r in row.split("+")}}
+    """'full' -> {}; 'no_depth+no_wavelet' -> {"sdf": {"no_depth": True, "no_wavelet": True}};
+    a part 'key=value' sets an sdf param to the YAML value: 'wavelet_lookup=pixel+no_unet'."""
+    if row == "full":
+        return {}
+    parts = [r.split("=", 1) if "=" in r else (r, True) for r in row.split("+")]
+    return {"sdf": {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in parts}}
 
 
 def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
@@ -292,7 +296,8 @@ def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
     seeds = [int(x) for x in cfg.get("seeds") or [0]]
     for base in scenes or cfg["scenes"]:
         ctx.echo(f"== ablation on {base}: upstream of {FITTED}")
-        run_pipeline(ctx, base, before=FITTED)
+        bb = prepare_scene(ctx, base)          # a suites.yaml rendered scene runs under runs/_bench
+        run_pipeline(ctx, base, bench=bb, before=FITTED)
         for row in ["full"] + list(cfg["rows"]):
             for seed in seeds:
                 p = _merge(_iters_params(iters), _row_params(row))
@@ -300,15 +305,15 @@ def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                     p = _merge(p, {"sdf": {"seed": seed}})
                 # re-establish the base before each copy (cheap when cached): code edited meanwhile
                 # in the shared tree would otherwise make every copy stale
-                run_pipeline(ctx, base, before=FITTED)
+                run_pipeline(ctx, base, bench=bb, before=FITTED)
                 if row == "full" and not iters and not seed:
-                    run_pipeline(ctx, base)
-                    rows.append({"base": base, "row": "full", "seed": 0, "variant": base, **collect(ctx, base)})
+                    run_pipeline(ctx, base, bench=bb)
+                    rows.append({"base": base, "row": "full", "seed": 0, "variant": base, **collect(ctx, base, bench=bb)})
                     continue
-                vname = f"{base}__{row.replace('+', '_')}" + (f"__it{iters}" if iters else "") + \
+                vname = f"{base}__{row.replace('+', '_').replace('=', '-')}" + (f"__it{iters}" if iters else "") + \
                     (f"__s{seed}" if seed else "")
                 try:
-                    v = make_variant(ctx, base, vname, p)
+                    v = make_variant(ctx, base, vname, p, base_bench=bb)
                     ctx.echo(f"== ablation {v['name']}: copied {v['copied']} (cached: {v['upstream_cached']})")
                     r = run_pipeline(ctx, v["name"], bench=True)
                     rows.append({"base": base, "row": row, "seed": seed, "variant": v["name"], "copied": v["copied"],

@@ -46,11 +46,13 @@ full:
 
 # does the wavelet branch help (the seed's central claim)? full vs no_wavelet at the quick profile's
 # sdf budget, with two seeds to see the seed-to-seed spread; --rows no_depth,no_depth+no_wavelet asks
-# whether the wavelet features only repeat what the depth loss already gives. ~6 min per fit.
+# whether the wavelet features only repeat what the depth loss already gives. Issue 16's variants:
+# wavelet_lookup=pixel (the depth-aware pixel-aligned lookup instead of the splat) and
+# wavelet_fine_res=256 (a fine splat level beside the paper's triplane). ~10 min per fit.
 wavelet:
   ablation:
-    scenes: [demo]
-    rows: [no_wavelet]
+    scenes: [demo, synth_chair_gtposes]
+    rows: [no_wavelet, wavelet_lookup=pixel, wavelet_fine_res=256]
     seeds: [0, 1]
     sdf_iterations: null
 

@@ -90,7 +90,7 @@ class Params:
     dilate_px: int = 6
     """Dilation of distractor masks, pixels (covers their halo and shadow edges)."""
     feather_px: int = 2
-    """Soft border: the foreground ramps from 0 to 255 over this many pixels next to removed pixels."""
+    """Soft border: the foreground ramps from 128 (still foreground) to 255 over this many pixels next to removed pixels."""
     inpaint: Literal["telea", "ns", "fsr", "none"] = "telea"
     """Inpainting of distractor pixels: cv2 Telea, Navier-Stokes, xphoto FSR, or none."""
     inpaint_model: str | None = None

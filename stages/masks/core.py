@@ -91,13 +91,17 @@ def read_user_masks(folder: Path, entries: Sequence[Entry]) -> dict[str, np.ndar
 
 
 def soft_foreground(removed: np.ndarray, feather_px: int) -> np.ndarray:
-    """uint8 foreground: 0 on removed pixels, ramping to 255 over ``feather_px`` px away from them."""
+    """uint8 foreground: 0 on removed pixels; every other pixel >= 128 (foreground by the mask_set rule
+    ``>= 128``), ramping from 128 next to a removed pixel to 255 ``feather_px`` px further in. The ramp
+    never takes a pixel out of the foreground: a ramp from 0 dropped every silhouette's outer pixel
+    and whole parts 1-2 px thin (a chair's stretchers)."""
     import cv2
     fg = (~removed).astype(np.uint8)
     if feather_px <= 0 or fg.all():
         return fg * 255
-    d = cv2.distanceTransform(fg, cv2.DIST_L2, 3)
-    return np.clip(d / (feather_px + 1) * 255.0, 0, 255).astype(np.uint8)
+    d = cv2.distanceTransform(fg, cv2.DIST_L2, 3)                            # >= 1 on kept pixels
+    ramp = 128.0 + 127.0 * np.clip((d - 1.0) / feather_px, 0.0, 1.0)
+    return np.where(fg > 0, ramp, 0.0).astype(np.uint8)
 
 
 def ring_share(mask: np.ndarray, box: tuple[float, float, float, float], grow: float = 0.25) -> float:

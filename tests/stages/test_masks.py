@@ -76,6 +76,22 @@ def test_dark_recipe_keeps_thin_parts_and_the_holes_between_them():
     assert not B.dark_background(im, kernel=5)[160:240, 82].all()      # DTU's 5 px at 256 px erases the legs
 
 
+def test_feathered_foreground_keeps_every_object_pixel():
+    """The soft border ramps inside the foreground: parts 1-2 px thin and the silhouette's outer pixels
+    stay >= 128 (the mask_set's foreground rule), removed pixels are 0, the interior 255."""
+    from stages.masks.core import soft_foreground
+    removed = np.ones((40, 40), bool)
+    removed[5:35, 5:25] = False               # a block
+    removed[10:30, 30] = False                # a 1-px leg
+    removed[10:30, 33:35] = False             # a 2-px bar
+    for feather in (0, 2, 4):
+        fg = soft_foreground(removed, feather)
+        assert ((fg >= 128) == ~removed).all() and (fg[removed] == 0).all()
+        assert fg[20, 15] == 255
+    fg = soft_foreground(removed, 2)
+    assert fg[20, 5] == fg[20, 30] == 128 < fg[20, 6] < fg[20, 7] <= 255 == fg[20, 9]   # the ramp: edge 128, then up
+
+
 def test_sky_is_the_bright_smooth_region_touching_the_top():
     h, w = 160, 200
     im = np.zeros((h, w, 3), np.uint8)
