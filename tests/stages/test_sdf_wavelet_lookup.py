@@ -113,10 +113,11 @@ def test_variants_start_as_the_sphere_and_export_the_same_field(tmp_path, kw):
         assert torch.allclose(ex(x), net.sdf_only(net.fused_planes(), x), atol=1e-5)
 
 
-@pytest.mark.parametrize("kw", [{"wavelet_lookup": "pixel"}, {"wavelet_fine_res": 32}])
-def test_variant_fits_run(tmp_path, kw):
+def test_variant_fits_run(tmp_path):
+    """Both variants at once (one fit keeps the suite short): warm start, loop, export, TorchScript."""
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
-    p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, "w_patch": 0.0, **kw})
+    p = Params(**{**QUICK, "iterations": 2, "holdout_every": 0, "w_patch": 0.0, "wavelet_lookup": "splat+pixel",
+                  "wavelet_fine_res": 32})
     idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
                   masks=sc["masks"], inpainted=None, out_model=tmp_path / "m", out_figures=tmp_path / "f",
                   params=p, log=lambda s: None)
