@@ -37,8 +37,10 @@ class Params:
     """DTU recipe: dilation / erosion kernel, pixels (0 = the recipe's 5 px per 1200 px of the shorter image side, odd, at least 1: 1 px at 256 px keeps 1-2 px legs and spindles)."""
     dark_min_area: float = 0.10
     """DTU recipe: keep background components larger than this share of the image."""
-    dark_hole_area: float = 0.002
-    """Dark holes (background components off the image border) at least this share of the image stay background: the gaps of chairs, handles, lattices (0 = the recipe: every small component is foreground)."""
+    dark_hole_area: float = 5e-5
+    """Dark holes (background components off the image border) at least this share of the image stay background: the gaps of chairs, handles, lattices (0 = the recipe: every small component is foreground; 5e-5 is 3 px at 256 x 256, 96 px at DTU's 1600 x 1200)."""
+    dark_rim: float = 0.5
+    """A silhouette pixel stays object when its grey is at least this share of the brightest object grey within 2 px: on a black backdrop, pixels the object covers at least half (0 = every pixel above dark_threshold)."""
     sky_bright: float = 0.55
     """Sky: minimum mean brightness in [0, 1] (blue pixels pass regardless)."""
     sky_texture: float = 0.035

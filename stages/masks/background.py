@@ -4,7 +4,8 @@ All functions return a boolean [H, W] *background* mask (True = not the object).
 - ``dark_background``: SparseNeuS supplementary, "Data preparation": pixels with intensity < tau
   (10) are background; the mask is closed (dilation then erosion, 5 px at DTU's 1600 x 1200, scaled
   with the image) to drop isolated outliers; only connected components larger than 10 % of the image
-  are kept, and holes in the silhouette of at least 0.2 % of the image (a chair's back, a handle).
+  are kept, and (our additions) holes in the silhouette of at least ``hole_area`` of the image (a
+  chair's back, a lattice's openings), and anti-aliased rim pixels less than half covered are dropped.
 - ``sky_background``: sky = bright (or blue), low-texture pixels whose component touches the top
   border, found at ~320 px, holes smaller than 0.5 % of the image filled, then brought back to full
   resolution with a guided filter on the grey image so the skyline follows the real edge.
@@ -29,11 +30,14 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
 
 
 def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 0, min_area: float = 0.10,
-                    hole_area: float = 0.0) -> np.ndarray:
+                    hole_area: float = 0.0, rim_share: float = 0.0) -> np.ndarray:
     """SparseNeuS DTU recipe -> background [H, W] bool. ``kernel`` 0: 5 px per 1200 px of the shorter
     side (the recipe's kernel at DTU's resolution), odd, at least 1. ``hole_area`` > 0: components that
     do not touch the image border (holes in the silhouette) and cover at least that share of the image
-    stay background too."""
+    stay background too. ``rim_share`` > 0: a silhouette pixel (object, next to background) whose grey
+    is below that share of the brightest object grey within 2 px is background: on a black backdrop an
+    anti-aliased rim pixel's grey is its object coverage times the object's, so 0.5 keeps the pixels
+    the object covers at least half (a thin part's own pixels are their brightest: they stay)."""
     import cv2
     if kernel <= 0:
         kernel = max(1, int(round(5 * min(rgb.shape[:2]) / 1200))) | 1
@@ -56,7 +60,13 @@ def dark_background(rgb: np.ndarray, tau: int = 10, kernel: int = 0, min_area: f
     n, lab, stats, _ = cv2.connectedComponentsWithStats((~out).astype(np.uint8), connectivity=8)
     speck = stats[:, cv2.CC_STAT_AREA] < max(4, int(1e-4 * out.size))
     speck[0] = False
-    return out | speck[lab]
+    out = out | speck[lab]
+    if rim_share > 0:
+        grey, obj = _gray(rgb), (~out).astype(np.uint8)
+        brightest = cv2.dilate(grey * obj, np.ones((5, 5), np.uint8))
+        rim = (obj > 0) & (cv2.erode(obj, np.ones((3, 3), np.uint8)) == 0)
+        out = out | (rim & (grey < rim_share * brightest))
+    return out
 
 
 def dark_fraction(rgb: np.ndarray, tau: int = 10) -> float:

@@ -220,7 +220,8 @@ def build_steps(p, models: dict[str, Path | None], detect: bool = True) -> tuple
 
 def background_fn(mode: str, p, sky_model):
     if mode == "dark":
-        return lambda im: bgm.dark_background(im, p.dark_threshold, p.dark_kernel, p.dark_min_area, p.dark_hole_area)
+        return lambda im: bgm.dark_background(im, p.dark_threshold, p.dark_kernel, p.dark_min_area, p.dark_hole_area,
+                                                p.dark_rim)
     if mode in ("sky", "backdrop"):
         return sky_model if sky_model is not None else (
             lambda im: bgm.sky_background(im, p.sky_bright, p.sky_texture, backdrop=mode == "backdrop"))

@@ -76,6 +76,21 @@ def test_dark_recipe_keeps_thin_parts_and_the_holes_between_them():
     assert not B.dark_background(im, kernel=5)[160:240, 82].all()      # DTU's 5 px at 256 px erases the legs
 
 
+def test_dark_recipe_keeps_lattice_openings_and_drops_thin_rims():
+    im = np.full((256, 256, 3), 0, np.uint8)
+    im[60:200, 60:200] = 160                  # a lattice: 160 grey bars ...
+    for y in range(70, 200, 12):
+        for x in range(70, 200, 12):
+            im[y:y + 6, x:x + 6] = 0          # ... around 6 x 6 px openings (0.05 % of the image)
+    im[59, 60:200] = 50                       # an anti-aliased rim row: the object covers ~30 % of it
+    im[20:50, 20] = 90                        # a 1-px pole, partly covered: its own brightest pixel
+    bg = B.dark_background(im, hole_area=5e-5, rim_share=0.5)
+    assert bg[72, 72] and bg[190, 190]        # the openings stay background
+    assert not B.dark_background(im, hole_area=0.002)[72, 72]     # the 0.2 % rule filled them
+    assert bg[59, 100] and not B.dark_background(im, hole_area=5e-5)[59, 100]   # the rim row goes
+    assert not bg[60:70, 60:200].any() and not bg[20:50, 20].any()   # bars, their edges and the pole stay
+
+
 def test_feathered_foreground_keeps_every_object_pixel():
     """The soft border ramps inside the foreground: parts 1-2 px thin and the silhouette's outer pixels
     stay >= 128 (the mask_set's foreground rule), removed pixels are 0, the interior 255."""
