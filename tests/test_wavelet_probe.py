@@ -35,5 +35,5 @@ def test_probe_reports_reach_and_zero_initial_z_weights(tmp_path, capsys):
 
 def test_probe_refuses_a_model_without_wavelet_planes(tmp_path):
     _save(tmp_path, Params(plane_res=16, plane_channels=4, unet_base=4, hidden=16, no_wavelet=True), 2, None)
-    with pytest.raises(SystemExit, match="no wavelet planes"):
+    with pytest.raises(SystemExit, match="no wavelet features"):
         probe(tmp_path)
