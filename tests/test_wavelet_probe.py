@@ -37,3 +37,21 @@ def test_probe_refuses_a_model_without_wavelet_planes(tmp_path):
     _save(tmp_path, Params(plane_res=16, plane_channels=4, unet_base=4, hidden=16, no_wavelet=True), 2, None)
     with pytest.raises(SystemExit, match="no wavelet features"):
         probe(tmp_path)
+
+
+def test_probe_reads_the_variant_features(tmp_path, capsys):
+    """A pixel-lookup + fine-splat model: no Z on the triplane; the variants' weight groups are found,
+    and the decoder's weights on them are what was set."""
+    from stages.sdf.wavelet_lookup import PixelWavelet
+    p = Params(plane_res=16, plane_channels=4, unet_base=4, hidden=16, feature_dim=8, fine_levels=(32,),
+               wavelet_lookup="pixel", wavelet_fine_res=32)
+    pw = PixelWavelet(torch.zeros(2, 3, 4), torch.zeros(2, 2, 4, 4), torch.zeros(2, 2, 8, 8), 0.02)
+    net = SDFNetwork(p, 2, None, torch.zeros(3, 3, 32, 32), pw)
+    with torch.no_grad():
+        net.sdf.lins[0].weight[:, -3:] = 1.0                 # the pixel lookup's 3 channels (Cw + 1)
+    d = tmp_path / "sdf" / "model"
+    d.mkdir(parents=True)
+    torch.save({"params": asdict(p), "wavelet_channels": 2, "state_dict": net.state_dict()}, d / "model.pt")
+    n = probe(tmp_path)["first_layer_norm"]
+    assert n["Z"] == 0.0 and n["Z_fine_splat"] == 0.0 and n["Z_pixel"] == pytest.approx(16 ** 0.5 * 3 ** 0.5)
+    assert main([str(tmp_path)]) == 0 and "Z_pixel 6.93" in capsys.readouterr().out
