@@ -1,0 +1,67 @@
+"""How good is the sdf warm start's target on its own? ``python -m bench.warm_target RUN_DIR [--carve K ...]``
+
+RUN_DIR is a scene's runs folder with GT (e.g. runs/demo). Fuses the TSDF the sdf stage's warm start
+regresses to (``stages.sdf.warmstart.fuse_tsdf``, the stage's default Params), meshes its zero level
+by marching cubes, cleans it as the bench's TSDF peer does, and scores it with the evaluate stage.
+``--carve K``: also score the target with every voxel that the masks' background rays of at least K
+views pass set free (a visual-hull override). Writes under /tmp/warm_target/<scene>/ and prints one
+line per variant.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def score_target(run_dir: Path, carve: list[int], out_root: Path) -> list[dict]:
+    from skimage.measure import marching_cubes
+
+    from stages.common.io import write_json, write_ply
+    from stages.evaluate import evaluate
+    from stages.mesh import to_world
+    from stages.mesh.cleanup import cleanup
+    from stages.sdf import Params
+    from stages.sdf.rays import load_inputs
+    from stages.sdf.warmstart import _integrate, fuse_tsdf
+    r, p = Path(run_dir), Params()
+    data, wfu = load_inputs(r / "sfm" / "images", r / "sfm" / "cameras", r / "depth" / "depth", r / "masks" / "masks",
+                            None, p.holdout_every)
+    vol = fuse_tsdf(data, p)
+    carved = _integrate(data, p.tsdf_voxels, vol.trunc, p.tsdf_conf_min, "carve")[1] if carve else None
+    res, rows = p.tsdf_voxels, []
+    for k in [None, *carve]:
+        vals = vol.values if k is None else torch.where(carved >= k - 0.01, torch.ones_like(vol.values), vol.values)
+        v, f, _, _ = marching_cubes(vals.numpy(), 0.0)                          # [z, y, x] voxel index space
+        v = v[:, ::-1] * (2.0 / res) - 1.0 + 1.0 / res                           # -> x, y, z unit frame
+        v, f = cleanup(v.astype(np.float64), f.astype(np.int64), False, 0.05, 0, 0, 0)
+        vw, fw = to_world(v, f, wfu)
+        out = out_root / r.name / ("target" if k is None else f"carve{k}")
+        (out / "mesh").mkdir(parents=True, exist_ok=True)
+        write_ply(out / "mesh" / "mesh.ply", vw, fw)
+        write_json(out / "mesh" / "index.json", {"schema": "mesh", "file": "mesh.ply", "frame": "world"})
+        m = evaluate(r / "ingest" / "gt", out / "metrics", out / "figures", mesh=out / "mesh",
+                     cameras=r / "sfm" / "cameras", masks=r / "masks" / "masks")
+        rows.append({"variant": "target" if k is None else f"carve >= {k} views", "chamfer_rel": m["chamfer_rel"],
+                     "accuracy_rel": m["accuracy_rel"], "completeness_rel": m["completeness_rel"],
+                     "f1_0.5pct": m["fscore"]["0.005"]["f1"], "f1_1pct": m["fscore"]["0.01"]["f1"]})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.warm_target")
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--carve", type=int, nargs="*", default=[])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/warm_target"))
+    a = ap.parse_args(argv)
+    for row in score_target(a.run_dir, a.carve, a.out):
+        print(f"{a.run_dir} {row['variant']}: chamfer {100 * row['chamfer_rel']:.3f} % (acc {100 * row['accuracy_rel']:.3f}, "
+              f"comp {100 * row['completeness_rel']:.3f}), F1 @ 0.5 % {row['f1_0.5pct']:.3f}, F1 @ 1 % {row['f1_1pct']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
