@@ -138,7 +138,7 @@ class SDFNetwork(nn.Module):
     """Triplane F + projected wavelet planes Z -> U-Net fusion, fine levels -> g; colour head; NeuS s.
 
     ``wavelet_channels`` is the channel count of Z (0 when the branch is off); ``wavelet_planes``
-    [3, Cw, R, R] the frozen splat (zeros when None). The variants of issue 16 (wavelet_lookup.py):
+    [3, Cw, R, R] the frozen splat (zeros when None). Two variants of the wavelet branch (wavelet_lookup.py):
     ``wavelet_fine`` [3, Cw + 1, Rf, Rf], the fine splat with coverage (``p.wavelet_fine``), and
     ``pixel``, the pixel-aligned lookup (``p.wavelet_pixel``); both read beside the planes, their
     decoder weights starting at 0 as Z's do."""

@@ -1,5 +1,5 @@
 """Two further ways for the frozen wavelet features Z_wave to reach the SDF, beside the paper's Eq. 6
-splat on the 64^2 triplane (issue 16's variants; Params ``wavelet_lookup`` and ``wavelet_fine_res``).
+splat on the 64^2 triplane (Params ``wavelet_lookup`` and ``wavelet_fine_res``, both off by default).
 
 - ``splat_fine``: the same Eq. 6 splat at a fine resolution (e.g. 256^2, where a cell is ~1 px of a
   256 px view and the Haar high bands are not yet averaged away), plus a coverage channel (how much
