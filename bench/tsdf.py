@@ -84,16 +84,24 @@ def fuse(images: Path, cameras: Path, depth: Path, masks: Path | None, out_mesh:
     v = np.asarray(m.vertices, np.float64)
     f = np.asarray(m.triangles, np.int64)
     raw = {"vertices": int(len(v)), "faces": int(len(f))}
-    if len(f):
-        from stages.mesh.cleanup import cleanup      # the mesh stage's own cleanup (read-only use)
-        v, f = cleanup(v, f, False, min_component_diameter, 0, 0, 0)
+    n_v, n_f = write_unit_mesh(v, f, wfu, Path(out_mesh), min_component_diameter)
+    stats = {"views_fused": used, "voxel_unit": voxel, "trunc_unit": trunc_voxels * voxel, "conf_min": conf_min,
+             "raw": raw, "vertices": n_v, "faces": n_f, "fuse_s": round(t_fuse, 2),
+             "total_s": round(time.perf_counter() - t0, 2), "depth": "gt" if gt_depth else "depth_set"}
+    write_json(Path(out_mesh) / "index.json", {"schema": "mesh", "file": "mesh.ply", "frame": "world", "tsdf": stats})
+    return stats
+
+
+def write_unit_mesh(v: np.ndarray, f: np.ndarray, world_from_unit: np.ndarray, out_mesh: Path,
+                    min_component_diameter: float = 0.05) -> tuple[int, int]:
+    """A unit-frame mesh, cleaned as the mesh stage cleans (small components dropped), written to
+    ``out_mesh`` as a world-frame mesh artifact (mesh.ply + index.json) -> (vertices, faces)."""
     from stages.mesh import to_world
-    vw, fw = to_world(v, f, wfu)
-    out_mesh = Path(out_mesh)
+    from stages.mesh.cleanup import cleanup      # the mesh stage's own cleanup (read-only use)
+    if len(f):
+        v, f = cleanup(np.asarray(v, np.float64), np.asarray(f, np.int64), False, min_component_diameter, 0, 0, 0)
+    vw, fw = to_world(v, f, world_from_unit)
     out_mesh.mkdir(parents=True, exist_ok=True)
     write_ply(out_mesh / "mesh.ply", vw, fw)
-    stats = {"views_fused": used, "voxel_unit": voxel, "trunc_unit": trunc_voxels * voxel, "conf_min": conf_min,
-             "raw": raw, "vertices": int(len(vw)), "faces": int(len(fw)), "fuse_s": round(t_fuse, 2),
-             "total_s": round(time.perf_counter() - t0, 2), "depth": "gt" if gt_depth else "depth_set"}
-    write_json(out_mesh / "index.json", {"schema": "mesh", "file": "mesh.ply", "frame": "world", "tsdf": stats})
-    return stats
+    write_json(out_mesh / "index.json", {"schema": "mesh", "file": "mesh.ply", "frame": "world"})
+    return int(len(vw)), int(len(fw))

@@ -13,17 +13,14 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 
 def score_target(run_dir: Path, carve: list[int], out_root: Path) -> list[dict]:
     from skimage.measure import marching_cubes
 
-    from stages.common.io import write_json, write_ply
+    from bench.tsdf import write_unit_mesh
     from stages.evaluate import evaluate
-    from stages.mesh import to_world
-    from stages.mesh.cleanup import cleanup
     from stages.sdf import Params
     from stages.sdf.rays import load_inputs
     from stages.sdf.warmstart import _integrate, fuse_tsdf
@@ -37,12 +34,8 @@ def score_target(run_dir: Path, carve: list[int], out_root: Path) -> list[dict]:
         vals = vol.values if k is None else torch.where(carved >= k - 0.01, torch.ones_like(vol.values), vol.values)
         v, f, _, _ = marching_cubes(vals.numpy(), 0.0)                          # [z, y, x] voxel index space
         v = v[:, ::-1] * (2.0 / res) - 1.0 + 1.0 / res                           # -> x, y, z unit frame
-        v, f = cleanup(v.astype(np.float64), f.astype(np.int64), False, 0.05, 0, 0, 0)
-        vw, fw = to_world(v, f, wfu)
         out = out_root / r.name / ("target" if k is None else f"carve{k}")
-        (out / "mesh").mkdir(parents=True, exist_ok=True)
-        write_ply(out / "mesh" / "mesh.ply", vw, fw)
-        write_json(out / "mesh" / "index.json", {"schema": "mesh", "file": "mesh.ply", "frame": "world"})
+        write_unit_mesh(v, f, wfu, out / "mesh")
         m = evaluate(r / "ingest" / "gt", out / "metrics", out / "figures", mesh=out / "mesh",
                      cameras=r / "sfm" / "cameras", masks=r / "masks" / "masks")
         rows.append({"variant": "target" if k is None else f"carve >= {k} views", "chamfer_rel": m["chamfer_rel"],

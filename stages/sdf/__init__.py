@@ -35,7 +35,7 @@ from stages.common.io import MaskSet, WaveletFeatures, write_json
 
 from .model import ExportedSDF, SDFNetwork
 from .params import Params
-from .planes import project_wavelet
+from .planes import project_wavelet, standardise_channels
 from .rays import RayData, build_pools, load_inputs, rays_for, view_pixels
 from .render import RADIUS, OccupancyGrid
 from .train import OCC_RES, config_digest, train, warm_steps
@@ -121,12 +121,7 @@ def build_wavelet_planes(data: RayData, feats: dict[str, np.ndarray], res: int, 
     if got is None:
         return torch.zeros(3, cw, res, res)
     z = project_wavelet(*got, res)
-    occ = z.abs().sum(1, keepdim=True) > 0                                       # [3, 1, R, R]
-    for c in range(cw):
-        vals = z[:, c:c + 1][occ]
-        if vals.numel() > 1:
-            z[:, c:c + 1] = torch.where(occ, (z[:, c:c + 1] - vals.mean()) / (vals.std() + 1e-6), 0.0)
-    return z
+    return standardise_channels(z, z.abs().sum(1, keepdim=True) > 0)            # over the occupied cells
 
 
 def build_fine_wavelet(data: RayData, feats: dict[str, np.ndarray], res: int, stride: int,
@@ -157,10 +152,7 @@ def build_pixel_lookup(data: RayData, feats: dict[str, np.ndarray], band: float)
         dm.append(F.interpolate(d, size=(h0, w0), mode="nearest")[0])
     zmaps, depth = torch.stack(zm), torch.stack(dm)
     valid = F.interpolate(depth[:, :1], size=(fh, fw), mode="nearest") > 0    # [V, 1, fh, fw]
-    for c in range(zmaps.shape[1]):
-        vals = zmaps[:, c:c + 1][valid]
-        if vals.numel() > 1:
-            zmaps[:, c:c + 1] = (zmaps[:, c:c + 1] - vals.mean()) / (vals.std() + 1e-6)
+    zmaps = standardise_channels(zmaps, valid, zero_outside=False)
     return PixelWavelet(torch.stack(proj), zmaps, depth, band)
 
 

@@ -28,6 +28,19 @@ def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], planes.shape[0] * planes.shape[1])
 
 
+def standardise_channels(x: torch.Tensor, keep: torch.Tensor, zero_outside: bool = True) -> torch.Tensor:
+    """x [A, C, ...], keep [A, 1, ...] bool -> each channel minus its mean over the kept entries, over
+    their std (left as it is with fewer than 2 kept entries); 0 outside ``keep`` with ``zero_outside``."""
+    out = x.clone()
+    for c in range(x.shape[1]):
+        xc = x[:, c:c + 1]
+        vals = xc[keep]
+        if vals.numel() > 1:
+            xc = (xc - vals.mean()) / (vals.std() + 1e-6)
+        out[:, c:c + 1] = torch.where(keep, xc, 0.0) if zero_outside else xc
+    return out
+
+
 def project_wavelet(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, res: int,
                     eps: float = 1e-8, with_weights: bool = False):
     """Eq. 6 splat. points [N, 3] unit frame; feats [N, Cw]; dirs [N, 3] unit ray directions.

@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .planes import project_wavelet
+from .planes import project_wavelet, standardise_channels
 
 
 def splat_fine(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, res: int,
@@ -36,12 +36,7 @@ def splat_fine(points: torch.Tensor, feats: torch.Tensor, dirs: torch.Tensor, re
     med = den[covered].median() if bool(covered.any()) else den.new_tensor(0.0)
     eroded = -F.max_pool2d(-covered.float()[:, None], 3, stride=1, padding=1)[:, 0] > 0.5
     keep = covered & (den >= min_share * med) & eroded                       # [3, R, R]
-    for c in range(z.shape[1]):
-        vals = z[:, c][keep]
-        if vals.numel() > 1:
-            z[:, c] = torch.where(keep, (z[:, c] - vals.mean()) / (vals.std() + 1e-6), 0.0)
-        else:
-            z[:, c] = 0.0
+    z = standardise_channels(z, keep[:, None])
     cov = torch.where(keep, torch.log1p(den), 0.0)
     cov = cov / cov.max().clamp_min(1e-6)
     return torch.cat([z, cov[:, None]], 1)
