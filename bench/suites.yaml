@@ -110,4 +110,4 @@ real:
   dtu_scan24_monosdf:
     copy: {"*_rgb.png": images, cameras.npz: cameras.npz}
     # DTU recipe: mesh faces that project outside a view's (dilated) mask are culled, as IDR/NeuS do
-    scene: {poses: import, cameras: cameras.npz, params: {mesh: {cull_masks: true}}}
+    scene: {poses: import, cameras: cameras.npz, params: {mesh: {cull_masks: "on", cull_dilate: 12, cull_share: 0.0}}}

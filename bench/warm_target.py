@@ -3,6 +3,7 @@
 RUN_DIR is a scene's runs folder with GT (e.g. runs/demo). Fuses the TSDF the sdf stage's warm start
 regresses to (``stages.sdf.warmstart.fuse_tsdf``, the stage's default Params), meshes its zero level
 by marching cubes, cleans it as the bench's TSDF peer does, and scores it with the evaluate stage.
+``--set KEY=VALUE``: sdf Params overrides for the fusion (e.g. tsdf_voxels=512).
 ``--carve K``: also score the target with every voxel that the masks' background rays of at least K
 views pass set free (a visual-hull override). Writes under /tmp/warm_target/<scene>/ and prints one
 line per variant.
@@ -16,7 +17,7 @@ from pathlib import Path
 import torch
 
 
-def score_target(run_dir: Path, carve: list[int], out_root: Path) -> list[dict]:
+def score_target(run_dir: Path, carve: list[int], out_root: Path, overrides: dict | None = None) -> list[dict]:
     from skimage.measure import marching_cubes
 
     from bench.tsdf import write_unit_mesh
@@ -24,7 +25,7 @@ def score_target(run_dir: Path, carve: list[int], out_root: Path) -> list[dict]:
     from stages.sdf import Params
     from stages.sdf.rays import load_inputs
     from stages.sdf.warmstart import _integrate, fuse_tsdf
-    r, p = Path(run_dir), Params()
+    r, p = Path(run_dir), Params(**(overrides or {}))
     data, wfu = load_inputs(r / "sfm" / "images", r / "sfm" / "cameras", r / "depth" / "depth", r / "masks" / "masks",
                             None, p.holdout_every)
     vol = fuse_tsdf(data, p)
@@ -49,8 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--carve", type=int, nargs="*", default=[])
     ap.add_argument("--out", type=Path, default=Path("/tmp/warm_target"))
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="sdf Params for the fusion")
     a = ap.parse_args(argv)
-    for row in score_target(a.run_dir, a.carve, a.out):
+    overrides = {k: float(v) if "." in v else int(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    for row in score_target(a.run_dir, a.carve, a.out, overrides):
         print(f"{a.run_dir} {row['variant']}: chamfer {100 * row['chamfer_rel']:.3f} % (acc {100 * row['accuracy_rel']:.3f}, "
               f"comp {100 * row['completeness_rel']:.3f}), F1 @ 0.5 % {row['f1_0.5pct']:.3f}, F1 @ 1 % {row['f1_1pct']:.3f}")
     return 0

@@ -52,7 +52,8 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
     if origin is Literal:
         if value in args and type(value) in {type(a) for a in args}:
             return value
-        raise TypeError(f"{where}: expected one of {list(args)}, got {value!r}")
+        hint_yaml = " (YAML reads a bare on/off as a boolean: quote it)" if isinstance(value, bool) and "on" in args else ""
+        raise TypeError(f"{where}: expected one of {list(args)}, got {value!r}{hint_yaml}")
     if hint in SCALARS:
         ok, what = SCALARS[hint]
         if not ok(value):

@@ -8,9 +8,10 @@ ground runs out of the sphere, the inside region under it is closed by the spher
 again, so such a mesh ends open at the sphere as sdfstudio's or Neuralangelo's do; an object that
 lies inside the sphere is unchanged (``open_at_bound``). Coarse pass + exact values only near the surface, chunk by chunk
 (extract.py). Cleanup (cleanup.py): remove small components by diameter or keep the largest,
-optional hole closing, quadric decimation to a face budget and Taubin smoothing, and optional
-DTU/IDR-style culling of faces outside the (dilated) masks, and visibility culling of the faces no
-camera sees, on by default where the sdf stage modelled a background beyond the sphere (the scene
+optional hole closing, quadric decimation to a face budget and Taubin smoothing; culling of the
+faces that the masks of several views see as background (on by default for an object fit against
+its masks: webs across gaps and the fattened side of thin parts; with one view and a dilation it is
+the DTU/IDR rule), and visibility culling of the faces no camera sees, on by default where the sdf stage modelled a background beyond the sphere (the scene
 goes on: what lies behind its walls is no reconstruction). Vertices go to the world frame with
 world_from_unit (orientation kept outward, flipped if the map reflects).
 """
@@ -57,10 +58,12 @@ class Params:
     """Quadric decimation to this many faces (0 = off)."""
     taubin_steps: int = 0
     """Taubin smoothing iterations (0 = off)."""
-    cull_masks: bool = False
-    """Drop faces that project outside the (dilated) mask of some view (DTU/IDR-style)."""
-    cull_dilate: int = 12
-    """Mask dilation in pixels before culling."""
+    cull_masks: Literal["auto", "on", "off"] = "auto"
+    """Drop faces that project outside the (dilated) masks of cull_share of the views; auto: on where the sdf stage fit the object alone against its masks, off where it modelled a background."""
+    cull_share: float = 0.15
+    """Share of the views with a mask (at least one) whose masks must see a vertex as background; 0 with a dilation is the DTU/IDR rule."""
+    cull_dilate: int = 0
+    """Mask dilation in pixels before culling (DTU/IDR use about 12 at 1600 px)."""
     cull_unseen: Literal["auto", "on", "off"] = "auto"
     """Drop faces no camera sees (rendered into every view); auto: on where the sdf stage modelled a background (photos without outlining masks), off for masked objects."""
     batch: int = 262144
@@ -123,9 +126,11 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
             log(f"mesh: dropped {cap} faces of the bounding sphere's cap (the scene leaves the sphere)")
     culled = unseen = 0
     cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]   # unit frame
-    if params.cull_masks and masks is not None and len(f):
+    if (params.cull_masks == "on" or (params.cull_masks == "auto" and background != "nerf")) and masks is not None and len(f):
         _, mk = read_mask_set(masks)
-        v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate)
+        votes = max(1, int(round(params.cull_share * sum(c[0] in mk for c in cu))))
+        v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate, votes)
+        log(f"mesh: dropped {culled} faces outside the masks of >= {votes} views")
     if (params.cull_unseen == "on" or (params.cull_unseen == "auto" and background == "nerf")) and len(f):
         t = time.perf_counter()
         v, f, unseen = cull_unseen(v, f, cu)

@@ -58,11 +58,15 @@ def drop_bound_cap(v: np.ndarray, f: np.ndarray, bound: float, cell: float) -> t
     return v2, f2, n
 
 
-def cull_by_masks(v: np.ndarray, f: np.ndarray, cams: list, masks: dict, dilate: int = 12) -> tuple[np.ndarray, np.ndarray, int]:
-    """DTU/IDR-style culling: drop faces with a vertex that projects inside some view's image but
-    outside its (dilated) foreground mask. cams: [(id, K [3,3], cam_from_unit [4,4], W, H)]; v unit frame."""
+def cull_by_masks(v: np.ndarray, f: np.ndarray, cams: list, masks: dict, dilate: int = 12, min_views: int = 1
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Silhouette culling: drop faces with a vertex that projects inside the image but outside the
+    (dilated) foreground mask of at least ``min_views`` views. min_views 1 with a dilation is the
+    DTU/IDR rule; a vote of several views with no dilation drops the surface the silhouettes rule
+    out (webs across gaps, the fattened side of thin parts) while a thin part that some views' masks
+    lose survives. cams: [(id, K [3,3], cam_from_unit [4,4], W, H)]; v unit frame."""
     import cv2
-    bad = np.zeros(len(v), bool)
+    votes = np.zeros(len(v), np.int32)
     k = np.ones((2 * dilate + 1, 2 * dilate + 1), np.uint8) if dilate > 0 else None
     for cid, K, M, w, h in cams:
         if cid not in masks:
@@ -77,9 +81,8 @@ def cull_by_masks(v: np.ndarray, f: np.ndarray, cams: list, masks: dict, dilate:
         uv = (pc @ K.T)[:, :2] / np.where(np.abs(z) < 1e-9, 1e-9, z)[:, None]
         ui, vi = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        out = np.zeros(len(v), bool)
-        out[inside] = m[vi[inside], ui[inside]] == 0
-        bad |= out
+        votes[np.flatnonzero(inside)[m[vi[inside], ui[inside]] == 0]] += 1
+    bad = votes >= max(min_views, 1)
     keep = ~bad[f].any(1)
     n_removed = int((~keep).sum())
     v2, f2 = compact(v, f[keep]) if keep.any() else (v[:0], f[:0])

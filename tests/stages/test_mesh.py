@@ -88,6 +88,66 @@ def test_mask_culling_removes_faces_outside_masks():
     assert n == 1 and len(f2) == 1 and np.allclose(v2[f2[0]].mean(0), v[f[0]].mean(0))
 
 
+def test_mask_culling_by_a_vote_of_views_keeps_what_one_mask_loses():
+    """Three views with the same camera: triangle 0 lies inside every mask, triangle 1 outside one
+    mask only (a thin part that view's mask lost), triangle 2 outside all three (a web across a gap).
+    A vote of two views drops only the web; the one-view rule drops the thin part too."""
+    v = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.6, 0.6, 0], [0.7, 0.6, 0], [0.6, 0.7, 0],
+                  [-0.6, -0.6, 0], [-0.5, -0.6, 0], [-0.6, -0.5, 0]])
+    f = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    K = np.array([[20.0, 0, 16], [0, 20.0, 16], [0, 0, 1]])
+    M = look_at(np.array([0, 0, 3.0]), np.zeros(3), up=np.array([0, 1.0, 0]))
+    full = np.zeros((32, 32), np.uint8); full[12:20, 12:20] = 255
+    uv = (v[3:6] @ M[:3, :3].T + M[:3, 3]) @ K.T
+    u, w = np.floor(uv[:, :2] / uv[:, 2:]).astype(int).T
+    full[w.min() - 1:w.max() + 2, u.min() - 1:u.max() + 2] = 255       # the thin part, in the masks
+    lost = full.copy(); lost[w.min() - 1:w.max() + 2, u.min() - 1:u.max() + 2] = 0
+    cams = [(c, K, M, 32, 32) for c in "abc"]
+    masks = {"a": full, "b": full, "c": lost}
+    v2, f2, n = cull_by_masks(v, f, cams, masks, dilate=0, min_views=2)
+    assert n == 1 and sorted(np.round(v2[f2].mean(1)[:, 0], 3)) == sorted(np.round(v[f[:2]].mean(1)[:, 0], 3))
+    _, f1, n1 = cull_by_masks(v, f, cams, masks, dilate=0, min_views=1)
+    assert n1 == 2 and len(f1) == 1
+
+
+def test_mask_culling_auto_follows_the_sdf_stage_background(tmp_path):
+    """A ball and a small web beside it that every mask sees as background: auto drops the web for an
+    object fit against its masks (constant background), keeps it where the sdf stage modelled a
+    background (nerf), and 'off' keeps it too."""
+    from stages.mesh import make_mesh
+    import stages.mesh as M
+    two = lambda x: np.minimum(np.linalg.norm(x, axis=1) - 0.5, np.linalg.norm(x - np.array([0.8, 0, 0]), axis=1) - 0.1)
+    orig, out = M.load_sdf, {}
+    M.load_sdf = lambda *a, **k: two
+    try:
+        for bg, mode in (("constant", "auto"), ("nerf", "auto"), ("constant", "off")):
+            root = tmp_path / f"{bg}_{mode}"
+            model = _model(root, extra={"config": {"params": {"background": bg}}})
+            k = np.arange(12) + 0.5
+            el, az = np.arcsin(1 - 2 * k / 12), np.pi * (1 + 5 ** 0.5) * k
+            dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+            K = np.array([[40.0, 0, 32], [0, 40.0, 32], [0, 0, 1]])
+            cams = [Camera(f"v{i}", 64, 64, K, look_at(A[:3, 3] + 8.0 * d, A[:3, 3])) for i, d in enumerate(dirs)]
+            write_camera_set(root / "cameras", cams, A)
+            (root / "masks").mkdir()
+            for c in cams:                              # the big ball's silhouette (world radius 1.0, 5 % margin) about A's origin
+                u, w = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
+                d = np.stack([(u - 32) / 40, (w - 32) / 40, np.ones_like(u)], -1) @ c.cam_from_world[:3, :3]
+                d /= np.linalg.norm(d, axis=-1, keepdims=True)
+                o = c.center - A[:3, 3]
+                b = d @ o
+                write_mask(root / "masks" / f"{c.id}.png", b * b - (o @ o - 1.05 ** 2) > 0)
+            write_json(root / "masks" / "index.json", {"schema": "mask_set", "foreground_value": 255, "masks": [
+                {"id": c.id, "file": f"{c.id}.png", "width": 64, "height": 64} for c in cams]})
+            idx = make_mesh(model, root / "cameras", root / "masks", root / "m", root / "fg",
+                            Params(resolution=64, coarse_resolution=16, cull_masks=mode))
+            out[(bg, mode)] = (idx["components"], idx["extraction"]["culled_faces"])
+    finally:
+        M.load_sdf = orig
+    assert out[("constant", "auto")][0] == 1 and out[("constant", "auto")][1] > 0
+    assert out[("nerf", "auto")] == (2, 0) and out[("constant", "off")] == (2, 0)
+
+
 def test_visibility_culling_drops_what_no_camera_sees():
     """A triangle in view stays; one hidden behind it and one outside the frustum go."""
     near = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0, 0.5, 0]])
