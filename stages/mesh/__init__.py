@@ -26,7 +26,7 @@ import numpy as np
 
 from runner.context import StageContext, StageInputError
 from stages.common.cameras import cam_from_unit, read_camera_set
-from stages.common.io import FileIndex, read_mask_set, write_json, write_ply
+from stages.common.io import FileIndex, MaskSet, read_mask, write_json, write_ply
 
 from .cleanup import cleanup, cull_by_masks, cull_unseen, drop_bound_cap, mesh_stats, normal_figures
 from .extract import bounded, sparse_marching_cubes
@@ -96,6 +96,17 @@ def load_sdf(model_dir: Path, device: str = "cpu", batch: int = 262144) -> Calla
     return f
 
 
+def silhouettes(masks: Path) -> dict[str, np.ndarray]:
+    """{id: [H, W] uint8} the object's masks for the cull, with distractor pixels set to 255: a
+    distractor hides what lies behind it, so it is no evidence of background."""
+    mset = MaskSet.read(masks)
+    mk = {i: read_mask(p) for i, p in mset.files().items()}
+    for i, p in mset.files(distractors=True).items():
+        if i in mk and (d := read_mask(p)).shape == mk[i].shape:
+            mk[i] = np.maximum(mk[i], d)
+    return mk
+
+
 def to_world(v: np.ndarray, f: np.ndarray, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit-frame mesh -> world frame (faces flipped if the similarity reflects)."""
     A = np.asarray(world_from_unit, np.float64)
@@ -127,7 +138,7 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     culled = unseen = 0
     cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]   # unit frame
     if (params.cull_masks == "on" or (params.cull_masks == "auto" and background != "nerf")) and masks is not None and len(f):
-        _, mk = read_mask_set(masks)
+        mk = silhouettes(masks)
         votes = max(1, int(round(params.cull_share * sum(c[0] in mk for c in cu))))
         v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate, votes)
         log(f"mesh: dropped {culled} faces outside the masks of >= {votes} views")

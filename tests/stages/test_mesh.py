@@ -110,6 +110,19 @@ def test_mask_culling_by_a_vote_of_views_keeps_what_one_mask_loses():
     assert n1 == 2 and len(f1) == 1
 
 
+def test_a_distractor_is_no_evidence_of_background_for_the_cull(tmp_path):
+    """Where a distractor hides the object, the mask says background; the cull reads it as object."""
+    from stages.mesh import silhouettes
+    fg = np.zeros((16, 16), bool); fg[4:12, 4:8] = True
+    dist = np.zeros((16, 16), bool); dist[4:12, 8:12] = True              # in front of the object's right half
+    write_mask(tmp_path / "a.png", fg); write_mask(tmp_path / "a.distractors.png", dist)
+    write_json(tmp_path / "index.json", {"schema": "mask_set", "foreground_value": 255,
+                                         "masks": [{"id": "a", "file": "a.png", "width": 16, "height": 16}],
+                                         "distractors": [{"id": "a", "file": "a.distractors.png", "width": 16, "height": 16}]})
+    m = silhouettes(tmp_path)["a"]
+    assert (m[4:12, 4:12] > 127).all() and int((m > 127).sum()) == 64
+
+
 def test_mask_culling_auto_follows_the_sdf_stage_background(tmp_path):
     """A ball and a small web beside it that every mask sees as background: auto drops the web for an
     object fit against its masks (constant background), keeps it where the sdf stage modelled a
