@@ -17,22 +17,19 @@ import numpy as np
 def cull_peer(runs: Path, scene: str, out_root: Path = Path("/tmp/peer_cull")) -> dict:
     from bench.tsdf import write_unit_mesh
     from stages.common.cameras import cam_from_unit, read_camera_set
-    from stages.common.io import read_mask_set, read_ply
+    from stages.common.io import read_ply
     from stages.evaluate import evaluate
-    from stages.mesh import Params
-    from stages.mesh.cleanup import cull_by_masks
+    from stages.evaluate.align import transform
+    from stages.mesh import Params, mask_cull
     run = next((d for d in (runs / "_bench" / "runs" / scene, runs / scene) if (d / "masks" / "masks").exists()), None)
     if run is None:
         raise SystemExit(f"{runs}: no run of {scene} with masks (run the quality section first)")
     p = Params()
     cams, wfu, _ = read_camera_set(run / "sfm" / "cameras")
-    mk = read_mask_set(run / "masks" / "masks")[1]
     v, f, _ = read_ply(runs / "_bench" / "peer" / scene / "tsdf" / "mesh" / "mesh.ply")       # world frame
-    unit_from_world = np.linalg.inv(wfu)
-    vu = v @ unit_from_world[:3, :3].T + unit_from_world[:3, 3]
     cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]
-    votes = max(1, int(round(p.cull_share * sum(c.id in mk for c in cams))))
-    vc, fc, dropped = cull_by_masks(vu, np.asarray(f, np.int64), cu, mk, p.cull_dilate, votes)
+    vc, fc, dropped, votes = mask_cull(transform(v, np.linalg.inv(wfu)), np.asarray(f, np.int64), cu,
+                                       run / "masks" / "masks", p)
     out = out_root / scene
     write_unit_mesh(vc, fc, wfu, out / "mesh", p.min_component_diameter)
     m = evaluate(run / "ingest" / "gt", out / "metrics", out / "figures", mesh=out / "mesh",

@@ -107,6 +107,16 @@ def silhouettes(masks: Path) -> dict[str, np.ndarray]:
     return mk
 
 
+def mask_cull(v: np.ndarray, f: np.ndarray, cams: list, masks: Path, params: Params
+              ) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The stage's mask vote on a unit-frame mesh: faces with a vertex outside the (``cull_dilate``)
+    silhouettes of ``cull_share`` of the views with a mask go -> (v, f, faces dropped, votes needed).
+    cams: [(id, K, cam_from_unit, W, H)]."""
+    mk = silhouettes(masks)
+    votes = max(1, int(round(params.cull_share * sum(c[0] in mk for c in cams))))
+    return (*cull_by_masks(v, f, cams, mk, params.cull_dilate, votes), votes)
+
+
 def to_world(v: np.ndarray, f: np.ndarray, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit-frame mesh -> world frame (faces flipped if the similarity reflects)."""
     A = np.asarray(world_from_unit, np.float64)
@@ -138,9 +148,7 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     culled = unseen = 0
     cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]   # unit frame
     if (params.cull_masks == "on" or (params.cull_masks == "auto" and background != "nerf")) and masks is not None and len(f):
-        mk = silhouettes(masks)
-        votes = max(1, int(round(params.cull_share * sum(c[0] in mk for c in cu))))
-        v, f, culled = cull_by_masks(v, f, cu, mk, params.cull_dilate, votes)
+        v, f, culled, votes = mask_cull(v, f, cu, masks, params)
         log(f"mesh: dropped {culled} faces outside the masks of >= {votes} views")
     if (params.cull_unseen == "on" or (params.cull_unseen == "auto" and background == "nerf")) and len(f):
         t = time.perf_counter()
