@@ -109,6 +109,8 @@ class Params:
     """TSDF voxels per axis over the unit cube [-1, 1]^3 (Open3D UniformTSDFVolume)."""
     tsdf_trunc_voxels: float = 4.0
     """TSDF truncation in voxels."""
+    tsdf_behind_voxels: float = 0.0
+    """How far behind its depth (voxels) a view still speaks for a voxel of the warm-start TSDF (0 = the truncation, Open3D's symmetric band); less keeps a part thinner than the band from fattening on its far side."""
     tsdf_conf_min: float = 0.5
     """Depth pixels below this confidence are not fused."""
     warm_inv_s: float = 200.0

@@ -30,7 +30,7 @@ from .params import Params
 from .background import render_background, start_distance
 from .rays import RayData, near_far_sphere, rays_for
 from .render import RADIUS, OccupancyGrid, render_rays, surface_points
-from .warmstart import TSDFVolume, warm_loss, warm_targets
+from .warmstart import TSDFVolume, hinge_depth, warm_loss, warm_targets
 
 OCC_RES = 128                    # occupancy grid cells per axis
 OCC_EVERY = 100                  # steps between occupancy refreshes
@@ -124,7 +124,8 @@ def warm_step(net: SDFNetwork, vol: TSDFVolume, data: RayData, p: Params, gen: t
         fused = net.fused_planes()
         fe = net.sdf_only(fused, xe).float()            # separate calls: only these get a second-order graph
         f = torch.cat([fe, net.sdf_only(fused, x[2 * ne:]).float()])
-    terms = {"tsdf": warm_loss(f, target, fused_target, vol.trunc)}
+    terms = {"tsdf": warm_loss(f, target, fused_target, vol.trunc, hinge_depth(vol, x.cpu()).to(dev)
+                               if vol.floor is not None else None)}
     if net.background is not None and data.out_pool.numel():
         idx = data.out_pool[torch.randint(0, data.out_pool.numel(), (p.rays,), generator=gen)]
         o, d, _ = (a.to(dev) for a in rays_for(data, idx))

@@ -41,6 +41,7 @@ class TSDFVolume:
     trunc: float                  # unit-frame truncation distance
     views: int                    # views fused
     observed_share: float         # share of voxels with weight > 0
+    floor: torch.Tensor | None = None   # [R, R, R] where a voxel is only known to be inside: how deep at least
 
 
 Fusion = Literal["surface", "carve", "reach"]
@@ -95,10 +96,53 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
         _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "carve")
         unseen = torch.where(carved > 0, 1.0, -1.0)
     values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
-    band_zyx = torch.nonzero(observed & (tsdf.abs() < 1.0))
-    core_zyx = torch.nonzero(observed & (tsdf.abs() < 1.5 / p.tsdf_trunc_voxels))
+    floor = None
+    if 0 < p.tsdf_behind_voxels < p.tsdf_trunc_voxels:
+        values, observed, floor = _refuse_behind(data, values, observed, voxel, trunc,
+                                                 p.tsdf_behind_voxels * voxel, p.tsdf_conf_min)
+    band_zyx = torch.nonzero(observed & (values.abs() < 1.0))
+    core_zyx = torch.nonzero(observed & (values.abs() < 1.5 / p.tsdf_trunc_voxels))
     return TSDFVolume(values=values, observed=observed.float(), band=band_zyx.flip(1), core=core_zyx.flip(1),
-                      voxel=voxel, trunc=trunc, views=used, observed_share=float(observed.float().mean()))
+                      voxel=voxel, trunc=trunc, views=used, observed_share=float(observed.float().mean()),
+                      floor=floor)
+
+
+def _refuse_behind(data: RayData, values: torch.Tensor, observed: torch.Tensor, voxel: float, trunc: float,
+                   behind: float, conf_min: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The observed band voxels fused again, each view speaking only up to ``behind`` (unit frame) behind
+    its depth instead of the whole truncation: past the far side of a part thinner than the band, the
+    view that sees the near side no longer says "inside" against the views that see that voxel free.
+    A voxel every view sees deeper than ``behind`` is only known to be inside: it leaves the fused band
+    and its floor says how deep it is at least. -> (values, observed, floor [R, R, R] unit frame)."""
+    res = values.shape[0]
+    zyx = torch.nonzero(observed & (values.abs() < 1.0))                 # [M, 3] band voxels
+    x = (zyx.flip(1).double() + 0.5) * voxel - 1.0                       # [M, 3] centres, unit frame
+    total = torch.zeros(x.shape[0], dtype=torch.float64)
+    count = torch.zeros(x.shape[0], dtype=torch.float64)
+    for v in data.train_views:
+        z = _fusion_depth(data, v, conf_min, "surface")
+        if z is None:
+            continue
+        h, w = z.shape
+        pc = x @ data.cam[v, :3, :3].double().T + data.cam[v, :3, 3].double()   # [M, 3] camera frame
+        uvw = pc @ data.K[v].double().T
+        zc = pc[:, 2]
+        u, vv = (uvw[:, 0] / zc).floor().long(), (uvw[:, 1] / zc).floor().long()   # pixel centres at +0.5
+        inside = (zc > 0) & (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
+        zp = torch.zeros_like(zc)
+        zp[inside] = torch.from_numpy(z).double()[vv[inside], u[inside]]
+        sdf = zp - zc                                                    # along the view's z, as Open3D
+        speak = inside & (zp > 0) & (sdf >= -behind)
+        total += torch.where(speak, (sdf / trunc).clamp(max=1.0), 0.0)
+        count += speak.double()
+    idx = tuple(zyx.T)
+    floor = torch.zeros_like(values)
+    values, observed = values.clone(), observed.clone()
+    seen = count > 0
+    values[idx] = torch.where(seen, total / count.clamp(min=1), -1.0).float()
+    observed[idx] = seen
+    floor[idx] = torch.where(seen, 0.0, behind).float()
+    return values, observed, floor
 
 
 def _fusion_depth(data: RayData, v: int, conf_min: float, mode: Fusion) -> np.ndarray | None:
@@ -150,10 +194,20 @@ def warm_targets(vol: TSDFVolume, n: int, gen: torch.Generator, band_share: floa
     return x, sample_volume(vol, x) * vol.trunc, sample_volume(vol, x, "observed") > 0.999
 
 
-def warm_loss(f: torch.Tensor, target: torch.Tensor, fused: torch.Tensor, trunc: float) -> torch.Tensor:
+def hinge_depth(vol: TSDFVolume, x: torch.Tensor) -> torch.Tensor | float:
+    """How far from zero the hinge holds f at points x [N, 3] off the fused band: the truncation, or where
+    a voxel is only known to be inside (``floor``), that depth -> [N] or the truncation itself."""
+    if vol.floor is None:
+        return vol.trunc
+    near = sample_volume(vol, x, "floor")
+    return torch.where(near > 0, near, vol.trunc)
+
+
+def warm_loss(f: torch.Tensor, target: torch.Tensor, fused: torch.Tensor, trunc: float,
+              hinge: torch.Tensor | float | None = None) -> torch.Tensor:
     """L1 to the fused distance inside the band, a one-sided hinge elsewhere (beyond the truncation, or
-    next to unobserved voxels: f >= trunc outside, f <= -trunc inside). f, target [N] unit-frame
-    distances; fused [N] bool."""
+    next to unobserved voxels: f >= hinge outside, f <= -hinge inside; hinge = trunc unless given).
+    f, target, hinge [N] unit-frame distances; fused [N] bool."""
     band = fused & (target.abs() < trunc * 0.999)
-    err = torch.where(band, (f - target).abs(), F.relu(trunc - f * torch.sign(target)))
+    err = torch.where(band, (f - target).abs(), F.relu((trunc if hinge is None else hinge) - f * torch.sign(target)))
     return err.mean()

@@ -468,6 +468,59 @@ def test_tsdf_warm_start_targets_on_an_exact_sphere(tmp_path):
     assert float(vals[0]) == -1.0 and float(vals[1]) == 1.0 and float(vals[2]) == 1.0
 
 
+def _slab_rays(half: float = 0.03, res: int = 48, views: int = 12):
+    """A thin slab |x| <= half, |y|, |z| <= 0.5 (unit frame) seen by ``views`` cameras: RayData with exact
+    z-depth and masks."""
+    K = torch.tensor([[res * 1.2, 0, res / 2], [0, res * 1.2, res / 2], [0, 0, 1.0]])
+    lo, hi = np.array([-half, -0.5, -0.5]), np.array([half, 0.5, 0.5])
+    cams, depth, mask = [], [], []
+    u, v = np.meshgrid(np.arange(res) + 0.5, np.arange(res) + 0.5)
+    dc = np.stack([(u - res / 2) / (res * 1.2), (v - res / 2) / (res * 1.2), np.ones_like(u)], -1).reshape(-1, 3)
+    dcn = dc / np.linalg.norm(dc, axis=-1, keepdims=True)
+    for i in range(views):
+        az, el = 2 * math.pi * (i + 0.25) / views, 0.35 * math.sin(2 * math.pi * i / views * 3)
+        c = 2.4 * np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+        M = look_at(c, np.zeros(3))
+        d = dcn @ M[:3, :3]
+        o = -M[:3, :3].T @ M[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - o) / d, (hi - o) / d
+        tn, tf = np.minimum(t1, t2).max(-1), np.maximum(t1, t2).min(-1)
+        hit = (tf >= tn) & (tf > 0)
+        depth.append(np.where(hit, tn * dcn[:, 2], 0.0))
+        mask.append(hit.astype(np.float32))
+        cams.append(M)
+    P = res * res
+    from stages.sdf.rays import RayData
+    return RayData(ids=[f"v{i}" for i in range(views)], sizes=[(res, res)] * views,
+                   offsets=[i * P for i in range(views + 1)], K=K.expand(views, 3, 3).clone(),
+                   cam=torch.tensor(np.stack(cams), dtype=torch.float32),
+                   view=torch.arange(views).repeat_interleave(P), uv=torch.zeros(views * P, 2),
+                   rgb=torch.zeros(views * P, 3), mask=torch.tensor(np.concatenate(mask)),
+                   depth=torch.tensor(np.concatenate(depth), dtype=torch.float32),
+                   conf=torch.ones(views * P), train_views=list(range(views)), heldout_views=[])
+
+
+
+def test_tsdf_behind_band_keeps_a_thin_slab_thin():
+    """A slab 2 voxels thick, exact depth from 12 views around it: the symmetric 4-voxel band fuses the
+    near side's "inside" over the far side's free space and fattens it by more than a voxel; a view
+    that speaks only 2 voxels behind its depth keeps it within half a voxel of its thickness."""
+    from stages.sdf.warmstart import fuse_tsdf, hinge_depth, sample_volume, warm_targets
+    data, xs = _slab_rays(), torch.linspace(-0.3, 0.3, 601)
+    extent = {}
+    for behind in (0.0, 2.0):
+        vol = fuse_tsdf(data, Params(tsdf_voxels=64, tsdf_behind_voxels=behind))
+        pts = torch.stack([xs, torch.full_like(xs, 0.2), torch.full_like(xs, 0.1)], -1)
+        inside = xs[sample_volume(vol, pts) < 0]
+        extent[behind] = float(inside.max() - inside.min())
+    assert extent[0.0] > 0.06 + vol.voxel and abs(extent[2.0] - 0.06) < 0.5 * vol.voxel, extent
+    # deep voxels every view sees past the behind band are only known to be inside: a hinge at that depth
+    x, t, fused = warm_targets(vol, 4000, torch.Generator().manual_seed(0))
+    h = hinge_depth(vol, x)
+    assert vol.floor is not None and float(h.max()) == pytest.approx(vol.trunc) and float(h.min()) < vol.trunc
+
+
 def test_tsdf_unseen_voxels_are_free_unless_behind_a_seen_surface_with_a_background_model(tmp_path):
     """No outlining masks, one view: what lies behind the sphere in that view is solid; what no
     confident depth ray reaches (beside the sphere, in sky pixels) is solid for the constant
