@@ -95,9 +95,9 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     copied = []
     if not cfg_over:                                       # a changed scene config reruns everything
         copied = [s for s in unaffected_stages(sr, params or {}) if adopt_stage(base_sr, sr, s)]
-    states = {r["stage"]: r["state"] for r in sr.states()}
+    states = {r.stage: r.state for r in sr.states()}
     ok = all(states.get(s) == "done" for s in copied)
-    base_states = {r["stage"]: r["state"] for r in base_sr.states()} if copied else {}
+    base_states = {r.stage: r.state for r in base_sr.states()} if copied else {}
     base_stale = [s for s in copied if base_states.get(s) != "done"]
     same = all(states.get(s) == base_states.get(s) for s in copied)
     keys_match = True                    # the variant computes the base's cache key for every copied stage
@@ -130,7 +130,7 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
     sr.runs.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     if until:      # only upstream wanted: when it is all done, no lock is needed (another run may hold it)
-        st = {r["stage"]: r["state"] for r in sr.states()}
+        st = {r.stage: r.state for r in sr.states()}
         if all(st.get(s) in ("done", "not_implemented") for s in stages):
             return {"states": {s: "cached" for s in stages}, "wall_s": round(time.monotonic() - t0, 2), "failed": {}}
     lock = SceneLock(sr.runs / ".lock", name)

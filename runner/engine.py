@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from .errors import SpecError
 from .execute import Executor, RunsFolder, StageResult
@@ -26,9 +26,6 @@ class StatusRow:
     duration_s: float | None = None
     finished: str | None = None
     peak_mem_mb: float | None = None
-
-    def __getitem__(self, name: str) -> Any:   # rows read by key (bench/run.py) keep working
-        return getattr(self, name)
 
 
 class SceneRun:

@@ -69,7 +69,7 @@ def test_adopt_stage_is_seen_as_cached(tmp_path):
     assert adopt_stage(src, dst, "a") and adopt_stage(src, dst, "b")
     mt = os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns
     assert mt == os.stat(src.stage_dir("a") / "out" / "x.txt").st_mtime_ns
-    states = {r["stage"]: r["state"] for r in dst.states()}
+    states = {r.stage: r.state for r in dst.states()}
     assert states == {"a": "done", "b": "done", "c": "missing"}
     assert adopt_stage(src, dst, "a") and os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
     (tmp_path / "scenes" / "s3" / "images").mkdir(parents=True)

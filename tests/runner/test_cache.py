@@ -13,7 +13,7 @@ def test_first_run_then_nothing_reruns(tmp_path):
     assert (tmp_path / "runs/s1/c/out/x.txt").read_text() == "ABC"
     states, _ = run_all(tmp_path)
     assert states == {"a": "cached", "b": "cached", "c": "cached"}
-    rows = {r["stage"]: r["state"] for r in scene_run(tmp_path).states()}
+    rows = {r.stage: r.state for r in scene_run(tmp_path).states()}
     assert rows == {"a": "done", "b": "done", "c": "done"}
 
 
@@ -21,9 +21,9 @@ def test_param_change_reruns_stage_and_downstream(tmp_path):
     make_repo(tmp_path)
     run_all(tmp_path)
     (tmp_path / "scenes/s1/scene.yaml").write_text("params:\n  b: {value: Z}\n")
-    rows = {r["stage"]: r for r in scene_run(tmp_path).states()}
-    assert rows["a"]["state"] == "done" and rows["b"]["state"] == "stale"
-    assert 'param value: "B" -> "Z"' in rows["b"]["reason"]
+    rows = {r.stage: r for r in scene_run(tmp_path).states()}
+    assert rows["a"].state == "done" and rows["b"].state == "stale"
+    assert 'param value: "B" -> "Z"' in rows["b"].reason
     states, _ = run_all(tmp_path)
     assert states == {"a": "cached", "b": "ran", "c": "ran"}
     assert (tmp_path / "runs/s1/c/out/x.txt").read_text() == "AZC"
@@ -45,8 +45,8 @@ def test_code_change_reruns_that_stage(tmp_path):
     src = repo / "fake/b.py"
     src.write_text(src.read_text() + "\n# a comment changes the code digest\n")
     sr = scene_run(tmp_path)
-    rows = {r["stage"]: r for r in sr.states()}
-    assert rows["b"]["state"] == "stale" and "code changed: fake/b.py" in rows["b"]["reason"]
+    rows = {r.stage: r for r in sr.states()}
+    assert rows["b"].state == "stale" and "code changed: fake/b.py" in rows["b"].reason
     states, _ = run_all(tmp_path)
     # b's output bytes are identical, so c stays cached
     assert states == {"a": "cached", "b": "ran", "c": "cached"}
@@ -72,8 +72,8 @@ def test_tampered_output_is_detected_and_rebuilt(tmp_path):
     make_repo(tmp_path)
     run_all(tmp_path)
     (tmp_path / "runs/s1/b/out/x.txt").write_text("tampered")
-    rows = {r["stage"]: r for r in scene_run(tmp_path).states()}
-    assert rows["b"]["state"] == "stale" and "modified" in rows["b"]["reason"]
+    rows = {r.stage: r for r in scene_run(tmp_path).states()}
+    assert rows["b"].state == "stale" and "modified" in rows["b"].reason
     states, _ = run_all(tmp_path)
     assert states["b"] == "ran"
     assert (tmp_path / "runs/s1/c/out/x.txt").read_text() == "ABC"
@@ -95,5 +95,5 @@ def test_file_named_by_a_param_is_part_of_the_key(tmp_path):
     (repo / "fake/model.onnx").write_bytes(b"weights v1")
     run_all(tmp_path)
     (repo / "fake/model.onnx").write_bytes(b"weights v2")
-    rows = {r["stage"]: r for r in scene_run(tmp_path).states()}
-    assert rows["b"]["state"] == "stale" and "param:value" in rows["b"]["reason"]
+    rows = {r.stage: r for r in scene_run(tmp_path).states()}
+    assert rows["b"].state == "stale" and "param:value" in rows["b"].reason

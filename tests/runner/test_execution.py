@@ -27,7 +27,7 @@ def test_failing_stage_one_line_log_kept_upstream_cached(tmp_path):
     assert "Traceback" in log and "fake failure requested" in log
     assert not (tmp_path / "runs/s1/c").exists(), "downstream must not run"
     assert not (tmp_path / "runs/s1/b/_stage.json").exists(), "nothing half-written published"
-    rows = {x["stage"]: x["state"] for x in scene_run(tmp_path).states()}
+    rows = {x.stage: x.state for x in scene_run(tmp_path).states()}
     assert rows == {"a": "done", "b": "failed", "c": "missing"}
     (tmp_path / "scenes/s1/scene.yaml").write_text("")
     states, _ = run_all(tmp_path)
@@ -117,8 +117,8 @@ def run(ctx, params):
 ''')
     r = cli(tmp_path, "run", "s1")
     assert r.returncode == 1 and "wrote outside its output folders: runs/s1/a/out/x.txt" in r.stderr
-    rows = {x["stage"]: x for x in scene_run(tmp_path).states()}
-    assert rows["a"]["state"] == "stale" and "modified" in rows["a"]["reason"]
+    rows = {x.stage: x for x in scene_run(tmp_path).states()}
+    assert rows["a"].state == "stale" and "modified" in rows["a"].reason
 
 
 def test_custom_stages_by_module_file_and_command(tmp_path):
@@ -215,4 +215,4 @@ def test_status_rows_are_typed_and_read_by_key(tmp_path):
     make_repo(tmp_path)
     run_all(tmp_path)
     row = scene_run(tmp_path).states()[0]
-    assert (row.stage, row.state) == ("a", "done") and row["state"] == "done" and asdict(row)["key"] == row.key
+    assert (row.stage, row.state) == ("a", "done") and asdict(row)["key"] == row.key
