@@ -214,6 +214,11 @@ class SDFNetwork(nn.Module):
         """NeuS sharpness s = exp(10 * variance), clamped to [1, 1e4]."""
         return torch.exp(self.variance * 10.0).clamp(1.0, 1e4)
 
+    def geometry_parameters(self) -> list[nn.Parameter]:
+        """Everything but the colour head and the background: the SDF, its planes and U-Net, and s."""
+        colour = {id(t) for m in (self.color, self.background) if m is not None for t in m.parameters()}
+        return [t for t in self.parameters() if id(t) not in colour and t is not self.bg_color]
+
     def param_groups(self, p: Params) -> list[dict]:
         """Adam groups: MLPs/U-Net/s at lr_mlp, the triplane at lr_planes, the fine levels at lr_fine."""
         coarse = [self.planes] if self.planes is not None else []

@@ -35,6 +35,8 @@ class Params:
     """Final lr as a share of the base lr (cosine decay)."""
     anneal_frac: float = 0.1
     """Share of the budget over which NeuS cos annealing goes 0 -> 1 (0 after a warm start: no annealing)."""
+    color_warmup: int = 0
+    """Rendering steps, after a warm start, in which only the colour head (and background) learn while the warm start's surface and s are held, so untrained colours do not blur s (part of ``iterations``)."""
     coarse_to_fine_frac: float = 0.5
     """Share of the geometric warm start (or of the budget, without one) over which the fine levels open one by one."""
     # -- loss weights (Eq. 9) -----------------------------------------------------------------------

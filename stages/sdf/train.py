@@ -236,6 +236,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
     it = progress(steps, "fit") if progress else steps
     patch = L.PatchViews.build(data) if p.w_patch > 0 else None
     c2f_span = int(p.coarse_to_fine_frac * (warm if warm else p.iterations))
+    held = net.geometry_parameters() if warm and p.color_warmup else []
     bf16 = p.bf16 and fast_bf16(dev)
     if p.bf16 and not bf16:
         log(f"sdf: bf16 asked for, but {dev} has no native bfloat16: the fit runs in fp32")
@@ -258,6 +259,9 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
         loss = weighted(terms, p)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if warm and warm <= step < warm + p.color_warmup:   # colours catch up on the warm start's surface
+            for t in held:
+                t.grad = None                               # Adam leaves a parameter without a gradient as it is
         opt.step()
         st.step = step + 1
         if step % 10 == 0 or st.step == total:

@@ -216,6 +216,23 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
         assert float(exported(x)) < 0  # the origin is inside
 
 
+def test_color_warmup_holds_the_warm_start_surface_and_s_while_the_colours_learn(tmp_path):
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
+    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
+                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=lambda s: None)
+    p = Params(**{**QUICK, "color_warmup": 3})
+    fit_sdf(out_model=tmp_path / "w", out_figures=tmp_path / "wf", params=p, stop_after=p.warm_steps, **args)
+    fit_sdf(out_model=tmp_path / "c", out_figures=tmp_path / "cf", params=p, stop_after=p.warm_steps + 3, **args)
+    fit_sdf(out_model=tmp_path / "r", out_figures=tmp_path / "rf", params=p, stop_after=p.warm_steps + 4, **args)
+    w, c, r = (torch.load(tmp_path / n / "model.pt", weights_only=False)["state_dict"] for n in "wcr")
+    colour = [k for k in w if k.startswith(("color.", "bg_color"))]
+    geometry = [k for k in w if k not in colour and k != "variance" and w[k].is_floating_point()]
+    assert colour and geometry and "planes" in geometry
+    assert all(torch.equal(w[k], c[k]) for k in geometry)                # the surface is held ...
+    assert float(c["variance"]) == pytest.approx(math.log(p.warm_inv_s) / 10.0)   # ... and s at its start
+    assert any(not torch.equal(w[k], c[k]) for k in colour)              # while the colours learn
+    assert any(not torch.equal(c[k], r[k]) for k in geometry)            # then the geometry moves again
+
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
     import importlib
     T = importlib.import_module("stages.sdf.train")   # the package re-exports the function train
