@@ -248,7 +248,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             g["lr"] = g["base_lr"] * lr_factor(phase_step, phase_total, p.warmup_frac, p.lr_min_frac)
         if step == warm and warm:
             with torch.no_grad():
-                net.variance.fill_(math.log(p.warm_inv_s) / 10.0)
+                net.variance.fill_(math.log(max(p.warm_inv_s - p.s_floor, 1.0)) / 10.0)
         if step >= warm and (step - warm) % OCC_EVERY == 0:
             refresh_occupancy(net, occ, dev, gen)
         if step < warm:

@@ -233,6 +233,15 @@ def test_color_warmup_holds_the_warm_start_surface_and_s_while_the_colours_learn
     assert any(not torch.equal(w[k], c[k]) for k in colour)              # while the colours learn
     assert any(not torch.equal(c[k], r[k]) for k in geometry)            # then the geometry moves again
 
+def test_s_floor_keeps_s_above_it_with_a_gradient_that_lets_it_rise_again():
+    net = SDFNetwork(Params(**{**QUICK, "s_floor": 200.0}), wavelet_channels=0)
+    with torch.no_grad():
+        net.variance.fill_(-0.5)                     # the learned part near 0 (e^-5): s at the floor
+    s = net.inv_s()
+    s.backward()
+    assert 200.0 < float(s) < 200.01 and float(net.variance.grad) > 0
+    assert float(SDFNetwork(Params(**QUICK), wavelet_channels=0).inv_s()) == pytest.approx(math.exp(3.0))
+
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
     import importlib
     T = importlib.import_module("stages.sdf.train")   # the package re-exports the function train
