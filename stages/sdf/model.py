@@ -211,9 +211,8 @@ class SDFNetwork(nn.Module):
         return self.sdf_and_feature(fused, x)[:, 0]
 
     def inv_s(self) -> torch.Tensor:
-        """NeuS sharpness s = s_floor + exp(10 * variance), clamped to [1, 1e4] (the floor is added, not
-        clamped to, so s keeps its gradient and can rise again from the floor)."""
-        return (self.params.s_floor + torch.exp(self.variance * 10.0)).clamp(1.0, 1e4)
+        """NeuS sharpness s = exp(10 * variance), clamped to [1, 1e4]."""
+        return torch.exp(self.variance * 10.0).clamp(1.0, 1e4)
 
     def geometry_parameters(self) -> list[nn.Parameter]:
         """Everything but the colour head and the background: the SDF, its planes and U-Net, and s."""

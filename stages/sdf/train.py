@@ -248,7 +248,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             g["lr"] = g["base_lr"] * lr_factor(phase_step, phase_total, p.warmup_frac, p.lr_min_frac)
         if step == warm and warm:
             with torch.no_grad():
-                net.variance.fill_(math.log(max(p.warm_inv_s - p.s_floor, 1.0)) / 10.0)
+                net.variance.fill_(math.log(max(p.warm_inv_s, p.s_floor)) / 10.0)
         if step >= warm and (step - warm) % OCC_EVERY == 0:
             refresh_occupancy(net, occ, dev, gen)
         if step < warm:
@@ -263,6 +263,9 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             for t in held:
                 t.grad = None                               # Adam leaves a parameter without a gradient as it is
         opt.step()
+        if p.s_floor > 0 and step >= warm:                  # projected back onto s >= s_floor
+            with torch.no_grad():
+                net.variance.clamp_(min=math.log(p.s_floor) / 10.0)
         st.step = step + 1
         if step % 10 == 0 or st.step == total:
             st.curve.append({"step": st.step, "phase": "warm" if step < warm else "render", "loss": float(loss.detach()),

@@ -2,6 +2,7 @@
 with resume-after-kill determinism, on an analytic textured sphere rendered here (no ingest needed)."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -233,14 +234,17 @@ def test_color_warmup_holds_the_warm_start_surface_and_s_while_the_colours_learn
     assert any(not torch.equal(w[k], c[k]) for k in colour)              # while the colours learn
     assert any(not torch.equal(c[k], r[k]) for k in geometry)            # then the geometry moves again
 
-def test_s_floor_keeps_s_above_it_with_a_gradient_that_lets_it_rise_again():
-    net = SDFNetwork(Params(**{**QUICK, "s_floor": 200.0}), wavelet_channels=0)
-    with torch.no_grad():
-        net.variance.fill_(-0.5)                     # the learned part near 0 (e^-5): s at the floor
-    s = net.inv_s()
-    s.backward()
-    assert 200.0 < float(s) < 200.01 and float(net.variance.grad) > 0
-    assert float(SDFNetwork(Params(**QUICK), wavelet_channels=0).inv_s()) == pytest.approx(math.exp(3.0))
+def test_s_floor_holds_s_at_or_above_it_through_the_rendering_phase(tmp_path):
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
+    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
+                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=lambda s: None)
+    s_end = {}
+    for floor in (0.0, 400.0):
+        p = Params(**{**QUICK, "s_floor": floor, "warm_inv_s": 300.0, "lr_mlp": 0.05})
+        st = fit_sdf(out_model=tmp_path / f"m{floor}", out_figures=tmp_path / f"f{floor}", params=p, **args)
+        s_end[floor] = [c["s"] for c in json.loads((tmp_path / f"m{floor}" / "curve.json").read_text())
+                        if c["phase"] == "render"]
+    assert min(s_end[400.0]) >= 400.0 - 1e-3 and min(s_end[0.0]) < 400.0, s_end
 
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
     import importlib
