@@ -118,7 +118,7 @@ class Params:
     warm_inv_s: float = 200.0
     """NeuS sharpness s when volume rendering starts after a warm start (the surface is already there)."""
     s_floor: float = 0.0
-    """Lowest NeuS sharpness s in the rendering phase (0 = none): after each step a learned s below it is set back to it, so a fit that the rendering losses would blur (s falling from warm_inv_s to 40-90 on thin parts) stays sharp, and s still rises above it freely."""
+    """Lowest NeuS sharpness s in the rendering phase (0 = none): after each step a learned s below it is set back to it, so the rendering losses cannot blur the warm start's surface, while s still rises above it freely."""
     # -- Table 3 ablation switches ------------------------------------------------------------------
     no_triplane: bool = False
     """Ablation: MLP on PE(x) only (no planes of any level, hence no wavelet planes)."""
