@@ -124,8 +124,7 @@ def warm_step(net: SDFNetwork, vol: TSDFVolume, data: RayData, p: Params, gen: t
         fused = net.fused_planes()
         fe = net.sdf_only(fused, xe).float()            # separate calls: only these get a second-order graph
         f = torch.cat([fe, net.sdf_only(fused, x[2 * ne:]).float()])
-    terms = {"tsdf": warm_loss(f, target, fused_target, vol.trunc, hinge_depth(vol, x.cpu()).to(dev)
-                               if vol.floor is not None else None)}
+    terms = {"tsdf": warm_loss(f, target, fused_target, vol.trunc, hinge_depth(vol, x))}
     if net.background is not None and data.out_pool.numel():
         idx = data.out_pool[torch.randint(0, data.out_pool.numel(), (p.rays,), generator=gen)]
         o, d, _ = (a.to(dev) for a in rays_for(data, idx))

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from stages.common.cameras import project
 from .params import Params
 from .rays import RayData, view_pixels
 
@@ -114,27 +115,23 @@ def _refuse_behind(data: RayData, values: torch.Tensor, observed: torch.Tensor, 
     view that sees the near side no longer says "inside" against the views that see that voxel free.
     A voxel every view sees deeper than ``behind`` is only known to be inside: it leaves the fused band
     and its floor says how deep it is at least. -> (values, observed, floor [R, R, R] unit frame)."""
-    res = values.shape[0]
     zyx = torch.nonzero(observed & (values.abs() < 1.0))                 # [M, 3] band voxels
-    x = (zyx.flip(1).double() + 0.5) * voxel - 1.0                       # [M, 3] centres, unit frame
-    total = torch.zeros(x.shape[0], dtype=torch.float64)
-    count = torch.zeros(x.shape[0], dtype=torch.float64)
+    x = (zyx.flip(1).double().numpy() + 0.5) * voxel - 1.0               # [M, 3] centres, unit frame
+    total, count = np.zeros(len(x)), np.zeros(len(x))
     for v in data.train_views:
         z = _fusion_depth(data, v, conf_min, "surface")
         if z is None:
             continue
-        h, w = z.shape
-        pc = x @ data.cam[v, :3, :3].double().T + data.cam[v, :3, 3].double()   # [M, 3] camera frame
-        uvw = pc @ data.K[v].double().T
-        zc = pc[:, 2]
-        u, vv = (uvw[:, 0] / zc).floor().long(), (uvw[:, 1] / zc).floor().long()   # pixel centres at +0.5
-        inside = (zc > 0) & (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
-        zp = torch.zeros_like(zc)
-        zp[inside] = torch.from_numpy(z).double()[vv[inside], u[inside]]
+        uv, zc = project(x, data.K[v].double().numpy(), data.cam[v].double().numpy())
+        u, w = np.floor(uv).astype(np.int64).T, z.shape                  # pixel centres at +0.5
+        inside = (zc > 0) & (u[0] >= 0) & (u[0] < w[1]) & (u[1] >= 0) & (u[1] < w[0])
+        zp = np.zeros_like(zc)
+        zp[inside] = z[u[1][inside], u[0][inside]]
         sdf = zp - zc                                                    # along the view's z, as Open3D
         speak = inside & (zp > 0) & (sdf >= -behind)
-        total += torch.where(speak, (sdf / trunc).clamp(max=1.0), 0.0)
-        count += speak.double()
+        total += np.where(speak, np.minimum(sdf / trunc, 1.0), 0.0)
+        count += speak
+    total, count = torch.from_numpy(total), torch.from_numpy(count)
     idx = tuple(zyx.T)
     floor = torch.zeros_like(values)
     values, observed = values.clone(), observed.clone()
@@ -194,13 +191,14 @@ def warm_targets(vol: TSDFVolume, n: int, gen: torch.Generator, band_share: floa
     return x, sample_volume(vol, x) * vol.trunc, sample_volume(vol, x, "observed") > 0.999
 
 
-def hinge_depth(vol: TSDFVolume, x: torch.Tensor) -> torch.Tensor | float:
+def hinge_depth(vol: TSDFVolume, x: torch.Tensor) -> torch.Tensor | None:
     """How far from zero the hinge holds f at points x [N, 3] off the fused band: the truncation, or where
-    a voxel is only known to be inside (``floor``), that depth -> [N] or the truncation itself."""
+    a voxel is only known to be inside (``floor``), that depth -> [N] on x's device; None without a floor
+    (the truncation everywhere)."""
     if vol.floor is None:
-        return vol.trunc
-    near = sample_volume(vol, x, "floor")
-    return torch.where(near > 0, near, vol.trunc)
+        return None
+    near = sample_volume(vol, x.cpu(), "floor")
+    return torch.where(near > 0, near, vol.trunc).to(x.device)
 
 
 def warm_loss(f: torch.Tensor, target: torch.Tensor, fused: torch.Tensor, trunc: float,

@@ -548,7 +548,7 @@ def test_tsdf_behind_band_keeps_a_thin_slab_thin():
     # deep voxels every view sees past the behind band are only known to be inside: a hinge at that depth
     x, t, fused = warm_targets(vol, 4000, torch.Generator().manual_seed(0))
     h = hinge_depth(vol, x)
-    assert vol.floor is not None and float(h.max()) == pytest.approx(vol.trunc) and float(h.min()) < vol.trunc
+    assert h is not None and float(h.max()) == pytest.approx(vol.trunc) and float(h.min()) < vol.trunc
 
 
 def test_tsdf_unseen_voxels_are_free_unless_behind_a_seen_surface_with_a_background_model(tmp_path):
