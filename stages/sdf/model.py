@@ -220,16 +220,20 @@ class SDFNetwork(nn.Module):
         return [t for t in self.parameters() if id(t) not in colour and t is not self.bg_color]
 
     def param_groups(self, p: Params) -> list[dict]:
-        """Adam groups: MLPs/U-Net/s at lr_mlp, the triplane at lr_planes, the fine levels at lr_fine."""
+        """Adam groups: the SDF MLP/U-Net/s at lr_mlp, the triplane at lr_planes, the fine levels at
+        lr_fine (these three are ``geometry``), the colour head and background at lr_mlp."""
         coarse = [self.planes] if self.planes is not None else []
         fine = list(self.fine.parameters())
+        geo = {id(t) for t in self.geometry_parameters()}
         ids = {id(t) for t in coarse + fine}
-        other = [t for t in self.parameters() if id(t) not in ids]
-        groups = [{"params": other, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "mlp"}]
+        other = [t for t in self.parameters() if id(t) not in ids and id(t) in geo]
+        colour = [t for t in self.parameters() if id(t) not in geo]
+        groups = [{"params": other, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "mlp", "geometry": True},
+                  {"params": colour, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "color", "geometry": False}]
         if coarse:
-            groups.append({"params": coarse, "lr": p.lr_planes, "base_lr": p.lr_planes, "name": "planes"})
+            groups.append({"params": coarse, "lr": p.lr_planes, "base_lr": p.lr_planes, "name": "planes", "geometry": True})
         if fine:
-            groups.append({"params": fine, "lr": p.lr_fine, "base_lr": p.lr_fine, "name": "fine"})
+            groups.append({"params": fine, "lr": p.lr_fine, "base_lr": p.lr_fine, "name": "fine", "geometry": True})
         return groups
 
 

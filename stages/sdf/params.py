@@ -35,6 +35,10 @@ class Params:
     """Final lr as a share of the base lr (cosine decay)."""
     anneal_frac: float = 0.1
     """Share of the budget over which NeuS cos annealing goes 0 -> 1 (0 after a warm start: no annealing)."""
+    render_geometry_lr: float = 1.0
+    """Scale of the geometry's lr (SDF MLP, planes, U-Net, s) in the rendering steps after a warm start: below 1 the rendering losses refine the warm start's surface instead of re-shaping it (the colours keep the full lr)."""
+    render_geometry_ramp: int = 0
+    """Rendering steps after a warm start over which the geometry's lr ramps linearly up from 0 while the colours learn at the full lr (0 = no ramp): an untrained colour head cannot shock the warm start's surface and s."""
     color_warmup: int = 0
     """Rendering steps, after a warm start, in which only the colour head (and background) learn while the warm start's surface and s are held, so untrained colours do not blur s (part of ``iterations``)."""
     coarse_to_fine_frac: float = 0.5
@@ -113,6 +117,12 @@ class Params:
     """TSDF truncation in voxels."""
     tsdf_behind_voxels: float = 0.0
     """How far behind its depth (voxels) a view still speaks for a voxel of the warm-start TSDF (0 = the truncation, Open3D's symmetric band); less keeps a part thinner than the band from fattening on its far side."""
+    tsdf_hull_views: int = 0
+    """Visual-hull carving of the fused band (0 = off): an observed voxel that at least this many training views see on a background pixel of their mask (eroded by tsdf_hull_erode_px) becomes free (+1), so a part the plane sweep fattened keeps its silhouette's width (only with masks that outline the object)."""
+    tsdf_hull_erode_px: int = 1
+    """Pixels by which the masks' background shrinks before it carves (a mask's rim pixel does not carve)."""
+    tsdf_open_free: int = 0
+    """With masks that outline the object: an unobserved, uncarved voxel from which at least this many of the six axis directions reach free space (a carved or fused-free voxel, or the volume's edge) before the inside of a fused surface is free, not solid (0 = off: all such voxels are solid). What lies under an unseen bottom, or inside a lattice whose depth was not confident, opens; a solid body's interior, open at most through its unseen bottom, stays solid."""
     tsdf_conf_min: float = 0.5
     """Depth pixels below this confidence are not fused."""
     warm_inv_s: float = 200.0

@@ -243,8 +243,12 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
     for step in it:
         net.level_weights.copy_(level_weights(step, c2f_span, len(net.fine.levels)))
         phase_step, phase_total = (step, warm) if step < warm else (step - warm, p.iterations)
+        geo_scale = 1.0
+        if warm and step >= warm:
+            geo_scale = p.render_geometry_lr * min(1.0, (step - warm + 1) / max(p.render_geometry_ramp, 1))
         for g in opt.param_groups:
-            g["lr"] = g["base_lr"] * lr_factor(phase_step, phase_total, p.warmup_frac, p.lr_min_frac)
+            g["lr"] = g["base_lr"] * lr_factor(phase_step, phase_total, p.warmup_frac, p.lr_min_frac) * \
+                (geo_scale if g["geometry"] else 1.0)
         if step == warm and warm:
             with torch.no_grad():
                 net.variance.fill_(math.log(max(p.warm_inv_s, p.s_floor)) / 10.0)

@@ -7,7 +7,9 @@
    Every voxel gets a value to regress to: the TSDF where some depth observed it; elsewhere, with
    masks that outline the object, +1 where the masks' background rays pass (a second integration of
    those rays at a depth beyond the sphere: the visual hull), else -1 (solid: behind every surface
-   seen). With a background model (no outlining masks) a second integration of the confident depth
+   seen). With ``tsdf_hull_views`` the masks carve the fused band too: an observed voxel that enough
+   views see on (eroded) background is free, whatever a fattened depth map said. With ``tsdf_open_free``
+   an unobserved voxel from which enough axis directions reach free space is free too (``open_directions``). With a background model (no outlining masks) a second integration of the confident depth
    pixels' rays marks what some view looks at: unobserved voxels there lie behind a seen surface
    (-1), while voxels no view looks at stay free (+1), so the field does not close into a ball at
    the sphere where no camera looks.
@@ -25,6 +27,7 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 
 from stages.common.cameras import project
 from .params import Params
@@ -45,13 +48,14 @@ class TSDFVolume:
     floor: torch.Tensor | None = None   # [R, R, R] where a voxel is only known to be inside: how deep at least
 
 
-Fusion = Literal["surface", "carve", "reach"]
+Fusion = Literal["surface", "carve", "hull", "reach"]
 """What one integration fuses: the confident depth (surface); the masks' background pixels at a depth
-beyond the sphere, so their rays mark free space (carve: the visual hull); or the confident depth
-pixels at a depth beyond the sphere, so their rays mark what some view looks at (reach)."""
+beyond the sphere, so their rays mark free space (carve: the visual hull; hull: the same with the
+background eroded, whose weight counts the views that carve a voxel); or the confident depth pixels at
+a depth beyond the sphere, so their rays mark what some view looks at (reach)."""
 
 
-def _integrate(data: RayData, res: int, trunc: float, conf_min: float, mode: Fusion
+def _integrate(data: RayData, res: int, trunc: float, conf_min: float, mode: Fusion, erode: int = 0
                ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Open3D UniformTSDFVolume over [-1, 1]^3 of the training views -> (tsdf, weight) [R, R, R]
     ([z, y, x]) and the views integrated; ``mode`` says which pixels at which depth (``Fusion``)."""
@@ -61,7 +65,7 @@ def _integrate(data: RayData, res: int, trunc: float, conf_min: float, mode: Fus
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=[-1.0, -1.0, -1.0])
     used = 0
     for v in data.train_views:
-        z = _fusion_depth(data, v, conf_min, mode)
+        z = _fusion_depth(data, v, conf_min, mode, erode)
         if z is None:
             continue
         h, w = z.shape
@@ -96,7 +100,14 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
     elif data.mask is not None:
         _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "carve")
         unseen = torch.where(carved > 0, 1.0, -1.0)
+        if p.tsdf_open_free > 0:
+            free = observed & (tsdf >= 0) | ~observed & (unseen > 0)
+            opened = open_directions(~observed & (unseen < 0), free) >= p.tsdf_open_free
+            unseen = torch.where(~observed & opened, 1.0, unseen)
     values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
+    if p.tsdf_hull_views > 0 and data.mask is not None and p.background != "nerf":
+        _, hull, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "hull", p.tsdf_hull_erode_px)
+        values = torch.where(observed & (hull >= p.tsdf_hull_views), 1.0, values)
     floor = None
     if 0 < p.tsdf_behind_voxels < p.tsdf_trunc_voxels:
         values, observed, floor = _refuse_behind(data, values, observed, voxel, trunc,
@@ -106,6 +117,22 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
     return TSDFVolume(values=values, observed=observed.float(), band=band_zyx.flip(1), core=core_zyx.flip(1),
                       voxel=voxel, trunc=trunc, views=used, observed_share=float(observed.float().mean()),
                       floor=floor)
+
+
+def open_directions(unknown: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """For each voxel of a [R, R, R] grid, in how many of the six axis directions the first voxel that
+    is not ``unknown`` is ``free`` or lies past the grid's edge -> int [R, R, R] (0-6). Unknown voxels
+    walled in by known non-free voxels (the inside of a fused surface) count 0."""
+    count = torch.zeros(unknown.shape, dtype=torch.int8)
+    for dim in range(3):
+        for flip in (False, True):
+            u, f = (unknown.flip(dim), free.flip(dim)) if flip else (unknown, free)
+            n = u.shape[dim]
+            pos = torch.arange(n).view([-1 if i == dim else 1 for i in range(3)]).expand(u.shape)
+            last = torch.where(~u, pos, -1).cummax(dim).values       # the nearest known voxel before
+            hit = f.gather(dim, last.clamp(min=0)) | (last < 0)       # ... is free, or none: the edge
+            count += (hit.flip(dim) if flip else hit).to(torch.int8)
+    return count
 
 
 def _refuse_behind(data: RayData, values: torch.Tensor, observed: torch.Tensor, voxel: float, trunc: float,
@@ -142,14 +169,18 @@ def _refuse_behind(data: RayData, values: torch.Tensor, observed: torch.Tensor, 
     return values, observed, floor
 
 
-def _fusion_depth(data: RayData, v: int, conf_min: float, mode: Fusion) -> np.ndarray | None:
-    """[H, W] float32 z-depth to integrate for view v (0 = skipped), as ``mode`` says. None: nothing."""
+def _fusion_depth(data: RayData, v: int, conf_min: float, mode: Fusion, erode: int = 0) -> np.ndarray | None:
+    """[H, W] float32 z-depth to integrate for view v (0 = skipped), as ``mode`` says (``erode``: pixels
+    the background shrinks by for ``hull``). None: nothing."""
     sel = view_pixels(data, v)
     h, w = data.sizes[v]
     centre = -(data.cam[v, :3, :3].T @ data.cam[v, :3, 3])
     beyond = float(centre.norm()) + 2.0          # past the unit sphere along every ray of the view
-    if mode == "carve":
+    if mode in ("carve", "hull"):
         keep = data.mask[sel] == 0
+        if mode == "hull" and erode > 0:
+            keep = torch.from_numpy(ndimage.binary_erosion(keep.reshape(h, w).numpy(), iterations=erode,
+                                                           border_value=1).reshape(-1))
         z = torch.full_like(data.mask[sel], beyond)
     else:
         z = data.depth[sel]

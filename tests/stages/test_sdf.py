@@ -234,6 +234,29 @@ def test_color_warmup_holds_the_warm_start_surface_and_s_while_the_colours_learn
     assert any(not torch.equal(w[k], c[k]) for k in colour)              # while the colours learn
     assert any(not torch.equal(c[k], r[k]) for k in geometry)            # then the geometry moves again
 
+def test_render_geometry_lr_and_ramp_scale_the_geometry_steps_and_leave_the_colours_alone(tmp_path):
+    """After the warm start, one rendering step with the geometry's lr scaled by 0.5 and ramped over 4
+    steps (1/8 of the lr): the same draws and gradients as without, so Adam moves every geometry
+    tensor by exactly 1/8 of its unscaled step and every colour tensor by the same step."""
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
+    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
+                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=lambda s: None)
+    base = Params(**QUICK)
+    scaled = Params(**{**QUICK, "render_geometry_lr": 0.5, "render_geometry_ramp": 4})
+    fit_sdf(out_model=tmp_path / "w", out_figures=tmp_path / "wf", params=base, stop_after=base.warm_steps, **args)
+    fit_sdf(out_model=tmp_path / "a", out_figures=tmp_path / "af", params=base, stop_after=base.warm_steps + 1, **args)
+    fit_sdf(out_model=tmp_path / "b", out_figures=tmp_path / "bf", params=scaled, stop_after=base.warm_steps + 1, **args)
+    w, a, b = (torch.load(tmp_path / n / "model.pt", weights_only=False)["state_dict"] for n in "wab")
+    colour = [k for k in w if k.startswith(("color.", "bg_color"))]
+    geometry = [k for k in w if k not in colour and w[k].is_floating_point() and not torch.equal(w[k], a[k])]
+    assert "planes" in geometry and "variance" in geometry and any(not torch.equal(w[k], a[k]) for k in colour)
+    w["variance"] = torch.tensor(math.log(base.warm_inv_s) / 10.0)     # s is reset when rendering starts
+    for k in geometry:
+        assert torch.allclose(b[k] - w[k], (a[k] - w[k]) / 8, atol=1e-6, rtol=1e-3), k
+    for k in colour:
+        assert torch.allclose(b[k] - w[k], a[k] - w[k], atol=1e-7), k
+
+
 def test_s_floor_holds_s_at_or_above_it_through_the_rendering_phase(tmp_path):
     sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
     args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
@@ -549,6 +572,45 @@ def test_tsdf_behind_band_keeps_a_thin_slab_thin():
     x, t, fused = warm_targets(vol, 4000, torch.Generator().manual_seed(0))
     h = hinge_depth(vol, x)
     assert h is not None and float(h.max()) == pytest.approx(vol.trunc) and float(h.min()) < vol.trunc
+
+
+def test_tsdf_hull_carving_takes_back_what_the_band_fattened_past_the_silhouettes():
+    """The same slab seen by 24 views at 128 px: the symmetric band fattens it by more than a voxel;
+    carving the fused band with the masks' background (one view suffices, no erosion) brings it back
+    within half a voxel of its thickness, a 1-px erosion carves less, and off leaves the volume as it was."""
+    from stages.sdf.warmstart import fuse_tsdf, sample_volume
+    data, xs = _slab_rays(res=128, views=24), torch.linspace(-0.3, 0.3, 601)
+    pts = torch.stack([xs, torch.full_like(xs, 0.2), torch.full_like(xs, 0.1)], -1)
+    extent, vols = {}, {}
+    for views, erode in ((0, 0), (1, 0), (1, 1)):
+        vols[views, erode] = vol = fuse_tsdf(data, Params(tsdf_voxels=64, tsdf_hull_views=views, tsdf_hull_erode_px=erode))
+        inside = xs[sample_volume(vol, pts) < 0]
+        extent[views, erode] = float(inside.max() - inside.min())
+    voxel = vols[0, 0].voxel
+    assert extent[0, 0] > 0.06 + 1.25 * voxel and abs(extent[1, 0] - 0.06) < 0.5 * voxel, extent
+    assert extent[1, 0] < extent[1, 1] <= extent[0, 0], extent
+    assert torch.equal(vols[0, 0].values, fuse_tsdf(data, Params(tsdf_voxels=64)).values)
+
+
+def test_open_directions_open_what_hangs_under_an_unseen_bottom_and_keep_a_walled_interior():
+    """A box whose walls and lid are fused (inside side known), its bottom unseen, standing over an
+    unseen pocket that free space surrounds: the box's interior is open only downwards (1), the pocket
+    under it in five directions, a fully walled cell in none."""
+    from stages.sdf.warmstart import open_directions
+    r = 12
+    unknown = torch.zeros(r, r, r, dtype=torch.bool)            # [z, y, x]
+    free = torch.ones(r, r, r, dtype=torch.bool)
+    free[4:10, 3:9, 3:9] = False                                  # the box: walls + lid, known inside
+    unknown[4:9, 4:8, 4:8] = True                                 # its interior, open at the bottom (z = 4)
+    free[4, 4:8, 4:8] = False
+    unknown[4, 4:8, 4:8] = True                                   # the bottom wall is unseen
+    unknown[1:4, 4:8, 4:8] = True                                 # the pocket below, free around it
+    n = open_directions(unknown, free)
+    assert int(n[6, 5, 5]) == 1 and int(n[2, 5, 5]) == 5, (n[6, 5, 5], n[2, 5, 5])
+    walled = torch.zeros(5, 5, 5, dtype=torch.bool)
+    walled[2, 2, 2] = True
+    assert int(open_directions(walled, torch.zeros(5, 5, 5, dtype=torch.bool))[2, 2, 2]) == 0
+    assert int(open_directions(walled, torch.ones(5, 5, 5, dtype=torch.bool))[2, 2, 2]) == 6
 
 
 def test_tsdf_unseen_voxels_are_free_unless_behind_a_seen_surface_with_a_background_model(tmp_path):
