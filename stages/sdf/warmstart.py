@@ -101,9 +101,14 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
         _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "carve")
         unseen = torch.where(carved > 0, 1.0, -1.0)
         if p.tsdf_open_free > 0:
-            free = observed & (tsdf >= 0) | ~observed & (unseen > 0)
-            opened = open_directions(~observed & (unseen < 0), free) >= p.tsdf_open_free
-            unseen = torch.where(~observed & opened, 1.0, unseen)
+            # open: enough directions reach the masks' free space (the visual hull's outside), or every
+            # direction reaches free space of any kind (a pocket the depth left inside a lattice); a
+            # direction that leaves only through a gap of the fused surface into what its depth saw free
+            # does not count towards the first, so a solid body with gaps in its band stays solid
+            unknown, carved_free = ~observed & (unseen < 0), ~observed & (unseen > 0)
+            opened = (open_directions(unknown, carved_free) >= p.tsdf_open_free) | \
+                (open_directions(unknown, carved_free | observed & (tsdf >= 0)) == 6)
+            unseen = torch.where(unknown & opened, 1.0, unseen)
     values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
     if p.tsdf_hull_views > 0 and data.mask is not None and p.background != "nerf":
         _, hull, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "hull", p.tsdf_hull_erode_px)
