@@ -128,16 +128,16 @@ def open_directions(unknown: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
     """For each voxel of a [R, R, R] grid, in how many of the six axis directions the first voxel that
     is not ``unknown`` is ``free`` or lies past the grid's edge -> int [R, R, R] (0-6). Unknown voxels
     walled in by known non-free voxels (the inside of a fused surface) count 0."""
-    count = torch.zeros(unknown.shape, dtype=torch.int8)
+    label = np.where(unknown.numpy(), -1, 1 + free.numpy().astype(np.int32)).astype(np.int32)  # -1 / 1 known / 2 free
+    count = np.zeros(label.shape, np.int8)
     for dim in range(3):
+        pos = np.arange(label.shape[dim], dtype=np.int32).reshape([-1 if i == dim else 1 for i in range(3)])
         for flip in (False, True):
-            u, f = (unknown.flip(dim), free.flip(dim)) if flip else (unknown, free)
-            n = u.shape[dim]
-            pos = torch.arange(n).view([-1 if i == dim else 1 for i in range(3)]).expand(u.shape)
-            last = torch.where(~u, pos, -1).cummax(dim).values       # the nearest known voxel before
-            hit = f.gather(dim, last.clamp(min=0)) | (last < 0)       # ... is free, or none: the edge
-            count += (hit.flip(dim) if flip else hit).to(torch.int8)
-    return count
+            lab = np.flip(label, dim) if flip else label
+            last = np.maximum.accumulate(np.where(lab < 0, -1, pos * 4 + lab), axis=dim)  # nearest known before
+            hit = (last < 0) | (last % 4 == 2)                       # ... none (the edge), or a free one
+            count += np.flip(hit, dim) if flip else hit
+    return torch.from_numpy(count)
 
 
 def _refuse_behind(data: RayData, values: torch.Tensor, observed: torch.Tensor, voxel: float, trunc: float,
