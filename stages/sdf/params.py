@@ -122,7 +122,7 @@ class Params:
     tsdf_hull_erode_px: int = 1
     """Pixels by which the masks' background shrinks before it carves (a mask's rim pixel does not carve)."""
     tsdf_open_free: int = 0
-    """With masks that outline the object: an unobserved, uncarved voxel from which at least this many of the six axis directions reach free space (a carved or fused-free voxel, or the volume's edge) before the inside of a fused surface is free, not solid (0 = off: all such voxels are solid). What lies under an unseen bottom, or inside a lattice whose depth was not confident, opens; a solid body's interior, open at most through its unseen bottom, stays solid."""
+    """With masks that outline the object: an unobserved, uncarved voxel from which at least this many of the six axis directions reach the masks' free space (a carved voxel, or the volume's edge) before any fused voxel is free, not solid (0 = off: all such voxels are solid). What hangs under an unseen bottom opens; a solid body's interior, open at most through its unseen bottom, stays solid."""
     tsdf_conf_min: float = 0.5
     """Depth pixels below this confidence are not fused."""
     warm_inv_s: float = 200.0

@@ -101,13 +101,12 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
         _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "carve")
         unseen = torch.where(carved > 0, 1.0, -1.0)
         if p.tsdf_open_free > 0:
-            # open: enough directions reach the masks' free space (the visual hull's outside), or every
-            # direction reaches free space of any kind (a pocket the depth left inside a lattice); a
-            # direction that leaves only through a gap of the fused surface into what its depth saw free
-            # does not count towards the first, so a solid body with gaps in its band stays solid
-            unknown, carved_free = ~observed & (unseen < 0), ~observed & (unseen > 0)
-            opened = (open_directions(unknown, carved_free) >= p.tsdf_open_free) | \
-                (open_directions(unknown, carved_free | observed & (tsdf >= 0)) == 6)
+            # open: enough directions reach the masks' free space (the visual hull's outside). A direction
+            # that leaves through a gap of the fused band into space the depth saw free does not count:
+            # where the plane sweep failed (flat texture) the band is full of gaps, and counting those
+            # hollowed the cow's body (99 % of 341k opened voxels lay inside it)
+            unknown = ~observed & (unseen < 0)
+            opened = open_directions(unknown, ~observed & (unseen > 0)) >= p.tsdf_open_free
             unseen = torch.where(unknown & opened, 1.0, unseen)
     values = torch.where(observed, tsdf.clamp(-1, 1), unseen)
     if p.tsdf_hull_views > 0 and data.mask is not None and p.background != "nerf":
