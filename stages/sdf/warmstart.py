@@ -8,11 +8,12 @@
    masks that outline the object, +1 where the masks' background rays pass (a second integration of
    those rays at a depth beyond the sphere: the visual hull), else -1 (solid: behind every surface
    seen). With ``tsdf_hull_views`` the masks carve the fused band too: an observed voxel that enough
-   views see on (eroded) background is free, whatever a fattened depth map said. With ``tsdf_open_free``
-   an unobserved voxel from which enough axis directions reach free space is free too (``open_directions``). With a background model (no outlining masks) a second integration of the confident depth
-   pixels' rays marks what some view looks at: unobserved voxels there lie behind a seen surface
-   (-1), while voxels no view looks at stay free (+1), so the field does not close into a ball at
-   the sphere where no camera looks.
+   views see on (eroded) background is free, whatever a fattened depth map said. With
+   ``tsdf_open_free`` an unobserved voxel from which enough axis directions reach the masks' free
+   space is free too (``open_directions``). With a background model (no outlining masks) a second
+   integration of the confident depth pixels' rays marks what some view looks at: unobserved voxels
+   there lie behind a seen surface (-1), while voxels no view looks at stay free (+1), so the field
+   does not close into a ball at the sphere where no camera looks.
 3. ``warm_targets``: each warm-start step draws points near the fused surface (jittered band voxels)
    and uniformly in the sphere; targets are the trilinear sign volume times the truncation.
    The loss (train.py) is L1 to the targets where |target| < truncation, a hinge beyond it
