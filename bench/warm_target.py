@@ -5,16 +5,14 @@ regresses to (``stages.sdf.warmstart.fuse_tsdf``, the stage's default Params), m
 by marching cubes, cleans it as the bench's TSDF peer does, and scores it with the evaluate stage.
 ``--set KEY=VALUE``: sdf Params overrides for the fusion (e.g. tsdf_voxels=512).
 ``--carve K``: also score the target with every voxel that the masks' background rays of at least K
-views pass set free (a visual-hull override). Writes under /tmp/warm_target/<scene>/ and prints one
-line per variant.
+views pass set free (the sdf stage's ``tsdf_hull_views: K`` with ``tsdf_hull_erode_px: 0``). Writes
+under /tmp/warm_target/<scene>/ and prints one line per variant.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
-
-import torch
 
 
 def score_target(run_dir: Path, carve: list[int], out_root: Path, overrides: dict | None = None) -> list[dict]:
@@ -24,16 +22,16 @@ def score_target(run_dir: Path, carve: list[int], out_root: Path, overrides: dic
     from stages.evaluate import evaluate
     from stages.sdf import Params
     from stages.sdf.rays import load_inputs
-    from stages.sdf.warmstart import _integrate, fuse_tsdf
-    r, p = Path(run_dir), Params(**(overrides or {}))
+    from stages.sdf.warmstart import fuse_tsdf
+    r, base = Path(run_dir), dict(overrides or {})
+    p = Params(**base)
     data, wfu = load_inputs(r / "sfm" / "images", r / "sfm" / "cameras", r / "depth" / "depth", r / "masks" / "masks",
                             None, p.holdout_every)
-    vol = fuse_tsdf(data, p)
-    carved = _integrate(data, p.tsdf_voxels, vol.trunc, p.tsdf_conf_min, "carve")[1] if carve else None
-    res, rows = p.tsdf_voxels, []
-    for k in [None, *carve]:
-        vals = vol.values if k is None else torch.where(carved >= k - 0.01, torch.ones_like(vol.values), vol.values)
-        v, f, _, _ = marching_cubes(vals.numpy(), 0.0)                          # [z, y, x] voxel index space
+    rows = []
+    for k in [None, *carve]:          # --carve K: the sdf stage's own hull carve, K views, no erosion
+        p = Params(**base) if k is None else Params(**{**base, "tsdf_hull_views": k, "tsdf_hull_erode_px": 0})
+        vol, res = fuse_tsdf(data, p), p.tsdf_voxels
+        v, f, _, _ = marching_cubes(vol.values.numpy(), 0.0)                    # [z, y, x] voxel index space
         v = v[:, ::-1] * (2.0 / res) - 1.0 + 1.0 / res                           # -> x, y, z unit frame
         out = out_root / r.name / ("target" if k is None else f"carve{k}")
         write_unit_mesh(v, f, wfu, out / "mesh")
