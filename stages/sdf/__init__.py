@@ -24,7 +24,7 @@ rendered for PSNR figures.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +39,11 @@ from .planes import project_wavelet, standardise_channels
 from .rays import RayData, build_pools, load_inputs, rays_for, view_pixels
 from .render import RADIUS, OccupancyGrid
 from .train import OCC_RES, config_digest, train, warm_steps
-from .warmstart import fuse_tsdf
+from .warmstart import TSDFVolume, fuse_tsdf
 from .wavelet_lookup import PixelWavelet, splat_fine
 
-__all__ = ["Params", "run", "fit_sdf", "load_inputs", "build_wavelet_planes", "build_fine_wavelet", "build_pixel_lookup"]
+__all__ = ["Params", "run", "fit_sdf", "prepare_fit", "FitSetup", "load_inputs", "build_wavelet_planes",
+           "build_fine_wavelet", "build_pixel_lookup"]
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -170,12 +171,23 @@ def choose_background(p: Params, masks: Path | None) -> tuple[Params, str]:
 
 
 # -- the core -------------------------------------------------------------------------------------
-def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
-            inpainted: Path | None, out_model: Path, out_figures: Path, params: Params,
-            checkpoint_dir: Path | None = None, device: str = "cpu", log=print, progress=None,
-            stop_after: int | None = None) -> dict:
-    """Fit the SDF and write the sdf_model + figures artifacts. Returns the sdf_model index."""
-    t_all = time.perf_counter()
+@dataclass
+class FitSetup:
+    """What a fit starts from: the inputs loaded, the TSDF fused, the network built."""
+    params: Params                # with ``background: auto`` resolved
+    data: RayData
+    world_from_unit: np.ndarray   # [4, 4]
+    net: SDFNetwork
+    vol: TSDFVolume | None        # the warm start's target (None: no warm start)
+    digest: str                   # of everything a checkpoint must match to be resumed
+    wavelet_info: dict
+    tsdf_info: dict
+    summary: str                  # one log line
+
+
+def prepare_fit(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
+                inpainted: Path | None, params: Params, log=print) -> FitSetup:
+    """Load the inputs, project the wavelet features, fuse the warm start's TSDF and build the network."""
     p = params
     if p.threads > 0:
         torch.set_num_threads(p.threads)
@@ -205,17 +217,29 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
     torch.manual_seed(p.seed)
     net = SDFNetwork(p, cw, z, zf, pixel)
     digest = config_digest({"params": asdict(p), "ids": data.ids, "n": int(data.view.numel())})
+    summary = (f"sdf: {len(data.train_views)} training views, {len(data.heldout_views)} held out, "
+               f"{data.fg_pool.numel()} fg / {data.bg_pool.numel()} bg rays, wavelet views {len(feats)} ({scale_note}), "
+               f"TSDF {'of ' + str(vol.views) + ' views in ' + format(t_tsdf, '.1f') + ' s' if vol else 'none'}, "
+               f"background {bg_note}")
+    return FitSetup(p, data, world_from_unit, net, vol, digest,
+                    {"views": len(feats), "selected": selected, "scales": scale_note, "projection_seconds": round(t_proj, 2)},
+                    {"views": vol.views if vol else 0, "seconds": round(t_tsdf, 2),
+                     "observed_share": vol.observed_share if vol else 0.0}, summary)
+
+
+def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
+            inpainted: Path | None, out_model: Path, out_figures: Path, params: Params,
+            checkpoint_dir: Path | None = None, device: str = "cpu", log=print, progress=None,
+            stop_after: int | None = None) -> dict:
+    """Fit the SDF and write the sdf_model + figures artifacts. Returns the sdf_model index."""
+    t_all = time.perf_counter()
+    s = prepare_fit(images, cameras, depth, wavelet, masks, inpainted, params, log)
     ckpt = Path(checkpoint_dir) / "sdf_train.pt" if checkpoint_dir else None
-    log(f"sdf: {len(data.train_views)} training views, {len(data.heldout_views)} held out, "
-        f"{data.fg_pool.numel()} fg / {data.bg_pool.numel()} bg rays, wavelet views {len(feats)} ({scale_note}), "
-        f"TSDF {'of ' + str(vol.views) + ' views in ' + format(t_tsdf, '.1f') + ' s' if vol else 'none'}, "
-        f"background {bg_note}, device {device}, threads {torch.get_num_threads()}")
-    st = train(net, data, p, vol, ckpt, digest, device, log, progress, stop_after)
-    net.cpu().eval()
-    idx = export(net, data, p, st, warm_steps(p, vol), world_from_unit, Path(out_model), Path(out_figures),
-                 {"views": len(feats), "selected": selected, "scales": scale_note, "projection_seconds": round(t_proj, 2)},
-                 {"views": vol.views if vol else 0, "seconds": round(t_tsdf, 2),
-                  "observed_share": vol.observed_share if vol else 0.0}, device)
+    log(f"{s.summary}, device {device}, threads {torch.get_num_threads()}")
+    st = train(s.net, s.data, s.params, s.vol, ckpt, s.digest, device, log, progress, stop_after)
+    s.net.cpu().eval()
+    idx = export(s.net, s.data, s.params, st, warm_steps(s.params, s.vol), s.world_from_unit, Path(out_model),
+                 Path(out_figures), s.wavelet_info, s.tsdf_info, device)
     idx["stage_seconds"] = round(time.perf_counter() - t_all, 1)
     write_json(Path(out_model) / "index.json", idx)
     log(f"sdf: done {st.step} steps in {st.train_seconds:.0f}s ({idx['throughput']['samples_per_s_fwd_bwd']:.0f} "

@@ -217,15 +217,18 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
         assert float(exported(x)) < 0  # the origin is inside
 
 
+def _fit_steps(sc: dict, p: Params, stop_after: int | None = None):
+    """The sdf stage's fit without its export (no TorchScript, figures or held-out renders) -> TrainState."""
+    from stages.sdf import prepare_fit
+    from stages.sdf.train import train
+    s = prepare_fit(sc["images"], sc["cameras"], sc["depth"], sc["wavelet"], sc["masks"], None, p, log=lambda m: None)
+    return train(s.net, s.data, s.params, s.vol, None, s.digest, log=lambda m: None, stop_after=stop_after)
+
+
 def test_color_warmup_holds_the_warm_start_surface_and_s_while_the_colours_learn(tmp_path):
     sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
-    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
-                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=lambda s: None)
     p = Params(**{**QUICK, "color_warmup": 3})
-    fit_sdf(out_model=tmp_path / "w", out_figures=tmp_path / "wf", params=p, stop_after=p.warm_steps, **args)
-    fit_sdf(out_model=tmp_path / "c", out_figures=tmp_path / "cf", params=p, stop_after=p.warm_steps + 3, **args)
-    fit_sdf(out_model=tmp_path / "r", out_figures=tmp_path / "rf", params=p, stop_after=p.warm_steps + 4, **args)
-    w, c, r = (torch.load(tmp_path / n / "model.pt", weights_only=False)["state_dict"] for n in "wcr")
+    w, c, r = (_fit_steps(sc, p, p.warm_steps + k).model for k in (0, 3, 4))
     colour = [k for k in w if k.startswith(("color.", "bg_color"))]
     geometry = [k for k in w if k not in colour and k != "variance" and w[k].is_floating_point()]
     assert colour and geometry and "planes" in geometry
@@ -239,14 +242,10 @@ def test_render_geometry_lr_and_ramp_scale_the_geometry_steps_and_leave_the_colo
     steps (1/8 of the lr): the same draws and gradients as without, so Adam moves every geometry
     tensor by exactly 1/8 of its unscaled step and every colour tensor by the same step."""
     sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
-    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
-                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=lambda s: None)
     base = Params(**QUICK)
     scaled = Params(**{**QUICK, "render_geometry_lr": 0.5, "render_geometry_ramp": 4})
-    fit_sdf(out_model=tmp_path / "w", out_figures=tmp_path / "wf", params=base, stop_after=base.warm_steps, **args)
-    fit_sdf(out_model=tmp_path / "a", out_figures=tmp_path / "af", params=base, stop_after=base.warm_steps + 1, **args)
-    fit_sdf(out_model=tmp_path / "b", out_figures=tmp_path / "bf", params=scaled, stop_after=base.warm_steps + 1, **args)
-    w, a, b = (torch.load(tmp_path / n / "model.pt", weights_only=False)["state_dict"] for n in "wab")
+    w, a = (_fit_steps(sc, base, base.warm_steps + k).model for k in (0, 1))
+    b = _fit_steps(sc, scaled, base.warm_steps + 1).model
     colour = [k for k in w if k.startswith(("color.", "bg_color"))]
     geometry = [k for k in w if k not in colour and w[k].is_floating_point() and not torch.equal(w[k], a[k])]
     assert "planes" in geometry and "variance" in geometry and any(not torch.equal(w[k], a[k]) for k in colour)
@@ -259,14 +258,10 @@ def test_render_geometry_lr_and_ramp_scale_the_geometry_steps_and_leave_the_colo
 
 def test_s_floor_holds_s_at_or_above_it_through_the_rendering_phase(tmp_path):
     sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
-    args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
-                masks=sc["masks"], inpainted=None, checkpoint_dir=None, log=lambda s: None)
     s_end = {}
     for floor in (0.0, 400.0):
         p = Params(**{**QUICK, "s_floor": floor, "warm_inv_s": 300.0, "lr_mlp": 0.05})
-        st = fit_sdf(out_model=tmp_path / f"m{floor}", out_figures=tmp_path / f"f{floor}", params=p, **args)
-        s_end[floor] = [c["s"] for c in json.loads((tmp_path / f"m{floor}" / "curve.json").read_text())
-                        if c["phase"] == "render"]
+        s_end[floor] = [c["s"] for c in _fit_steps(sc, p).curve if c["phase"] == "render"]
     assert min(s_end[400.0]) >= 400.0 - 1e-3 and min(s_end[0.0]) < 400.0, s_end
 
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
