@@ -121,6 +121,8 @@ class Params:
     """Visual-hull carving of the fused band (0 = off): an observed voxel that at least this many training views see on a background pixel of their mask (eroded by tsdf_hull_erode_px) becomes free (+1), so a part the plane sweep fattened keeps its silhouette's width (only with masks that outline the object)."""
     tsdf_hull_erode_px: int = 1
     """Pixels by which the masks' background shrinks before it carves (a mask's rim pixel does not carve)."""
+    tsdf_free_views: int = 0
+    """Inside the masks' visual hull, a voxel that the fused depth sees as free beyond the truncation counts as free only when at least this many training views see it so (0 = off); fewer: unobserved, so solid unless tsdf_open_free opens it. One depth pixel that overshot (flat texture) otherwise hollows a streak through a solid body."""
     tsdf_open_free: int = 0
     """With masks that outline the object: an unobserved, uncarved voxel from which at least this many of the six axis directions reach the masks' free space (a carved voxel, or the volume's edge) before any fused voxel is free, not solid (0 = off: all such voxels are solid). What hangs under an unseen bottom opens; a solid body's interior, open at most through its unseen bottom, stays solid."""
     tsdf_conf_min: float = 0.5

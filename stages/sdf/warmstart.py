@@ -10,7 +10,9 @@
    seen). With ``tsdf_hull_views`` the masks carve the fused band too: an observed voxel that enough
    views see on (eroded) background is free, whatever a fattened depth map said. With
    ``tsdf_open_free`` an unobserved voxel from which enough axis directions reach the masks' free
-   space is free too (``open_directions``). With a background model (no outlining masks) a second
+   space is free too (``open_directions``). With ``tsdf_free_views`` a voxel inside the visual hull that
+   fewer views see free beyond the band counts as unobserved (an overshooting depth pixel's streak).
+   With a background model (no outlining masks) a second
    integration of the confident depth pixels' rays marks what some view looks at: unobserved voxels
    there lie behind a seen surface (-1), while voxels no view looks at stay free (+1), so the field
    does not close into a ball at the sphere where no camera looks.
@@ -101,6 +103,13 @@ def fuse_tsdf(data: RayData, p: Params) -> TSDFVolume:
     elif data.mask is not None:
         _, carved, _ = _integrate(data, res, trunc, p.tsdf_conf_min, "carve")
         unseen = torch.where(carved > 0, 1.0, -1.0)
+        if p.tsdf_free_views > 0:
+            # inside the visual hull, free space beyond the band that few views saw is a depth that
+            # overshot: no other view speaks there (they see it more than the truncation behind their
+            # surface), so one bad pixel would hollow a streak (the cow: 331k such voxels inside its
+            # body with weight < 3, against 8k outside it)
+            doubt = observed & (tsdf >= 0.999) & (carved <= 0) & (weight < p.tsdf_free_views)
+            observed = observed & ~doubt
         if p.tsdf_open_free > 0:
             # open: enough directions reach the masks' free space (the visual hull's outside). A direction
             # that leaves through a gap of the fused band into space the depth saw free does not count:

@@ -587,6 +587,28 @@ def test_tsdf_hull_carving_takes_back_what_the_band_fattened_past_the_silhouette
     assert torch.equal(vols[0, 0].values, fuse_tsdf(data, Params(tsdf_voxels=64)).values)
 
 
+def test_tsdf_free_views_closes_the_streak_one_overshooting_view_hollows_through_a_solid_box():
+    """A box 0.8 thick seen by 12 views with exact depth, except that one view's (from about +x) overshoots
+    by 0.5 into the box: Open3D marks everything in front of that depth free, and no other view speaks
+    that deep behind its surface, so a streak of free voxels runs into the box beyond the band. Asking 2
+    views for free space inside the visual hull makes the streak solid again and leaves the outside as
+    it was."""
+    from stages.sdf.warmstart import fuse_tsdf
+    data = _slab_rays(half=0.4, res=48, views=12)
+    first = slice(0, 48 * 48)
+    data.depth[first] = torch.where(data.depth[first] > 0, data.depth[first] + 0.5, data.depth[first])
+    vols = {k: fuse_tsdf(data, Params(tsdf_voxels=64, tsdf_free_views=k)) for k in (0, 2)}
+    c = (torch.arange(64) + 0.5) * (2 / 64) - 1
+    z, y, x = torch.meshgrid(c, c, c, indexing="ij")
+    # between the band of the +x face and that of the overshot depth (at x = -0.1)
+    deep = (x > 0.05) & (x < 0.25) & (y.abs() < 0.35) & (z.abs() < 0.35)
+    outside = (x.abs() > 0.6) | (y.abs() > 0.65) | (z.abs() > 0.65)
+    assert int((vols[0].values[deep] > 0).sum()) > 20                             # the streak
+    assert int((vols[2].values[deep] > 0).sum()) == 0
+    assert torch.equal(vols[0].values[outside], vols[2].values[outside])
+    assert torch.equal(vols[0].values, fuse_tsdf(data, Params(tsdf_voxels=64)).values)
+
+
 def test_open_directions_open_what_hangs_under_an_unseen_bottom_and_keep_a_walled_interior():
     """A box whose walls and lid are fused (inside side known), its bottom unseen, standing over an
     unseen pocket that free space surrounds: the box's interior is open only downwards (1), the pocket
