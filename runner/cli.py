@@ -46,14 +46,11 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[St
     return results
 
 
-def _dask_task(repo: str, name: str, profile: str | None, stage: str, force: bool, runs_root: str,
-               scenes_root: str | None, *upstream: StageResult) -> StageResult:
-    sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root),
-                  scenes_root=Path(scenes_root) if scenes_root else None)
+def _dask_task(sr: SceneRun, stage: str, force: bool, *upstream: StageResult) -> StageResult:
     return sr.run_stage(stage, force, {u.stage for u in upstream if u.state not in DONE})
 
 
-def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: str | None) -> list[list[StageResult]]:
+def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[list[StageResult]]:
     """Each stage a Dask task on a LocalCluster (127.0.0.1) or DASK_SCHEDULER_ADDRESS's cluster (runs/ shared by
     all workers), so scenes and independent stages run in parallel; ``resources`` become worker resources."""
     from dask.distributed import Client, LocalCluster
@@ -70,8 +67,7 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: s
                 spec = sr.pipe.stages[s]
                 deps = [futs[r.stage] for r in spec.inputs.values() if r.stage in futs]
                 res = {k: float(v) for k, v in spec.resources.items() if k in have and k != "cpus"}
-                futs[s] = client.submit(_dask_task, str(REPO), sr.scene.name, profile, s, s in force, str(sr.runs.parent),
-                                        sr.scenes_root and str(sr.scenes_root), *deps, resources=res or None,
+                futs[s] = client.submit(_dask_task, sr, s, s in force, *deps, resources=res or None,
                                         key=f"{sr.scene.name}-{s}-{os.getpid()}", pure=False)
             futures.append((sr, futs))
         for sr, futs in futures:
@@ -110,7 +106,7 @@ def cmd_run(args) -> int:
         for sr, _ in runs:
             locks.enter_context(SceneLock(sr.runs / ".lock", sr.scene.name))
         if args.executor == "dask":
-            summaries = run_dask(runs, force, args.profile)
+            summaries = run_dask(runs, force)
         else:
             summaries = [run_scene_local(sr, st, force) for sr, st in runs]
     for (sr, _), results in zip(runs, summaries):
@@ -179,8 +175,7 @@ def cmd_list(args) -> int:
 def cmd_params(args) -> int:
     sr, s = _scene_stage(args)
     params = sr.params(s)   # checked first: a stage that does not import is named by file:line
-    cls = load_params_class(sr.pipe.stages[s])
-    docs = field_docs(cls) if cls else {}
+    docs = field_docs(load_params_class(sr.pipe.stages[s]))
     for k, v in params.items():
         print(f"{k} = {json.dumps(v)}    # {docs.get(k, '')}")
     return 0

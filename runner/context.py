@@ -84,8 +84,7 @@ class StageContext:
         """Folder of a declared input (KeyError if undeclared, StageInputError if optional and absent)."""
         if name not in self._inputs:
             raise KeyError(f"stage {self.stage!r} declares no input {name!r}; declared: {sorted(self._inputs)}")
-        p = self._inputs[name]
-        if p is None:
+        if (p := self._inputs[name]) is None:
             raise StageInputError(f"stage {self.stage}: optional input {name!r} is not available")
         return p
 

@@ -32,7 +32,6 @@ class SceneRun:
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
                  scenes_root: Path | None = None):
         self.repo = Path(repo).resolve()
-        self.scenes_root = scenes_root
         self.scene: Scene = load_scene(self.repo, name, scenes_root)
         self.pipe: Pipeline = load_pipeline(self.repo, self.scene)
         self.profile = profile or self.scene.config.get("profile") or self.pipe.default_profile

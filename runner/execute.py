@@ -313,7 +313,7 @@ def _run_command(job: Job, log: logging.Logger) -> str | None:
     return f"command {argv[0]} exited with code {rc}" if rc != 0 else None
 
 
-def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
+def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> str | None:
     mod = import_stage(job.kind, job.target, job.stage)
     params = build(getattr(mod, "Params", None), job.params)
     scene = SceneInfo(job.scene, Path(job.scene_dir), MappingProxyType(job.scene_config), job.profile)
@@ -324,18 +324,15 @@ def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
     log.info("start (device %s, params %s)", ctx.device, json.dumps(job.params, sort_keys=True))
     mod.run(ctx, params)
     log.info("finished")
+    return None
 
 
 def main(job_path: str) -> int:
     job = Job(**json.loads(Path(job_path).read_text()))
     sys.path.insert(0, job.repo)   # the stage's own imports (a custom repo's packages)
     log, console = _route_output(job.log, job.stage)
-    cause = None
     try:
-        if job.kind == "command":
-            cause = _run_command(job, log)
-        else:
-            _run_module(job, log, console)
+        cause = _run_command(job, log) if job.kind == "command" else _run_module(job, log, console)
     except StageInputError as e:
         log.error("%s", e)
         cause = str(e).splitlines()[0] if str(e) else "bad input"

@@ -23,7 +23,7 @@ class KeyParts:
     code_files: dict[str, str]
     params: dict[str, Any]
     inputs: dict[str, str | None]   # input name -> digest (None = optional and absent)
-    key: str = ""
+    key: str                        # text_digest(stage, code, params, inputs)
 
 
 class CacheKeys:
@@ -135,9 +135,8 @@ class CacheKeys:
                 return None, problem
             inputs[iname] = None if problem else d
         inputs.update({f"param:{k}": d for k, d in self.param_file_digests(params).items()})
-        kp = KeyParts(code, per, params, inputs)
-        kp.key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
-        return kp, ""
+        key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
+        return KeyParts(code, per, params, inputs, key), ""
 
     def explain_diff(self, stage: str, kp: KeyParts, rec: dict) -> list[str]:
         """Why ``kp`` differs from the receipt ``rec``: code files, params and inputs, one line each."""

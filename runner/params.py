@@ -74,8 +74,8 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
     raise TypeError(f"{where}: unsupported Params type {_type_name(hint)}")
 
 
-def field_docs(params_cls: type) -> dict[str, str]:
-    """The first line of the docstring under each dataclass field (the string literal after it)."""
+def field_docs(params_cls: type | None) -> dict[str, str]:
+    """The first line of the docstring under each dataclass field (the string literal after it); {} for None."""
     try:
         tree = ast.parse(inspect.getsource(params_cls))
     except (OSError, TypeError, SyntaxError):

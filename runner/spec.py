@@ -287,8 +287,7 @@ def _parse_stage(name: str, raw: Any, where: Where, root: Path) -> StageSpec:
         if not isinstance(ref, str) or ref.count(".") != 1:
             raise SpecError(f"{at('inputs', iname)}: stage {name!r} input {iname!r}: expected 'stage.output' "
                             f"(optional: 'stage.output?'), got {ref!r}")
-        st, out = ref.rstrip("?").split(".")
-        inputs[iname] = InputRef(st, out, ref.endswith("?"))
+        inputs[iname] = InputRef(*ref.rstrip("?").split("."), optional=ref.endswith("?"))
     outputs = raw.get("outputs") or {}
     if not all(isinstance(v, str) for v in outputs.values()):
         raise SpecError(f"{at('outputs')}: stage {name!r}: outputs must map name: schema")
