@@ -144,15 +144,14 @@ class StageContext:
     @classmethod
     def for_test(cls, tmp: Path, inputs: Mapping[str, Path | None] | None = None,
                  outputs: Iterable[str] = (), stage: str = "test", scene_dir: Path | None = None,
-                 scene_config: Mapping[str, Any] | None = None, profile: str = "quick",
-                 receipts: Mapping[str, dict] | None = None) -> "StageContext":
+                 scene_config: Mapping[str, Any] | None = None) -> "StageContext":
         """A context over plain folders, for calling ``run(ctx, params)`` from a test."""
         tmp = Path(tmp)
         scene = SceneInfo(name="test", dir=Path(scene_dir or tmp / "scene"),
-                          config=MappingProxyType(dict(scene_config or {})), profile=profile)
+                          config=MappingProxyType(dict(scene_config or {})))
         outs = {n: tmp / "out" / n for n in outputs}
         (ck := tmp / "checkpoints").mkdir(parents=True, exist_ok=True)
-        return cls(stage, scene, dict(inputs or {}), outs, ck, receipts=receipts, progress_every_s=5.0)
+        return cls(stage, scene, dict(inputs or {}), outs, ck, progress_every_s=5.0)
 
 
 def pick_device(allow_gpu: bool) -> str:

@@ -244,15 +244,11 @@ def _common_deps(files: list[Path], common: Path) -> list[Path]:
             tree = ast.parse(f.read_text())
         except (OSError, SyntaxError):
             continue
-        names: set[str] = set()
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom):
-                mod = node.module or ""
-                if mod.endswith("common") or ".common." in f".{mod}." or (node.level and f.parent == common):
-                    sub = mod.split("common", 1)[1].lstrip(".") if "common" in mod else mod
-                    names |= {sub.split(".")[0]} if sub else {a.name for a in node.names}
-            elif isinstance(node, ast.Import):
-                names |= {a.name.split("common.", 1)[1].split(".")[0] for a in node.names if ".common." in f".{a.name}."}
+        # every imported name, dotted in full (a relative import inside common/ starts at "common")
+        dotted = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        dotted += [".".join(filter(None, ("common" if n.level and f.parent == common else "", n.module, a.name)))
+                   for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names]
+        names = {m[1] for d in dotted if (m := re.search(r"(?:^|\.)common\.(\w+)", d))}
         new = [p for n in names if (p := common / f"{n}.py").is_file() and p not in seen]
         seen.update(new)
         todo += new
