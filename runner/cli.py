@@ -55,10 +55,10 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[li
     all workers), so scenes and independent stages run in parallel; ``resources`` become worker resources."""
     from dask.distributed import Client, LocalCluster
     addr = os.environ.get("DASK_SCHEDULER_ADDRESS")
-    cluster = None if addr else LocalCluster(n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1,
-                                             processes=True, host="127.0.0.1", dashboard_address=None)
-    client = Client(addr or cluster)
-    try:
+    cluster = contextlib.nullcontext(addr) if addr else LocalCluster(
+        n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1, processes=True, host="127.0.0.1",
+        dashboard_address=None)
+    with cluster as scheduler, Client(scheduler) as client:   # on exit the client closes, then our cluster
         have = set().union(*((w.get("resources") or {}) for w in client.scheduler_info().get("workers", {}).values()))
         futures = []
         for sr, stages in runs:
@@ -74,10 +74,6 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[li
             for i, (s, f) in enumerate(futs.items(), 1):
                 print(f"[{i}/{len(futs)}] {sr.scene.name}/{s}: {outcome(f.result())}", flush=True)
         return [[f.result() for f in futs.values()] for _, futs in futures]
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def _selected(sr: SceneRun, args) -> list[str]:

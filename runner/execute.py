@@ -130,11 +130,9 @@ class RunsFolder:
 
     def snapshot(self) -> dict[str, tuple]:
         """Fingerprint of the published stages (not scratch or checkpoints), to catch stray writes."""
-        snap = {}
-        for d in sorted(self.root.iterdir()) if self.root.is_dir() else []:
-            if d.is_dir() and not d.name.startswith("."):
-                snap.update({f"{d.name}/{rel}": tuple(v) for rel, v in fingerprint(d).items()})
-        return snap
+        dirs = sorted(self.root.iterdir()) if self.root.is_dir() else []
+        return {f"{d.name}/{rel}": tuple(v) for d in dirs if d.is_dir() and not d.name.startswith(".")
+                for rel, v in fingerprint(d).items()}
 
     def publish(self, stage: str, receipt: dict) -> None:
         """Receipt into the scratch folder, then the scratch folder renamed into place. A kill

@@ -77,11 +77,9 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
 def field_docs(params_cls: type | None) -> dict[str, str]:
     """The first line of the docstring under each dataclass field (the string literal after it); {} for None."""
     try:
-        tree = ast.parse(inspect.getsource(params_cls))
+        body = ast.parse(inspect.getsource(params_cls)).body[0].body   # the source of a class is its one statement
     except (OSError, TypeError, SyntaxError):
         return {}
-    cls = next((n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)), None)
-    body = cls.body if cls is not None else []
     return {a.target.id: b.value.value.strip().splitlines()[0] for a, b in zip(body, body[1:])
             if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
             and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
