@@ -46,22 +46,19 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[St
     return results
 
 
-def _dask_task(repo: str, name: str, profile: str | None, stage: str, force: bool, runs_root: str,
-               scenes_root: str | None, *upstream: StageResult) -> StageResult:
-    sr = SceneRun(Path(repo), name, profile=profile, runs_root=Path(runs_root),
-                  scenes_root=Path(scenes_root) if scenes_root else None)
+def _dask_task(sr: SceneRun, stage: str, force: bool, *upstream: StageResult) -> StageResult:
     return sr.run_stage(stage, force, {u.stage for u in upstream if u.state not in DONE})
 
 
-def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: str | None) -> list[list[StageResult]]:
+def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[list[StageResult]]:
     """Each stage a Dask task on a LocalCluster (127.0.0.1) or DASK_SCHEDULER_ADDRESS's cluster (runs/ shared by
     all workers), so scenes and independent stages run in parallel; ``resources`` become worker resources."""
     from dask.distributed import Client, LocalCluster
     addr = os.environ.get("DASK_SCHEDULER_ADDRESS")
-    cluster = None if addr else LocalCluster(n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1,
-                                             processes=True, host="127.0.0.1", dashboard_address=None)
-    client = Client(addr or cluster)
-    try:
+    cluster = contextlib.nullcontext(addr) if addr else LocalCluster(
+        n_workers=int(os.environ.get("DASK_WORKERS", "2")), threads_per_worker=1, processes=True, host="127.0.0.1",
+        dashboard_address=None)
+    with cluster as scheduler, Client(scheduler) as client:   # on exit the client closes, then our cluster
         have = set().union(*((w.get("resources") or {}) for w in client.scheduler_info().get("workers", {}).values()))
         futures = []
         for sr, stages in runs:
@@ -70,18 +67,13 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str], profile: s
                 spec = sr.pipe.stages[s]
                 deps = [futs[r.stage] for r in spec.inputs.values() if r.stage in futs]
                 res = {k: float(v) for k, v in spec.resources.items() if k in have and k != "cpus"}
-                futs[s] = client.submit(_dask_task, str(REPO), sr.scene.name, profile, s, s in force, str(sr.runs.parent),
-                                        sr.scenes_root and str(sr.scenes_root), *deps, resources=res or None,
+                futs[s] = client.submit(_dask_task, sr, s, s in force, *deps, resources=res or None,
                                         key=f"{sr.scene.name}-{s}-{os.getpid()}", pure=False)
             futures.append((sr, futs))
         for sr, futs in futures:
             for i, (s, f) in enumerate(futs.items(), 1):
                 print(f"[{i}/{len(futs)}] {sr.scene.name}/{s}: {outcome(f.result())}", flush=True)
         return [[f.result() for f in futs.values()] for _, futs in futures]
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def _selected(sr: SceneRun, args) -> list[str]:
@@ -110,7 +102,7 @@ def cmd_run(args) -> int:
         for sr, _ in runs:
             locks.enter_context(SceneLock(sr.runs / ".lock", sr.scene.name))
         if args.executor == "dask":
-            summaries = run_dask(runs, force, args.profile)
+            summaries = run_dask(runs, force)
         else:
             summaries = [run_scene_local(sr, st, force) for sr, st in runs]
     for (sr, _), results in zip(runs, summaries):
@@ -179,8 +171,7 @@ def cmd_list(args) -> int:
 def cmd_params(args) -> int:
     sr, s = _scene_stage(args)
     params = sr.params(s)   # checked first: a stage that does not import is named by file:line
-    cls = load_params_class(sr.pipe.stages[s])
-    docs = field_docs(cls) if cls else {}
+    docs = field_docs(load_params_class(sr.pipe.stages[s]))
     for k, v in params.items():
         print(f"{k} = {json.dumps(v)}    # {docs.get(k, '')}")
     return 0
