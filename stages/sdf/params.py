@@ -48,6 +48,8 @@ class Params:
     """lambda_Eik (Eq. 9)."""
     w_depth: float = 1.0
     """lambda_depth (Eq. 9), confidence-weighted MSE of z-depth in unit-frame units."""
+    depth_conf_min: float = 0.0
+    """Depth pixels below this confidence leave the depth loss (0 = every pixel, weighted by its confidence); 0.5 keeps what the depth stage found consistent across views and drops its hole fill, as the warm start's tsdf_conf_min does."""
     w_mask: float = 0.1
     """Weight of the mask BCE (only with masks)."""
     w_patch: float = 0.5

@@ -329,6 +329,31 @@ def test_each_ablation_switch_changes_the_model_or_the_loss(tmp_path):
     assert "patch" in t_full and "patch" not in _one_step_terms(data, Params(**{**QUICK, "w_patch": 0.0}), net_for(base)[0])
 
 
+def test_depth_conf_min_takes_the_hole_fill_out_of_the_depth_loss(tmp_path):
+    """Half the depth pixels get the hole fill's confidence (0.2) and a wrong depth: with depth_conf_min
+    0.5 the depth term is what it is with their depth right; without, it sees the error."""
+    from stages.sdf import build_wavelet_planes, read_wavelet_features
+    from stages.sdf.rays import build_pools, load_inputs
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    build_pools(data, 1.0)
+    feats, _, _ = read_wavelet_features(sc["wavelet"], False)
+
+    def term(conf_min, depth):
+        p = Params(**{**QUICK, "plane_res": 16, "w_patch": 0.0, "depth_conf_min": conf_min})
+        torch.manual_seed(0)
+        net = SDFNetwork(p, 4, build_wavelet_planes(data, feats, p.plane_res, 1))
+        data.depth = depth
+        return _one_step_terms(data, p, net)["depth"]
+
+    right = data.depth.clone()
+    filled = torch.arange(right.numel()) % 2 == 0
+    data.conf = torch.where(filled, 0.2, 1.0)
+    wrong = torch.where(filled, right * 1.5, right)
+    assert term(0.5, wrong) == pytest.approx(term(0.5, right), rel=1e-6)
+    assert term(0.0, wrong) > 2 * term(0.0, right)
+
+
 def _ablations(tmp_path, switches):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
     for sw in switches:
