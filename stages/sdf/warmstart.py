@@ -12,10 +12,10 @@
    ``tsdf_open_free`` an unobserved voxel from which enough axis directions reach the masks' free
    space is free too (``open_directions``). With ``tsdf_free_views`` a voxel inside the visual hull that
    fewer views see free beyond the band counts as unobserved (an overshooting depth pixel's streak).
-   With a background model (no outlining masks) a second
-   integration of the confident depth pixels' rays marks what some view looks at: unobserved voxels
-   there lie behind a seen surface (-1), while voxels no view looks at stay free (+1), so the field
-   does not close into a ball at the sphere where no camera looks.
+   With a background model (no outlining masks) a second integration of the confident depth pixels'
+   rays marks what some view looks at: unobserved voxels there lie behind a seen surface (-1), while
+   voxels no view looks at stay free (+1), so the field does not close into a ball at the sphere where
+   no camera looks.
 3. ``warm_targets``: each warm-start step draws points near the fused surface (jittered band voxels)
    and uniformly in the sphere; targets are the trilinear sign volume times the truncation.
    The loss (train.py) is L1 to the targets where |target| < truncation, a hinge beyond it
