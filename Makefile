@@ -48,8 +48,8 @@ compare: $(VENV)                   ## make compare NAME=a,b: two runs' 3D views 
 	@[[ "$(NAME)" =~ ^[A-Za-z0-9_-]+(,[A-Za-z0-9_-]+)+$$ ]] || { echo "error: give NAME=a,b (two or more run names, comma-separated)"; exit 2; }
 	$(PY) -m stages.report.compare $(NAME)
 
-test: $(VENV)                      ## the fast test suite (CPU only)
-	$(PY) -m pytest -q -x --durations=15
+test: $(VENV)                      ## the fast test suite (CPU only, two pytest-xdist workers)
+	$(PY) -m pytest -q -x -n 2 --durations=15
 
 test-all: $(VENV)                  ## including slow tests (real-data SfM, soak)
 	$(PY) -m pytest -q -m "" --durations=25
