@@ -34,10 +34,16 @@ def eikonal(grad: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tens
     return e.mean() if e.numel() else grad.sum() * 0
 
 
-def depth_mse(pred_z: torch.Tensor, prior_z: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
-    """Eq. 12 weighted by confidence: sum c (z - z_prior)^2 / sum c over rays with prior_z > 0."""
+def depth_mse(pred_z: torch.Tensor, prior_z: torch.Tensor, conf: torch.Tensor, robust_rel: float = 0.0) -> torch.Tensor:
+    """Eq. 12 weighted by confidence: sum c rho(z - z_prior) / sum c over rays with prior_z > 0, where rho
+    is the square (``robust_rel`` 0) or the Cauchy loss d^2 log(1 + (e / d)^2) of scale d = robust_rel z_prior:
+    the square below d, and a pull on the surface that fades as 1 / e beyond it. [N] z-depths, unit frame."""
     w = conf * (prior_z > 0)
-    return (w * (pred_z - prior_z) ** 2).sum() / w.sum().clamp_min(1e-6)
+    e2 = (pred_z - prior_z) ** 2
+    if robust_rel > 0:
+        d2 = (robust_rel * prior_z).square().clamp_min(1e-12)
+        e2 = d2 * torch.log1p(e2 / d2)
+    return (w * e2).sum() / w.sum().clamp_min(1e-6)
 
 
 def mask_bce(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -50,6 +50,8 @@ class Params:
     """lambda_depth (Eq. 9), confidence-weighted MSE of z-depth in unit-frame units."""
     depth_conf_min: float = 0.0
     """Depth pixels below this confidence leave the depth loss (0 = every pixel, weighted by its confidence); 0.5 keeps what the depth stage found consistent across views and drops its hole fill, as the warm start's tsdf_conf_min does."""
+    depth_robust_rel: float = 0.0
+    """Scale of the depth loss's Cauchy form as a share of the prior's depth (0 = the square of Eq. 12): an error beyond it pulls on the surface less and less, so a plane-sweep outlier cannot drag the density along its ray (the depth stage's own consistency tolerance, check_rel, is 0.01)."""
     w_mask: float = 0.1
     """Weight of the mask BCE (only with masks)."""
     w_patch: float = 0.5

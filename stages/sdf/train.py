@@ -167,7 +167,7 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
         # at the sphere's exit, so a missing surface costs what its depth error does
         pred = r.depth_full if net.background is not None else r.depth_t
         cf = cf * r.hit * (cf >= p.depth_conf_min)        # no SDF depth off the sphere; no prior below the floor
-        terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg])
+        terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg], p.depth_robust_rel)
     if p.w_patch > 0:
         terms["patch"] = patch_loss(net, fused, data, p, gen, dev, occ, patch)
     return terms, psnr(rgb[fg].numpy(), r.color[fg].detach().float().cpu().numpy()), r.inv_s.detach()

@@ -354,6 +354,40 @@ def test_depth_conf_min_takes_the_hole_fill_out_of_the_depth_loss(tmp_path):
     assert term(0.0, wrong) > 2 * term(0.0, right)
 
 
+def test_depth_robust_rel_keeps_the_square_for_inliers_and_fades_an_outliers_pull():
+    """The Cauchy form of the depth loss: at 0 it is the square of Eq. 12; with scale 1 % of the prior's depth
+    an inlier (0.1 %) pulls as the square does and an outlier (30 %) pulls at least 100x less."""
+    from stages.sdf import losses as L
+    prior = torch.full((4,), 3.0)
+    pred = (prior * torch.tensor([1.001, 0.999, 1.0005, 1.3])).requires_grad_(True)
+    conf = torch.tensor([1.0, 0.5, 1.0, 0.2])
+    plain = L.depth_mse(pred, prior, conf)
+    assert float(plain) == pytest.approx(float((conf * (pred - prior) ** 2).sum() / conf.sum()), rel=1e-6)
+    assert float(L.depth_mse(pred, prior, conf, 0.0)) == float(plain)
+    g_sq = torch.autograd.grad(plain, pred)[0]
+    g_rb = torch.autograd.grad(L.depth_mse(pred, prior, conf, 0.01), pred)[0]
+    assert torch.allclose(g_rb[:3], g_sq[:3], rtol=0.02)
+    assert abs(float(g_rb[3])) < abs(float(g_sq[3])) / 100
+
+
+def test_depth_robust_rel_reaches_the_rendering_step(tmp_path):
+    """Half the depth pixels 50 % too deep: the Cauchy depth term sees far less of that error than the square."""
+    from stages.sdf import build_wavelet_planes, read_wavelet_features
+    from stages.sdf.rays import build_pools, load_inputs
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    build_pools(data, 1.0)
+    feats, _, _ = read_wavelet_features(sc["wavelet"], False)
+    data.depth = torch.where(torch.arange(data.depth.numel()) % 2 == 0, data.depth * 1.5, data.depth)
+
+    def term(robust):
+        p = Params(**{**QUICK, "plane_res": 16, "w_patch": 0.0, "depth_robust_rel": robust})
+        torch.manual_seed(0)
+        return _one_step_terms(data, p, SDFNetwork(p, 4, build_wavelet_planes(data, feats, p.plane_res, 1)))["depth"]
+
+    assert term(0.01) < term(0.0) / 5
+
+
 def _ablations(tmp_path, switches):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
     for sw in switches:
