@@ -27,8 +27,8 @@ def icp_refine(points: np.ndarray, gt_v: np.ndarray, gt_f: np.ndarray, gt_from_r
     """(refined gt_from_rec [4, 4], info) for reconstruction samples ``points`` [N, 3] (rec frame)."""
     M = np.array(gt_from_rec, dtype=np.float64)
     gt_samples = gt_samples or min(300_000, 20 * len(points))
-    tgt, fi = sample_surface(gt_v, gt_f, gt_samples, np.random.default_rng(seed))
-    tri = np.asarray(gt_v, dtype=np.float64)[np.asarray(gt_f)[fi]]
+    tgt, face_idx = sample_surface(gt_v, gt_f, gt_samples, np.random.default_rng(seed))
+    tri = np.asarray(gt_v, dtype=np.float64)[np.asarray(gt_f)[face_idx]]
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
     tree = cKDTree(tgt)
@@ -52,10 +52,10 @@ def icp_refine(points: np.ndarray, gt_v: np.ndarray, gt_f: np.ndarray, gt_from_r
         J = np.concatenate([np.cross(ps - c, n), n], 1)          # [m, 6]
         x = -np.linalg.lstsq(J, r[sel], rcond=None)[0]
         dR = cv2.Rodrigues(x[:3])[0]
-        D = np.eye(4)
-        D[:3, :3] = dR
-        D[:3, 3] = c - dR @ c + x[3:]
-        M = D @ M
+        step_tf = np.eye(4)                                       # this iteration's rigid update
+        step_tf[:3, :3] = dR
+        step_tf[:3, 3] = c - dR @ c + x[3:]
+        M = step_tf @ M
         info["iterations"] = it + 1
         if np.linalg.norm(x[:3]) < tol and np.linalg.norm(x[3:]) < tol * max_dist:
             break

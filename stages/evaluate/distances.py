@@ -124,12 +124,12 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
     f = np.asarray(faces, dtype=np.int64)
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    fi = rng.choice(len(f), size=n, p=area / area.sum())
+    face_idx = rng.choice(len(f), size=n, p=area / area.sum())
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
-    a, b, c = tri[fi, 0], tri[fi, 1], tri[fi, 2]
+    a, b, c = tri[face_idx, 0], tri[face_idx, 1], tri[face_idx, 2]
     pts = a * (1 - s)[:, None] + b * (s * (1 - r2))[:, None] + c * (s * r2)[:, None]
-    return pts, fi
+    return pts, face_idx
 
 
 def mesh_area(vertices: np.ndarray, faces: np.ndarray) -> float:
