@@ -56,66 +56,113 @@ def mask_l1(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 # -- SparseNeuS patch loss ------------------------------------------------------------------------
+MIN_PATCH_VAR = 1e-5   # per-pixel grey variance below which a reference patch is textureless (8-bit noise ~1e-6)
+
+
 @dataclass
 class PatchViews:
-    """What the patch loss reads: gray images [H, W] per view and each training view's sources."""
-    grays: list[torch.Tensor]
-    sources: dict[int, list[int]]
+    """What the patch loss reads: the grey images of every view, flat in ``RayData``'s pixel order, and each
+    training view's source views."""
+    gray: torch.Tensor       # [P] grey values of every pixel, view after view (RayData.offsets)
+    offsets: torch.Tensor    # [V] first pixel of each view in ``gray``
+    hw: torch.Tensor         # [V, 2] (H, W) of each view
+    sources: torch.Tensor    # [V, S] the source views of each training view (row of a non-training view: unused)
+    usable: torch.Tensor     # [V] bool: a training view whose sources all have its size
 
     @staticmethod
     def build(data, n_sources: int = 4) -> "PatchViews":
-        """Gray images of every view; per training view the ``n_sources`` nearest other training views
+        """Grey images of every view; per training view the ``n_sources`` nearest other training views
         by camera-centre distance."""
         gray = data.rgb @ torch.tensor([0.299, 0.587, 0.114])
-        grays = [gray[data.offsets[v]:data.offsets[v + 1]].reshape(data.sizes[v]) for v in range(len(data.ids))]
         c = -(data.cam[:, :3, :3].transpose(1, 2) @ data.cam[:, :3, 3:])[..., 0]
-        tv = data.train_views
-        src = {v: sorted((u for u in tv if u != v), key=lambda u: float((c[v] - c[u]).norm()))[:n_sources]
-               for v in tv}
-        return PatchViews(grays, src)
+        tv, n = list(data.train_views), len(data.ids)
+        s = min(n_sources, len(tv) - 1)
+        sources = torch.zeros(n, max(s, 1), dtype=torch.long)
+        usable = torch.zeros(n, dtype=torch.bool)
+        for v in tv:
+            src = sorted((u for u in tv if u != v), key=lambda u: float((c[v] - c[u]).norm()))[:s]
+            if src:
+                sources[v] = torch.tensor(src)
+                usable[v] = all(data.sizes[u] == data.sizes[v] for u in src)
+        return PatchViews(gray, torch.tensor(data.offsets[:-1]), torch.tensor(data.sizes), sources, usable)
+
+    def to(self, dev: torch.device) -> "PatchViews":
+        return PatchViews(*(t.to(dev) for t in (self.gray, self.offsets, self.hw, self.sources, self.usable)))
+
+    def sample(self, view: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """Bilinear grey values of views ``view`` [...] at pixel coordinates uv [..., 2] (centres at +0.5;
+        zero outside the image, as grid_sample's zero padding) -> [...], differentiable in uv."""
+        hw = self.hw[view]
+        x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
+        x0, y0 = torch.floor(x.detach()), torch.floor(y.detach())
+        fx, fy = x - x0, y - y0
+        out = uv.new_zeros(uv.shape[:-1])
+        for dy, wy in ((0, 1 - fy), (1, fy)):
+            for dx, wx in ((0, 1 - fx), (1, fx)):
+                xi, yi = (x0 + dx).long(), (y0 + dy).long()
+                inside = (xi >= 0) & (xi < hw[..., 1]) & (yi >= 0) & (yi < hw[..., 0])
+                flat = self.offsets[view] + yi.clamp_min(0) * hw[..., 1] + xi.clamp_min(0)
+                out = out + wx * wy * torch.where(inside, self.gray[flat.clamp(0, self.gray.numel() - 1)], 0.0)
+        return out
 
 
 def patch_term(depth_t: torch.Tensor, normal: torch.Tensor, idx: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
-               data, views: PatchViews, k: int, max_rays: int = 64) -> torch.Tensor:
-    """SparseNeuS patch NCC on the first ``max_rays`` rays, grouped by reference view.
+               data, views: PatchViews, k: int, max_rays: int = 64, top: int = 2) -> torch.Tensor:
+    """SparseNeuS patch NCC on the first ``max_rays`` rays: per ray 1 - the mean of its best ``top`` NCCs over
+    its reference view's sources, averaged over the textured rays of each reference view, the views weighted
+    by their rays. All rays at once: the reference views' homographies are one batch.
 
-    depth_t [B] rendered ray distances, normal [B, 3], idx [B] pixel indices, o, d [B, 3] rays."""
-    b = min(max_rays, idx.shape[0])
-    q = o[:b] + d[:b] * depth_t[:b, None]
-    n = normal[:b]
-    ref_views = data.view[idx[:b]].to(q.device)
-    total, count = q.new_zeros(()), 0
-    for v in torch.unique(ref_views).tolist():
-        m = ref_views == v
-        srcs = views.sources.get(v) or []
-        if not srcs or any(data.sizes[s] != data.sizes[v] for s in srcs):
-            continue
-        vs = [v] + srcs
-        gs = torch.stack([views.grays[s] for s in vs], 0).to(q.device)
-        total = total + patch_ncc_loss(data.uv[idx[:b]].to(q.device)[m], q[m], n[m], 0, list(range(1, len(vs))), gs,
-                                       data.K[vs].to(q.device), data.cam[vs].to(q.device), k) * int(m.sum())
-        count += int(m.sum())
-    return total / max(count, 1)
+    depth_t [B] rendered ray distances, normal [B, 3], idx [B] pixel indices, o, d [B, 3] rays (unit frame).
+    Gradients reach the surface points and normals through the homographies (SparseNeuS / Geo-NeuS style)."""
+    b, dev = min(max_rays, idx.shape[0]), depth_t.device
+    ref = data.view[idx[:b].cpu()].to(dev)
+    keep = views.usable[ref].nonzero().squeeze(1)
+    if keep.numel() == 0:
+        return depth_t.sum() * 0.0
+    ref, pix = ref[keep], idx[:b].cpu()[keep.cpu()]
+    src = views.sources[ref]                                                             # [B, S]
+    q = (o[:b] + d[:b] * depth_t[:b, None])[keep]
+    n = F.normalize(normal[:b][keep], dim=-1)
+    pr = data.uv[pix].to(dev)[:, None] + patch_offsets(k).to(dev)[None]                  # [B, P, 2]
+    ref_patch = views.sample(ref[:, None].expand(-1, pr.shape[1]), pr)                   # [B, P]
+    K, cam = data.K.to(dev), data.cam.to(dev)
+    H = plane_homography(K[ref][:, None], K[src], cam[ref][:, None], cam[src], q[:, None], n[:, None])  # [B, S, 3, 3]
+    hom = torch.cat([pr, torch.ones_like(pr[..., :1])], -1)                              # [B, P, 3]
+    ps = hom[:, None] @ H.transpose(-1, -2)                                              # [B, S, P, 3]
+    uv = ps[..., :2] / ps[..., 2:].clamp_min(1e-6)
+    hw = views.hw[src][:, :, None]                                                       # [B, S, 1, 2]
+    inb = ((uv[..., 0] > 0) & (uv[..., 0] < hw[..., 1]) & (uv[..., 1] > 0) & (uv[..., 1] < hw[..., 0])).all(-1)
+    sc = ncc(ref_patch[:, None], views.sample(src[..., None].expand(-1, -1, pr.shape[1]), uv))
+    sc = torch.where(inb, sc, torch.full_like(sc, -1.0))                                 # [B, S]
+    per_ray = (1.0 - sc.topk(min(top, sc.shape[1]), -1).values).mean(-1)                 # [B]
+    textured = ref_patch.var(-1) > MIN_PATCH_VAR                                         # NCC is noise elsewhere
+    nv = len(data.ids)
+    loss_sum = per_ray.new_zeros(nv).index_add(0, ref, torch.where(textured, per_ray, 0.0))
+    n_textured = per_ray.new_zeros(nv).index_add(0, ref, textured.float())
+    n_rays = per_ray.new_zeros(nv).index_add(0, ref, torch.ones_like(per_ray))
+    view_loss = torch.where(n_textured > 0, loss_sum / n_textured.clamp_min(1.0), 0.0)
+    return (view_loss * n_rays).sum() / n_rays.sum()
 
 
 def plane_homography(K_ref: torch.Tensor, K_src: torch.Tensor, cam_ref: torch.Tensor, cam_src: torch.Tensor,
                      q: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """Homography ref pixels -> src pixels induced by the plane through q with normal n.
+    """Homography ref pixels -> src pixels induced by the plane through q with normal n; every argument
+    broadcasts over its leading dimensions.
 
-    K_* [3, 3]; cam_* [4, 4] cam_from_unit; q, n [B, 3] unit frame -> H [B, 3, 3].
+    K_* [..., 3, 3]; cam_* [..., 4, 4] cam_from_unit; q, n [..., 3] unit frame -> H [..., 3, 3].
     SparseNeuS Eq. 1: H = K (R_i + t_i n^T R_r^T / (n^T (q + R_r^T t_r))) K^-1 with (R_i, t_i) the
     pose of the source relative to the reference (R_i = R_s R_r^T, t_i = t_s - R_i t_r). Derivation:
     X = R_r^T (X_r - t_r) on the plane n^T X = n^T q  <=>  n^T R_r^T X_r / (n^T (q + R_r^T t_r)) = 1.
     """
-    Rr, tr = cam_ref[:3, :3], cam_ref[:3, 3]
-    Rs, ts = cam_src[:3, :3], cam_src[:3, 3]
-    Ri = Rs @ Rr.T
-    ti = ts - Ri @ tr
-    nr = n @ Rr.T                                     # [B, 3] = (R_r n)^T = n^T R_r^T
-    den = (n * (q + (Rr.T @ tr)[None])).sum(-1)        # [B]
+    Rr, tr = cam_ref[..., :3, :3], cam_ref[..., :3, 3]
+    Rs, ts = cam_src[..., :3, :3], cam_src[..., :3, 3]
+    Ri = Rs @ Rr.transpose(-1, -2)
+    ti = ts - (Ri @ tr[..., None])[..., 0]
+    nr = (Rr @ n[..., None])[..., 0]                                      # (R_r n)^T = n^T R_r^T
+    den = (n * (q + (Rr.transpose(-1, -2) @ tr[..., None])[..., 0])).sum(-1)
     den = torch.where(den.abs() < 1e-6, torch.full_like(den, 1e-6), den)
-    M = Ri[None] + ti[None, :, None] * nr[:, None, :] / den[:, None, None]
-    return K_src[None] @ M @ torch.linalg.inv(K_ref)[None]
+    M = Ri + ti[..., :, None] * nr[..., None, :] / den[..., None, None]
+    return K_src @ M @ torch.linalg.inv(K_ref)
 
 
 def patch_offsets(k: int, step: float = 1.0) -> torch.Tensor:
@@ -125,51 +172,9 @@ def patch_offsets(k: int, step: float = 1.0) -> torch.Tensor:
     return torch.stack([u.reshape(-1), v.reshape(-1)], -1)
 
 
-def sample_gray(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear sample of a gray image [H, W] at pixel coords uv [..., 2] (centres at +0.5) -> [...]."""
-    h, w = img.shape
-    g = torch.stack([uv[..., 0] / w * 2 - 1, uv[..., 1] / h * 2 - 1], -1)
-    out = F.grid_sample(img[None, None], g.reshape(1, 1, -1, 2), mode="bilinear", padding_mode="zeros",
-                        align_corners=False)
-    return out.reshape(uv.shape[:-1])
-
-
-MIN_PATCH_VAR = 1e-5   # per-pixel grey variance below which a reference patch is textureless (8-bit noise ~1e-6)
-
-
 def ncc(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
-    """Normalised cross-correlation of patches a, b [..., P] -> [...] in [-1, 1]. ``eps`` only guards
-    the division: a larger one (1e-4 here before) halves the score of low-contrast patches."""
+    """Normalised cross-correlation of patches a, b [..., P] (broadcast) -> [...] in [-1, 1]. ``eps`` only
+    guards the division: a larger one (1e-4 here before) halves the score of low-contrast patches."""
     a = a - a.mean(-1, keepdim=True)
     b = b - b.mean(-1, keepdim=True)
     return (a * b).sum(-1) / torch.sqrt((a * a).sum(-1) * (b * b).sum(-1) + eps)
-
-
-def patch_ncc_loss(uv_ref: torch.Tensor, q: torch.Tensor, n: torch.Tensor, ref: int, srcs: list[int],
-                   grays: torch.Tensor, Ks: torch.Tensor, cams: torch.Tensor, k: int = 5, top: int = 2) -> torch.Tensor:
-    """Patch loss for rays of one reference view: 1 - mean of the best ``top`` NCCs over source views.
-
-    uv_ref [B, 2] pixel centres in the ref view; q [B, 3] rendered surface points; n [B, 3] normals;
-    grays [V, H, W] gray images in [0, 1]; Ks [V, 3, 3]; cams [V, 4, 4] cam_from_unit.
-    Gradients reach q and n through the homographies (SparseNeuS / Geo-NeuS style).
-    """
-    off = patch_offsets(k).to(uv_ref)
-    pr = uv_ref[:, None] + off[None]                                                  # [B, P, 2]
-    ref_patch = sample_gray(grays[ref], pr)
-    hom = torch.cat([pr, torch.ones_like(pr[..., :1])], -1)                           # [B, P, 3]
-    scores = []
-    for s in srcs:
-        H = plane_homography(Ks[ref], Ks[s], cams[ref], cams[s], q, F.normalize(n, dim=-1))
-        ps = hom @ H.transpose(1, 2)
-        z = ps[..., 2:].clamp_min(1e-6)
-        uv = ps[..., :2] / z
-        hgt, wid = grays.shape[1:]
-        inb = ((uv[..., 0] > 0) & (uv[..., 0] < wid) & (uv[..., 1] > 0) & (uv[..., 1] < hgt)).all(-1)
-        sc = ncc(ref_patch, sample_gray(grays[s], uv))
-        scores.append(torch.where(inb, sc, torch.full_like(sc, -1.0)))
-    sc = torch.stack(scores, -1)                                                       # [B, S]
-    best = sc.topk(min(top, sc.shape[1]), -1).values
-    textured = ref_patch.var(-1) > MIN_PATCH_VAR                                       # NCC is noise elsewhere
-    if not bool(textured.any()):
-        return sc.new_zeros(())
-    return (1.0 - best[textured]).mean()

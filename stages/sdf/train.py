@@ -233,7 +233,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
         st = TrainState(0, {}, {}, gen.get_state(), None, [], digest)
     steps = range(st.step, total if stop_after is None else min(stop_after, total))
     it = progress(steps, "fit") if progress else steps
-    patch = L.PatchViews.build(data) if p.w_patch > 0 else None
+    patch = L.PatchViews.build(data).to(dev) if p.w_patch > 0 else None
     c2f_span = int(p.coarse_to_fine_frac * (warm if warm else p.iterations))
     held = net.geometry_parameters() if warm and p.color_warmup else []
     bf16 = p.bf16 and fast_bf16(dev)

@@ -740,6 +740,50 @@ def test_patch_ncc_is_near_one_on_the_true_surface_and_drops_off_it(tmp_path):
     assert min(loss[-0.05], loss[0.05]) > loss[0.0] and min(loss[-0.1], loss[0.1]) > loss[0.0] + 0.05, loss
 
 
+def test_batched_patch_term_matches_a_per_ray_loop_with_grid_sample(tmp_path):
+    """patch_term does all rays' homographies and bilinear reads at once; a plain loop over the rays with
+    F.grid_sample on each view's grey image (zero padding) gives the same loss and surface gradient."""
+    import torch.nn.functional as F
+    from stages.sdf.losses import MIN_PATCH_VAR, PatchViews, ncc, patch_offsets, patch_term, plane_homography
+    from stages.sdf.rays import load_inputs, rays_for
+    sc = make_sphere_scene(tmp_path, views=8, res=48)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    views = PatchViews.build(data, 3)
+    uv = torch.rand(500, 2) * 60 - 6                                   # reads in and off the 48 x 48 image
+    grey = views.gray[data.offsets[2]:data.offsets[3]].reshape(data.sizes[2])
+    ref = F.grid_sample(grey[None, None], (uv / 48 * 2 - 1).reshape(1, 1, -1, 2), align_corners=False).reshape(-1)
+    assert torch.allclose(views.sample(torch.full((500,), 2), uv), ref, atol=1e-5)
+    sel = torch.nonzero(data.depth > 0).squeeze(1)
+    sel = sel[torch.randperm(sel.numel(), generator=torch.Generator().manual_seed(1))[:80]]
+    o, d, zc = rays_for(data, sel)
+    t = (data.depth[sel] / zc + 0.01 * torch.randn(sel.numel(), generator=torch.Generator().manual_seed(2)))
+    t.requires_grad_(True)
+    q = o + d * t[:, None]
+    n = (q / q.norm(dim=-1, keepdim=True)).detach()
+    got = patch_term(t, n, sel, o, d, data, views, 5, max_rays=80)
+    per_view: dict[int, list] = {}
+    for i in range(sel.numel()):
+        v = int(data.view[sel[i]])
+        pr = data.uv[sel[i]][None] + patch_offsets(5)
+        img = lambda u: views.gray[data.offsets[u]:data.offsets[u + 1]].reshape(data.sizes[u])
+        read = lambda u, xy: F.grid_sample(img(u)[None, None], (xy / 48 * 2 - 1)[None, None], align_corners=False).reshape(-1)
+        rp = read(v, pr)
+        scores = []
+        for s in views.sources[v].tolist():
+            H = plane_homography(data.K[v], data.K[s], data.cam[v], data.cam[s], q[i:i + 1], n[i:i + 1])[0]
+            ps = torch.cat([pr, torch.ones(25, 1)], -1) @ H.T
+            xy = ps[:, :2] / ps[:, 2:].clamp_min(1e-6)
+            inside = bool(((xy > 0) & (xy < 48)).all())
+            scores.append(ncc(rp, read(s, xy)) if inside else torch.tensor(-1.0))
+        loss = 1 - torch.stack(scores).topk(2).values.mean()
+        per_view.setdefault(v, []).append((loss, bool(rp.var() > MIN_PATCH_VAR)))
+    want = sum(len(r) * (torch.stack([x for x, ok in r if ok]).mean() if any(ok for _, ok in r) else 0.0)
+               for r in per_view.values()) / sel.numel()
+    assert float(got) == pytest.approx(float(want), abs=1e-5) and 0.0 < float(got) < 1.0
+    g_got, g_want = torch.autograd.grad(got, t, retain_graph=True)[0], torch.autograd.grad(want, t)[0]
+    assert torch.allclose(g_got, g_want, atol=1e-5) and float(g_want.abs().max()) > 1e-3
+
+
 class _BallNet(torch.nn.Module):
     """A stand-in for SDFNetwork: the SDF of a ball of radius r with one learnable offset (sdf - b)."""
 
