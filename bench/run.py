@@ -6,8 +6,8 @@ section) and prints markdown tables. Variant scenes (ablations, the gt depth bac
 points, real photos, the ``rendered`` scenes of suites.yaml) live in
 ``runs/_bench/scenes/<name>/scene.yaml`` and run in ``runs/_bench/runs/<name>/``; variants that
 differ from their base only in params adopt the base's published folders of every stage those
-params leave untouched (runner.api: the DAG and the cache layout are the runner's; the copies keep
-their mtimes, so they count as cached: checked and recorded per variant).
+params leave untouched (``Pipeline.unaffected``, ``RunsFolder.adopt``: the DAG and the cache layout are the
+runner's; the copies keep their mtimes, so they count as cached: checked and recorded per variant).
 """
 from __future__ import annotations
 
@@ -69,7 +69,6 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     """Write runs/_bench/scenes/<vname>/scene.yaml = base scene's keys + params (+ cfg_over) and
     adopt the base's published stages that ``params`` leave untouched (none with ``cfg_over``).
     Returns what was copied and whether the runner sees the copies as cached."""
-    from runner.api import adopt_stage, unaffected_stages
     from runner.spec import load_scene
     base_sr = ctx.scene_run(base, bench=base_bench)
     bscene = base_sr.scene
@@ -94,7 +93,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     sr = ctx.scene_run(vname, bench=True)
     copied = []
     if not cfg_over:                                       # a changed scene config reruns everything
-        copied = [s for s in unaffected_stages(sr, params or {}) if adopt_stage(base_sr, sr, s)]
+        copied = [s for s in sr.pipe.unaffected(params or {}) if sr.folder.adopt(base_sr.folder, s)]
     states = {r.stage: r.state for r in sr.states()}
     ok = all(states.get(s) == "done" for s in copied)
     base_states = {r.stage: r.state for r in base_sr.states()} if copied else {}
@@ -117,14 +116,13 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
                  before: str | None = None) -> dict:
     """Run every stale stage of a scene (under its lock), or only ``until`` (a stage or several) and
     their upstream, or only what ``before`` depends on; returns states and wall time."""
-    from runner.api import upstream_stages
     from runner.cli import run_scene_local
-    from runner.errors import RunError
+    from runner.context import RunError
     from runner.files import SceneLock
     sr = ctx.scene_run(name, bench=bench)
     if isinstance(until, str):
         until = [until]
-    stages = upstream_stages(sr, before) if before else sr.select(until=until or None)
+    stages = sr.pipe.upstream(before) if before else sr.select(until=until or None)
     until = until or before
     sr.validate(stages)
     sr.runs.mkdir(parents=True, exist_ok=True)
@@ -155,10 +153,9 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
 
 def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
     """Metrics (metrics.json) and per-stage time / peak memory (receipts) of a scene's runs."""
-    from runner.api import stage_order
     sr = ctx.scene_run(name, bench=bench)
     stages = {}
-    for s in stage_order(sr):            # DAG order: the tables keep it
+    for s in sr.pipe.order:              # DAG order: the tables keep it
         rec = sr.receipt(s)
         if rec:
             stages[s] = {"duration_s": rec.get("duration_s"), "peak_mem_mb": rec.get("peak_mem_mb")}
@@ -385,14 +382,13 @@ def peer_stages(ctx: Ctx, name: str, bench: bool = False) -> list[str]:
 def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -> dict:
     """TSDF fusion of the depth maps (and images, cameras, masks) the fitted stage reads, or of the
     GT depth, scored like our mesh."""
-    from runner.api import input_dir
     from runner.params import build
     from runner.spec import load_params_class
     from stages.evaluate import evaluate
     from .tsdf import fuse
     sr = ctx.scene_run(name, bench=bench)
-    seen = {k: input_dir(sr, FITTED, k) for k in PEER_INPUTS}
-    gt = input_dir(sr, "evaluate", "gt")
+    seen = {k: sr.input_dir(FITTED, k) for k in PEER_INPUTS}
+    gt = sr.input_dir("evaluate", "gt")
     missing = [k for k in ("images", "cameras", "depth") if seen[k] is None] + ([] if gt else ["gt"])
     if missing:
         raise RuntimeError(f"{name}: {', '.join(missing)} not published yet; run the scene until {FITTED}'s inputs")
@@ -452,7 +448,6 @@ def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics
     from runner.spec import load_params_class
     from stages.common.cameras import read_camera_set
     from stages.common.io import read_ply
-    from runner.api import input_dir
     from stages.evaluate import _cull_views, _gt_cameras  # noqa: PLC2701 - same culling as the evaluator
     from .crosscheck import crosscheck
     m = json.loads(metrics.read_text())
@@ -464,7 +459,7 @@ def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics
     T = np.array(m.get("gt_from_rec") or np.eye(4))
     rv = rv @ T[:3, :3].T + T[:3, 3]
     gt_cams = _gt_cameras(gt, gi.get("cameras"))
-    masks = input_dir(sr, "evaluate", "masks")
+    masks = sr.input_dir("evaluate", "masks")
     est = read_camera_set(sr.output_dir("sfm", "cameras"))[0]
     cull = _cull_views(gi, gt, gt_cams, masks, est, T) if P.cull_masks else None
     size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0

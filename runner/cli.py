@@ -10,8 +10,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from .engine import DONE, SceneRun, StageResult
-from .errors import RunError, SpecError
+from .context import RunError, SpecError
+from .engine import SceneRun, StageResult
 from .files import SceneLock
 from .params import did_you_mean, field_docs
 from .spec import SOURCE_STAGE, load_params_class, load_pipeline, module_available
@@ -32,14 +32,12 @@ def outcome(res: StageResult) -> str:
 
 def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[StageResult]:
     """Run the stages in order, a console line each (two if it runs); skip when upstream failed, stop at a failure."""
-    results, incomplete = [], set()
+    results: list[StageResult] = []
     for i, s in enumerate(stages, 1):
         tag = f"[{i}/{len(stages)}] {sr.scene.name}/{s}"
         log = os.path.relpath(sr.folder.scratch(s) / "log.txt")
-        res = sr.run_stage(s, s in force, incomplete, lambda: print(f"{tag}: running (log: {log})", flush=True))
+        res = sr.run_stage(s, s in force, results, lambda: print(f"{tag}: running (log: {log})", flush=True))
         results.append(res)
-        if res.state not in DONE:
-            incomplete.add(s)
         print(f"{tag}: {outcome(res)}", flush=True)
         if res.state == "failed":
             break
@@ -47,7 +45,7 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[St
 
 
 def _dask_task(sr: SceneRun, stage: str, force: bool, *upstream: StageResult) -> StageResult:
-    return sr.run_stage(stage, force, {u.stage for u in upstream if u.state not in DONE})
+    return sr.run_stage(stage, force, upstream)
 
 
 def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[list[StageResult]]:
@@ -141,19 +139,12 @@ def _scene_stage(args) -> tuple[SceneRun, str]:
 
 def cmd_explain(args) -> int:
     sr, s = _scene_stage(args)
-    rec, (kp, problem) = sr.receipt(s), (sr.key_parts(s) if sr.available(s) else (None, ""))
-    if not sr.available(s):
-        print(f"{s}: not implemented yet (no module {sr.pipe.stages[s].target})")
-    elif rec is None:
-        print(f"{s}: will run: it has never completed" + (f" ({problem})" if problem else ""))
-    elif kp is None:
-        print(f"{s}: will run after its upstream: {problem}")
-    elif kp.key == rec["key"]:
-        why = sr.why_stale(s, kp, rec)
-        print(f"{s}: will run: {why}" if why else f"{s}: up to date (key {kp.key[:12]})")
-    else:
-        print(f"{s}: will run (key {rec['key'][:12]} -> {kp.key[:12]}) because:")
-        print("\n".join(f"  - {line}" for line in sr.explain_diff(s, kp, rec)))
+    v = sr.verdict(s)
+    old, new = (v.rec or {}).get("key", "")[:12], v.kp.key[:12] if v.kp else ""
+    what = {"done": "up to date", "stale": "will run", "missing": "will run: it has never completed",
+            "not_implemented": "cannot run"}[v.state]
+    keys = f" (key {old} -> {new})" if old and new and old != new else f" (key {new})" if new else ""
+    print(f"{s}: {what}{keys}" + (" because:" if v.why else "") + "".join(f"\n  - {w}" for w in v.why))
     return 0
 
 

@@ -1,5 +1,6 @@
 """The stage context, the only door a stage has to its inputs, outputs and the scene: a stage builds
-no paths of its own (``ctx.checkpoint_dir`` survives an interrupted run of the same key)."""
+no paths of its own (``ctx.checkpoint_dir`` survives an interrupted run of the same key). The errors
+the runner reports as one line (no traceback) are here too."""
 from __future__ import annotations
 
 import logging
@@ -16,6 +17,14 @@ T = TypeVar("T")
 
 class StageInputError(Exception):
     """Bad input for a stage: the message is one line that names the file or field and the fix."""
+
+
+class SpecError(Exception):
+    """pipeline.yaml / scene.yaml is invalid: the message names FILE:LINE and the fix."""
+
+
+class RunError(Exception):
+    """A run could not proceed (lock held, stage failed, upstream missing)."""
 
 
 def within(root: Path, rel: str | Path) -> Path | None:

@@ -35,10 +35,11 @@ from .params import build
 from .spec import SOURCE_STAGE, Pipeline, Scene, import_stage
 
 if TYPE_CHECKING:
-    from .keys import KeyParts
+    from .engine import KeyParts
 
 RECEIPT = "_stage.json"
 FAILED = "_failed.json"
+RESULT = "_result.json"   # what the child writes in the scratch folder, beside _job.json and log.txt
 
 VERSION_PKGS = ("numpy", "torch", "pycolmap", "opencv-contrib-python-headless", "onnxruntime", "OpenImageIO",
                 "pymeshlab", "scikit-image", "PyWavelets", "scipy", "dask")
@@ -66,8 +67,6 @@ class Job:
     scene: str
     scene_dir: str
     profile: str
-    log: str
-    result: str
     scene_config: dict[str, Any] = field(default_factory=dict)
     gpu: bool = False
     receipts: dict[str, dict] = field(default_factory=dict)
@@ -160,6 +159,18 @@ class RunsFolder:
         write_json(d / FAILED, {"stage": stage, "key": key, "cause": cause, "time": time.time()})
         shutil.rmtree(self.scratch(stage), ignore_errors=True)
 
+    def adopt(self, src: RunsFolder, stage: str) -> bool:
+        """Copy ``src``'s published ``stage`` here, mtimes kept so the receipt's fingerprints match and a run
+        here sees it cached when it computes the same key; False when ``src`` has not published ``stage``."""
+        rec, target = src.receipt(stage), self.stage_dir(stage)
+        if rec is None:
+            return False
+        if target.exists() and self.receipt(stage) != rec:
+            shutil.rmtree(target)
+        if not target.exists():
+            shutil.copytree(src.stage_dir(stage), target, copy_function=shutil.copy2)
+        return True
+
     def clean(self, stage: str | None = None) -> list[str]:
         targets = [self.stage_dir(stage), self.scratch(stage), self.checkpoints(stage)] if stage else [self.root]
         removed = [str(t) for t in targets if t.exists()]
@@ -181,7 +192,6 @@ class Executor:
                    inputs=inputs, outputs={o: str(scratch / o) for o in spec.outputs},
                    checkpoint_dir=str(self.runs.checkpoints(stage, kp.key)), scene=self.scene.name,
                    scene_dir=str(self.scene.dir), scene_config=self.scene.config, profile=self.profile,
-                   log=str(scratch / "log.txt"), result=str(scratch / "_result.json"),
                    gpu=bool(spec.resources.get("gpu")), receipts=receipts)
 
     def execute(self, stage: str, kp: KeyParts, receipts: dict[str, dict]) -> StageResult:
@@ -195,14 +205,14 @@ class Executor:
         start, t0 = time.time(), time.monotonic()
         returncode, peak_mb = self._spawn(scratch / "_job.json")
         duration = time.monotonic() - t0
-        res = read_json(job.result) or {}
+        res = read_json(scratch / RESULT) or {}
         cause = None if returncode == 0 and res.get("ok") else res.get("cause") or (
             f"killed by signal {-returncode}" if returncode < 0 else f"exited with code {returncode}")
         cause = cause or self._stray_writes(before) or self._check_outputs(stage)
         if cause is None:
             try:
                 (scratch / "_job.json").unlink()
-                Path(job.result).unlink(missing_ok=True)
+                (scratch / RESULT).unlink(missing_ok=True)
                 self.runs.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
                 return StageResult(stage, "ran", "", duration)
             except OSError as e:  # disk full or unwritable runs/: nothing is published
@@ -272,7 +282,7 @@ def _die_with_parent() -> None:
 
 
 # -- the child process ----------------------------------------------------------------------------
-def _route_output(log_path: str, stage: str) -> tuple[logging.Logger, IO[str]]:
+def _route_output(log_path: Path, stage: str) -> tuple[logging.Logger, IO[str]]:
     """Fds 1 and 2, every logger and captured warnings into the log file (appended); the stage's own
     warnings also to the console, a line-buffered stream on the old stderr. Returns (log, console)."""
     console = os.fdopen(os.dup(2), "w", buffering=1)
@@ -326,9 +336,9 @@ def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> str | None:
 
 
 def main(job_path: str) -> int:
-    job = Job(**json.loads(Path(job_path).read_text()))
+    job, scratch = Job(**json.loads(Path(job_path).read_text())), Path(job_path).parent
     sys.path.insert(0, job.repo)   # the stage's own imports (a custom repo's packages)
-    log, console = _route_output(job.log, job.stage)
+    log, console = _route_output(scratch / "log.txt", job.stage)
     try:
         cause = _run_command(job, log) if job.kind == "command" else _run_module(job, log, console)
     except StageInputError as e:
@@ -337,7 +347,7 @@ def main(job_path: str) -> int:
     except BaseException as e:  # noqa: BLE001 - every failure is reported as one line + traceback in the log
         log.error("%s", traceback.format_exc())
         cause = _cause(e)
-    write_json(Path(job.result), {"ok": cause is None, **({"cause": cause} if cause else {})})
+    write_json(scratch / RESULT, {"ok": cause is None, **({"cause": cause} if cause else {})})
     return 0 if cause is None else 1
 
 

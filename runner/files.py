@@ -15,7 +15,7 @@ from typing import IO, Any, Callable, Iterator
 
 import psutil
 
-from .errors import RunError
+from .context import RunError
 
 Fingerprint = dict[str, list[int]]
 

@@ -11,12 +11,11 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import yaml
 
-from .context import within
-from .errors import SpecError
+from .context import SpecError, within
 from .params import did_you_mean
 
 _PLAIN_TAGS = {"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq", "tag:yaml.org,2002:omap"}
@@ -189,14 +188,20 @@ class Pipeline:
     where: Where                    # pipeline.yaml, where the profiles are
     default_profile: str
 
-    def upstream(self, name: str) -> set[str]:
-        """The stages ``name`` reads from, directly or not."""
+    def upstream(self, name: str) -> list[str]:
+        """The stages ``name`` reads from, directly or not, in DAG order."""
         direct = {r.stage for r in self.stages[name].inputs.values() if r.stage != SOURCE_STAGE}
-        return direct.union(*map(self.upstream, direct))
+        up = direct.union(*map(self.upstream, direct))
+        return [s for s in self.order if s in up]
 
-    def downstream(self, name: str) -> set[str]:
-        """The stages that read from ``name``, directly or not."""
-        return {s for s in self.stages if name in self.upstream(s)}
+    def downstream(self, name: str) -> list[str]:
+        """The stages that read from ``name``, directly or not, in DAG order."""
+        return [s for s in self.order if name in self.upstream(s)]
+
+    def unaffected(self, changed: Iterable[str]) -> list[str]:
+        """The stages, in DAG order, that neither are in ``changed`` nor read (directly or not) from one."""
+        hit = {h for s in changed if s in self.stages for h in (s, *self.downstream(s))}
+        return [s for s in self.order if s not in hit]
 
 
 def _find_spec(target: str):

@@ -16,8 +16,7 @@ from html import escape
 from dataclasses import dataclass
 from pathlib import Path
 
-from runner.context import StageInputError
-from runner.errors import RunError, SpecError
+from runner.context import RunError, SpecError, StageInputError
 
 from stages.common.io import read_json
 

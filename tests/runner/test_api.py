@@ -1,9 +1,8 @@
-"""runner.api: what tools (the bench) ask of a scene's runs instead of rebuilding the DAG or the layout."""
+"""What tools (the bench) ask of a scene's runs instead of rebuilding the DAG or the layout: ``Pipeline``'s
+orders, ``SceneRun.input_dir``, ``RunsFolder.adopt``."""
 from __future__ import annotations
 
 import os
-
-from runner.api import adopt_stage, input_dir, stage_order, unaffected_stages, upstream_stages
 
 from .fake_repo import make_repo, run_all, scene_run
 
@@ -39,22 +38,23 @@ profiles:
 def test_order_upstream_and_unaffected(tmp_path):
     make_repo(tmp_path, pipeline=DIAMOND)
     sr = scene_run(tmp_path)
-    assert stage_order(sr) == ["a", "b", "c", "d"]                 # DAG order, not file order
-    assert upstream_stages(sr, "d") == ["a", "b", "c"] and upstream_stages(sr, "a") == []
-    assert unaffected_stages(sr, {"c": {}}) == ["a", "b"]
-    assert unaffected_stages(sr, ["b"]) == ["a"] and unaffected_stages(sr, ["d"]) == ["a", "b", "c"]
-    assert unaffected_stages(sr, ["not_a_stage"]) == ["a", "b", "c", "d"]
+    assert sr.pipe.order == ["a", "b", "c", "d"]                   # DAG order, not file order
+    assert sr.pipe.upstream("d") == ["a", "b", "c"] and sr.pipe.upstream("a") == []
+    assert sr.pipe.downstream("b") == ["c", "d"] and sr.pipe.downstream("a") == ["b", "c", "d"]
+    assert sr.pipe.unaffected({"c": {}}) == ["a", "b"]
+    assert sr.pipe.unaffected(["b"]) == ["a"] and sr.pipe.unaffected(["d"]) == ["a", "b", "c"]
+    assert sr.pipe.unaffected(["not_a_stage"]) == ["a", "b", "c", "d"]
 
 
 def test_input_dir_follows_the_wiring(tmp_path):
     make_repo(tmp_path, pipeline=DIAMOND)
     sr = scene_run(tmp_path)
-    assert input_dir(sr, "a", "scene") == tmp_path / "scenes" / "s1"
-    assert input_dir(sr, "d", "src") is None                       # c has not published yet
+    assert sr.input_dir("a", "scene") == tmp_path / "scenes" / "s1"
+    assert sr.input_dir("d", "src") is None                       # c has not published yet
     run_all(tmp_path)
     sr = scene_run(tmp_path)
-    assert input_dir(sr, "d", "src") == sr.runs / "c" / "out" and input_dir(sr, "d", "other") == sr.runs / "a" / "out"
-    assert (input_dir(sr, "d", "src") / "x.txt").read_text().endswith("v")
+    assert sr.input_dir("d", "src") == sr.runs / "c" / "out" and sr.input_dir("d", "other") == sr.runs / "a" / "out"
+    assert (sr.input_dir("d", "src") / "x.txt").read_text().endswith("v")
 
 
 def test_adopt_stage_is_seen_as_cached(tmp_path):
@@ -66,11 +66,11 @@ def test_adopt_stage_is_seen_as_cached(tmp_path):
     (tmp_path / "scenes" / "s2" / "images").mkdir(parents=True)
     (tmp_path / "scenes" / "s2" / "images" / "note.txt").write_text("a scene file")
     dst = scene_run(tmp_path, "s2")
-    assert adopt_stage(src, dst, "a") and adopt_stage(src, dst, "b")
+    assert dst.folder.adopt(src.folder, "a") and dst.folder.adopt(src.folder, "b")
     mt = os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns
     assert mt == os.stat(src.stage_dir("a") / "out" / "x.txt").st_mtime_ns
     states = {r.stage: r.state for r in dst.states()}
     assert states == {"a": "done", "b": "done", "c": "missing"}
-    assert adopt_stage(src, dst, "a") and os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
+    assert dst.folder.adopt(src.folder, "a") and os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
     (tmp_path / "scenes" / "s3" / "images").mkdir(parents=True)
-    assert not adopt_stage(scene_run(tmp_path, "s3"), dst, "a")   # nothing published there
+    assert not dst.folder.adopt(scene_run(tmp_path, "s3").folder, "a")   # nothing published there

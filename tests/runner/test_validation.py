@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from runner.errors import SpecError
+from runner.context import SpecError
 from tests.runner.fake_repo import PIPELINE, cli, make_repo, run_all, scene_run
 
 
