@@ -382,8 +382,7 @@ def peer_stages(ctx: Ctx, name: str, bench: bool = False) -> list[str]:
 def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -> dict:
     """TSDF fusion of the depth maps (and images, cameras, masks) the fitted stage reads, or of the
     GT depth, scored like our mesh."""
-    from runner.params import build
-    from runner.spec import load_params_class
+    from runner.spec import build, load_params_class
     from stages.evaluate import evaluate
     from .tsdf import fuse
     sr = ctx.scene_run(name, bench=bench)
@@ -444,8 +443,7 @@ def section_peer(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
 
 
 def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics: Path) -> dict:
-    from runner.params import build
-    from runner.spec import load_params_class
+    from runner.spec import build, load_params_class
     from stages.common.cameras import read_camera_set
     from stages.common.io import read_ply
     from stages.evaluate import _cull_views, _gt_cameras  # noqa: PLC2701 - same culling as the evaluator

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="sdf Params for the fusion")
     a = ap.parse_args(argv)
     import yaml
-    from runner.params import ParamError, build, check_overrides
+    from runner.spec import ParamError, build, check_overrides
     from stages.sdf import Params
     given = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}    # typed, checked as scene.yaml is
     try:

@@ -13,8 +13,7 @@ from pathlib import Path
 from .context import RunError, SpecError
 from .engine import SceneRun, StageResult
 from .files import SceneLock
-from .params import did_you_mean, field_docs
-from .spec import SOURCE_STAGE, load_params_class, load_pipeline, module_available
+from .spec import SOURCE_STAGE, did_you_mean, field_docs, load_params_class, load_pipeline, module_available
 
 REPO = Path(os.environ.get("RUNNER_REPO") or Path(__file__).resolve().parents[1])
 SCENES = Path(os.environ["RUNNER_SCENES_DIR"]) if os.environ.get("RUNNER_SCENES_DIR") else None
@@ -139,12 +138,12 @@ def _scene_stage(args) -> tuple[SceneRun, str]:
 
 def cmd_explain(args) -> int:
     sr, s = _scene_stage(args)
-    v = sr.verdict(s)
-    old, new = (v.rec or {}).get("key", "")[:12], v.kp.key[:12] if v.kp else ""
+    row, kp = sr.verdict(s)
+    new = kp.key[:12] if kp else ""
     what = {"done": "up to date", "stale": "will run", "missing": "will run: it has never completed",
-            "not_implemented": "cannot run"}[v.state]
-    keys = f" (key {old} -> {new})" if old and new and old != new else f" (key {new})" if new else ""
-    print(f"{s}: {what}{keys}" + (" because:" if v.why else "") + "".join(f"\n  - {w}" for w in v.why))
+            "not_implemented": "cannot run"}[row.state]
+    keys = f" (key {row.key} -> {new})" if row.key and new and row.key != new else f" (key {new})" if new else ""
+    print(f"{s}: {what}{keys}" + (f": {row.reason}" if row.reason else ""))
     return 0
 
 
@@ -181,7 +180,8 @@ COMMANDS = {  # name: (function, help, [(argument, options)])
         ("names", {"nargs": "+"}), ("--only", {"action": "append", "metavar": "STAGE"}),
         ("--from", {"dest": "from_", "action": "append", "metavar": "STAGE"}),
         ("--until", {"action": "append", "metavar": "STAGE"}), ("--force", {"action": "append", "metavar": "STAGE"}),
-        ("--profile", {}), ("--executor", {"choices": ["local", "dask"], "default": os.environ.get("EXECUTOR") or "local"})]),
+        ("--profile", {}),
+        ("--executor", {"choices": ["local", "dask"], "default": os.environ.get("EXECUTOR") or "local"})]),
     "status": (cmd_status, "done / stale / missing / failed per stage",
                [("name", {}), ("--json", {"action": "store_true"}), ("--profile", {})]),
     "explain": (cmd_explain, "why a stage would rerun", [("name", {}), ("stage", {}), ("--profile", {})]),

@@ -69,37 +69,38 @@ class SceneInfo:
         return p
 
 
+@dataclass
 class StageContext:
     """What ``run(ctx, params)`` receives. Built by the runner (or by tests via ``for_test``).
     ``console`` is the terminal (the runner's stderr); the process's own stdout and stderr go to log.txt."""
+    stage: str
+    scene: SceneInfo
+    inputs: Mapping[str, Path | None]    # declared input -> folder (None: optional and absent); read by input()
+    outputs: Mapping[str, Path]          # declared output -> folder; written through output()
+    checkpoint_dir: Path
+    device: str = "cpu"
+    log: logging.Logger | None = None
+    receipts: Mapping[str, dict] = field(default_factory=dict)   # the published stages' _stage.json, read-only
+    progress_every_s: float = 10.0
+    console: IO[str] | None = None
+    repo: Path | None = None
 
-    def __init__(self, stage: str, scene: SceneInfo, inputs: Mapping[str, Path | None],
-                 outputs: Mapping[str, Path], checkpoint_dir: Path, device: str = "cpu",
-                 log: logging.Logger | None = None, receipts: Mapping[str, dict] | None = None,
-                 progress_every_s: float = 10.0, console: IO[str] | None = None, repo: Path | None = None):
-        self.stage = stage
-        self.scene = scene
-        self._inputs = dict(inputs)
-        self._outputs = dict(outputs)
-        self.checkpoint_dir = checkpoint_dir
-        self.device = device
-        self.log = log or logging.getLogger(f"stage.{stage}")
-        self._receipts = MappingProxyType(dict(receipts or {}))
-        self._progress_every_s = progress_every_s
-        self.console = console
-        self.repo = Path(repo) if repo else Path.cwd()
+    def __post_init__(self) -> None:
+        self.log = self.log or logging.getLogger(f"stage.{self.stage}")
+        self.receipts = MappingProxyType(dict(self.receipts))
+        self.repo = Path(self.repo) if self.repo else Path.cwd()
 
     def input(self, name: str) -> Path:
         """Folder of a declared input (KeyError if undeclared, StageInputError if optional and absent)."""
-        if name not in self._inputs:
-            raise KeyError(f"stage {self.stage!r} declares no input {name!r}; declared: {sorted(self._inputs)}")
-        if (p := self._inputs[name]) is None:
+        if name not in self.inputs:
+            raise KeyError(f"stage {self.stage!r} declares no input {name!r}; declared: {sorted(self.inputs)}")
+        if (p := self.inputs[name]) is None:
             raise StageInputError(f"stage {self.stage}: optional input {name!r} is not available")
         return p
 
     def has_input(self, name: str) -> bool:
         """True when the (possibly optional) input exists for this run."""
-        return self._inputs.get(name) is not None
+        return self.inputs.get(name) is not None
 
     def optional_input(self, name: str) -> Path | None:
         """Folder of an optional input (declared ``stage.output?``), None when it is absent."""
@@ -107,9 +108,9 @@ class StageContext:
 
     def output(self, name: str) -> Path:
         """Folder to write a declared output artifact into (created on first use)."""
-        if name not in self._outputs:
-            raise KeyError(f"stage {self.stage!r} declares no output {name!r}; declared: {sorted(self._outputs)}")
-        p = self._outputs[name]
+        if name not in self.outputs:
+            raise KeyError(f"stage {self.stage!r} declares no output {name!r}; declared: {sorted(self.outputs)}")
+        p = self.outputs[name]
         p.mkdir(parents=True, exist_ok=True)
         return p
 
@@ -124,10 +125,6 @@ class StageContext:
                                   "scene folder")
         return p
 
-    def receipts(self) -> Mapping[str, dict]:
-        """Receipts (``_stage.json`` contents) of the scene's published stages, read-only."""
-        return self._receipts
-
     def progress(self, iterable: Iterable[T], desc: str = "", total: int | None = None) -> Iterator[T]:
         """Iterate with progress: one tqdm bar on a terminal console; otherwise a line in the log every
         ``progress_every_s`` and on the console every minute (only loops that long show there)."""
@@ -140,7 +137,7 @@ class StageContext:
         for i, item in enumerate(iterable):
             yield item
             now = time.monotonic()
-            if now - last < self._progress_every_s:
+            if now - last < self.progress_every_s:
                 continue
             last, done = now, i + 1
             line = (f"{desc} {done}/{total} ({100 * done / total:.0f}%) ETA {(now - t0) / done * (total - done):.0f}s"

@@ -6,17 +6,16 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import dataclass
+from functools import cached_property, partial
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from .context import SpecError, resolve_param_path
 from .execute import Executor, RunsFolder, StageResult
 from .files import canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
-from .params import ParamError, build, check_overrides, defaults, did_you_mean
-from .spec import (SOURCE_STAGE, Pipeline, Scene, Where, code_files, load_params_class, load_pipeline, load_scene,
-                   module_available)
+from .spec import (SOURCE_STAGE, ParamError, Pipeline, Scene, Where, build, check_overrides, code_files, defaults,
+                   did_you_mean, load_params_class, load_pipeline, load_scene, module_available)
 
 
 @dataclass
@@ -29,21 +28,13 @@ class KeyParts:
 
 
 @dataclass
-class Verdict:
-    """A stage's state against its receipt: not_implemented, missing (never published), stale or done."""
-    state: str
-    why: list[str] = field(default_factory=list)   # one line a reason; empty when done
-    kp: KeyParts | None = None                     # None: it cannot be keyed now (see ``why``)
-    rec: dict | None = None                        # its receipt
-
-
-@dataclass
 class StatusRow:
-    """One line of ``runner status``: done / stale / missing / failed / not_implemented."""
+    """A stage's state against its receipt, one line of ``runner status``: not_implemented, missing (never
+    published), stale or done, with why; failed (in status) when its last run failed after the receipt."""
     stage: str
     state: str = ""
     reason: str = ""
-    key: str = ""
+    key: str = ""                        # the receipt's key, 12 hex digits
     duration_s: float | None = None
     finished: str | None = None
     peak_mem_mb: float | None = None
@@ -213,23 +204,25 @@ class SceneRun:
                       for k in _changed(rec.get("inputs", {}), kp.inputs)]
 
     # -- state and running --------------------------------------------------------------------
-    def verdict(self, stage: str, blocked_by: Sequence[str] = ()) -> Verdict:
-        """The one rule for a stage's state: not_implemented without its code; missing or stale, with why, while
-        it cannot be keyed (an input from a stage in ``blocked_by``, or unpublished upstream); stale when its
-        receipt stands for another key or its outputs changed after publishing; else done."""
-        spec, rec = self.pipe.stages[stage], self.receipt(stage)
+    def verdict(self, stage: str, blocked_by: Sequence[str] = ()) -> tuple[StatusRow, KeyParts | None]:
+        """The one rule for a stage's state (and its key parts): not_implemented without its code; missing or
+        stale, with why, while it cannot be keyed (an input from a stage in ``blocked_by``, or unpublished
+        upstream); stale when its receipt stands for another key or its outputs changed after publishing; else done."""
+        spec, rec = self.pipe.stages[stage], self.receipt(stage) or {}
+        row = partial(StatusRow, stage, key=rec.get("key", "")[:12],
+                      **{k: rec.get(k) for k in ("duration_s", "finished", "peak_mem_mb")})
         if not self.available(stage):
-            return Verdict("not_implemented", [f"not implemented yet (no module {spec.target})"], None, rec)
+            return row("not_implemented", f"not implemented yet (no module {spec.target})"), None
         if blocked_by:
             kp, problem = None, f"upstream {', '.join(dict.fromkeys(blocked_by))} not done"
         else:
             kp, problem = self.key_parts(stage)
-        if kp is None or rec is None:
-            return Verdict("missing" if rec is None else "stale", [problem] if problem else [], kp, rec)
+        if kp is None or not rec:
+            return row("stale" if rec else "missing", problem), kp
         if kp.key != rec["key"]:
-            return Verdict("stale", self.explain_diff(stage, kp, rec) or ["key changed"], kp, rec)
+            return row("stale", "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"), kp
         changed = self.folder.outputs_changed(stage, rec)
-        return Verdict("stale" if changed else "done", [changed] if changed else [], kp, rec)
+        return row("stale" if changed else "done", changed), kp
 
     def states(self) -> list[StatusRow]:
         """The state of every stage, in DAG order (an input from a stage not done blocks, an optional one
@@ -237,13 +230,10 @@ class SceneRun:
         rows: dict[str, StatusRow] = {}
         for s in self.pipe.order:
             up = [(r, rows[r.stage].state) for r in self.pipe.stages[s].inputs.values() if r.stage in rows]
-            v = self.verdict(s, [r.stage for r, st in up if st != "done"
-                                 and not (r.optional and st == "not_implemented")])
-            failed = self.folder.failure(s) if v.state != "not_implemented" else None
-            state, reason = ("failed", failed.get("cause", "")) if failed else (v.state, "; ".join(v.why))
-            rec = v.rec or {}
-            rows[s] = StatusRow(s, state, reason, rec.get("key", "")[:12],
-                                **{k: rec.get(k) for k in ("duration_s", "finished", "peak_mem_mb")})
+            blocked = [r.stage for r, st in up if st != "done" and not (r.optional and st == "not_implemented")]
+            row = rows[s] = self.verdict(s, blocked)[0]
+            if row.state != "not_implemented" and (failed := self.folder.failure(s)):
+                row.state, row.reason = "failed", failed.get("cause", "")
         return list(rows.values())
 
     def run_stage(self, stage: str, force: bool = False, before: Iterable[StageResult] = (),
@@ -252,16 +242,16 @@ class SceneRun:
         comes from a stage that did not run or come from the cache in ``before`` (this run's results)."""
         got = {r.stage: r.state for r in before}
         ins = self.pipe.stages[stage].inputs.values()
-        v = self.verdict(stage, [r.stage for r in ins if got.get(r.stage, "ran") not in ("ran", "cached")
-                                 and not r.optional])
-        if v.kp is None:
-            return StageResult(stage, "not_implemented" if v.state == "not_implemented" else "skipped", "; ".join(v.why))
-        if v.state == "done" and not force:
-            return StageResult(stage, "cached", "", v.rec.get("duration_s", 0.0))
+        row, kp = self.verdict(stage, [r.stage for r in ins if got.get(r.stage, "ran") not in ("ran", "cached")
+                                       and not r.optional])
+        if kp is None:   # not implemented, or an input is not there
+            return StageResult(stage, row.state if row.state == "not_implemented" else "skipped", row.reason)
+        if row.state == "done" and not force:
+            return StageResult(stage, "cached", "", row.duration_s or 0.0)
         on_start()
         receipts = {s: {**r, "state": "done", "cache_hit": got.get(s) == "cached"}   # for the report's stage table
                     for s in self.pipe.order if (r := self.receipt(s))}
-        return self.executor.execute(stage, v.kp, receipts)
+        return self.executor.execute(stage, kp, receipts)
 
 
 def _changed(old: dict, new: dict) -> list[str]:

@@ -31,8 +31,7 @@ from typing import IO, TYPE_CHECKING, Any
 from . import __version__
 from .context import SceneInfo, StageContext, StageInputError, pick_device
 from .files import fingerprint, folder_digest, fsync_dir, read_json, write_json
-from .params import build
-from .spec import SOURCE_STAGE, Pipeline, Scene, import_stage
+from .spec import SOURCE_STAGE, Pipeline, Scene, build, import_stage
 
 if TYPE_CHECKING:
     from .engine import KeyParts

@@ -1,22 +1,29 @@
 """What a user writes, validated before anything runs: pipeline.yaml (the DAG), scene.yaml and the
 built-in scenes (runner/builtin_scenes.yaml). YAML is loaded safely with the line of every key, so
-every error names ``file:LINE`` and the fix."""
+every error names ``file:LINE`` and the fix. Stage params are checked against the stage's frozen ``Params``
+dataclass (SceneRun.params layers them): unknown keys refused with "did you mean", values type-checked (int,
+float, bool, str, ``X | None``, ``Literal``, ``tuple``/``list``) and normalised to canonical JSON values."""
 from __future__ import annotations
 
 import ast
+import contextlib
+import dataclasses
+import difflib
 import graphlib
 import importlib
 import importlib.util
+import inspect
 import re
 import sys
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Literal, Union, get_args, get_origin
 
 import yaml
 
 from .context import SpecError, within
-from .params import did_you_mean
 
 _PLAIN_TAGS = {"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq", "tag:yaml.org,2002:omap"}
 
@@ -126,7 +133,8 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
         else:
             known = sorted([*builtins, *(p.name for p in root.glob("*") if p.is_dir())])   # no folder: no names
             raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
-                            f"built-in scene of that name{did_you_mean(name, known)}; put photos in scenes/{name}/images/")
+                            f"built-in scene of that name{did_you_mean(name, known)}; "
+                            f"put photos in scenes/{name}/images/")
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise SpecError(f"{where.label}:1: a scene.yaml must be a mapping of keys (source, poses, params, ...)")
@@ -391,3 +399,124 @@ def import_stage(kind: str, target: str | Path, name: str):
     sys.modules[ms.name] = mod
     ms.loader.exec_module(mod)
     return mod
+
+
+# -- stage params against the stage's Params dataclass ------------------------------------------
+class ParamError(Exception):
+    """(key, message): the caller adds file:line."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key = key
+
+
+def did_you_mean(name: str, options) -> str:
+    m = difflib.get_close_matches(str(name), [str(o) for o in options], n=1, cutoff=0.5)
+    return f"; did you mean {m[0]!r}?" if m else f"; known: {', '.join(sorted(map(str, options))) or 'none'}"
+
+
+def _type_name(hint: Any) -> str:
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+SCALARS = {  # type: (accepts, what the message says is expected)
+    bool: (lambda v: isinstance(v, bool), "true/false"),
+    int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+    str: (lambda v: isinstance(v, str), "a string"),
+    type(None): (lambda v: v is None, "null"),
+}
+
+
+def check_value(value: Any, hint: Any, where: str) -> Any:
+    """Return ``value`` converted to the JSON-canonical form of ``hint`` or raise TypeError."""
+    origin, args = get_origin(hint), get_args(hint)
+    if hint is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        for h in args:
+            with contextlib.suppress(TypeError):
+                return check_value(value, h, where)
+        raise TypeError(f"{where}: expected {_type_name(hint)}, got {value!r}")
+    if origin is Literal:
+        if value in args and type(value) in {type(a) for a in args}:
+            return value
+        bare_on = isinstance(value, bool) and "on" in args
+        hint_yaml = " (YAML reads a bare on/off as a boolean: quote it)" if bare_on else ""
+        raise TypeError(f"{where}: expected one of {list(args)}, got {value!r}{hint_yaml}")
+    if hint in SCALARS:
+        ok, what = SCALARS[hint]
+        if not ok(value):
+            raise TypeError(f"{where}: expected {what}, got {value!r}")
+        return float(value) if hint is float else value
+    if origin in (tuple, list) or hint in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+            if len(value) != len(args):
+                raise TypeError(f"{where}: expected {len(args)} items, got {len(value)}")
+            return [check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        return [check_value(v, args[0] if args else Any, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected a mapping, got {value!r}")
+        return {str(k): v for k, v in value.items()}
+    raise TypeError(f"{where}: unsupported Params type {_type_name(hint)}")
+
+
+def field_docs(params_cls: type | None) -> dict[str, str]:
+    """The first line of the docstring under each dataclass field (the string literal after it); {} for None."""
+    try:
+        body = ast.parse(inspect.getsource(params_cls)).body[0].body   # the source of a class is its one statement
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    return {a.target.id: b.value.value.strip().splitlines()[0] for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
+
+
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default (its factory's value), or MISSING when it has none."""
+    return f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+
+
+def defaults(params_cls: type | None) -> dict[str, Any]:
+    """Default values of every field as canonical JSON values."""
+    if params_cls is None:
+        return {}
+    hints = typing.get_type_hints(params_cls)
+    return {f.name: check_value(d, hints[f.name], f.name) for f in dataclasses.fields(params_cls)
+            if (d := _default(f)) is not dataclasses.MISSING}
+
+
+def check_overrides(params_cls: type | None, overrides: dict, stage: str) -> dict[str, Any]:
+    """Check one layer of overrides; returns canonical values. Raises ParamError(key, msg)."""
+    if not isinstance(overrides, dict):
+        raise ParamError("", f"params of stage {stage!r} must be a mapping, got {overrides!r}")
+    if params_cls is None:  # stages without a Params dataclass (shell commands) take free params
+        return dict(overrides)
+    hints, out = typing.get_type_hints(params_cls), {}
+    for k, v in overrides.items():
+        if k not in hints:
+            raise ParamError(k, f"stage {stage!r} has no param {k!r}{did_you_mean(k, hints)}")
+        try:
+            out[k] = check_value(v, hints[k], f"{stage}.{k}")
+        except TypeError as e:
+            raise ParamError(k, str(e)) from None
+    return out
+
+
+def _is_tuple(h: Any) -> bool:
+    return h is not None and any(x is tuple or get_origin(x) is tuple for x in (h, *get_args(h)))
+
+
+def build(params_cls: type | None, resolved: dict[str, Any]) -> Any:
+    """Instantiate the Params dataclass from resolved canonical values (lists -> tuples)."""
+    if params_cls is None:
+        return dict(resolved)
+    hints = typing.get_type_hints(params_cls)
+    kw = {k: tuple(v) if isinstance(v, list) and _is_tuple(hints.get(k)) else v for k, v in resolved.items()}
+    for f in dataclasses.fields(params_cls):
+        if f.name not in kw and _default(f) is dataclasses.MISSING:
+            raise ParamError(f.name, f"required param {f.name!r} has no value; set it in pipeline.yaml or scene.yaml")
+    return params_cls(**kw)

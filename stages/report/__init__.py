@@ -67,7 +67,7 @@ def run(ctx: StageContext, params: Params) -> None:
     opt = {n: ctx.optional_input(n) for n in OPTIONAL_INPUTS}
     figs = {s: ctx.input(f"fig_{s}") for s in FIGURE_INPUTS if ctx.has_input(f"fig_{s}")}
     build_report(ctx.output("report"), ReportInputs(ctx.input("images"), figures=figs, **opt),
-                 dict(ctx.receipts()), ctx.scene.name, ctx.scene.profile, params)
+                 dict(ctx.receipts), ctx.scene.name, ctx.scene.profile, params)
 
 
 def check_inputs(inp: ReportInputs) -> None:
