@@ -1,21 +1,51 @@
-"""One scene under one pipeline: ``SceneRun`` plans; ``Executor`` (a stage in a subprocess) and ``RunsFolder``
-(receipts, publish by rename; execute.py) do the rest. key(stage) = hash(stage id, digest of its code files, its
-resolved params as canonical JSON, the content digest of every input artifact and of every file or folder a string
-param names); ``verdict`` is the one rule for a stage's state that status, run and explain tell."""
+"""One scene under one pipeline: ``SceneRun`` plans, keys, runs a stage in a child process (execute.py) and
+publishes it by rename into its ``RunsFolder``. key(stage) = hash(stage id, digest of its code files, its resolved
+params as canonical JSON, the content digest of every input artifact and of every file or folder a string param
+names); ``verdict`` is the one rule for a stage's state that status, run and explain tell.
+
+    runs/NAME/<stage>/<output>/...    published outputs (one folder per declared output)
+    runs/NAME/<stage>/_stage.json     receipt: key, code/params/input digests, output digests, timings
+    runs/NAME/<stage>/log.txt         the stage's log (also kept when it fails, beside _failed.json)
+    runs/NAME/.scratch/<stage>/       where a running stage writes; renamed into place when valid
+    runs/NAME/.checkpoints/<stage>/<key>/   survives an interruption of the same key
+    runs/NAME/.lock                   one run per scene
+"""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-from dataclasses import dataclass
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
 from functools import cached_property, partial
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+from . import __version__
 from .context import SpecError, resolve_param_path
-from .execute import Executor, RunsFolder, StageResult
-from .files import canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
+from .execute import RESULT, Job
+from .files import canonical_json, file_sha, fingerprint, folder_digest, fsync_dir, read_json, text_digest, write_json
 from .spec import (SOURCE_STAGE, ParamError, Pipeline, Scene, Where, build, check_overrides, code_files, defaults,
                    did_you_mean, load_params_class, load_pipeline, load_scene, module_available)
+
+RECEIPT = "_stage.json"
+FAILED = "_failed.json"
+
+VERSION_PKGS = ("numpy", "torch", "pycolmap", "opencv-contrib-python-headless", "onnxruntime", "OpenImageIO",
+                "pymeshlab", "scikit-image", "PyWavelets", "scipy", "dask")
+
+
+@dataclass
+class StageResult:
+    stage: str
+    state: str            # ran | cached | failed | skipped | not_implemented
+    message: str = ""
+    duration_s: float = 0.0
 
 
 @dataclass
@@ -40,6 +70,106 @@ class StatusRow:
     peak_mem_mb: float | None = None
 
 
+def versions() -> dict[str, str]:
+    from importlib import metadata
+    out = {"python": platform.python_version(), "runner": __version__}
+    for p in VERSION_PKGS:
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            out[p] = metadata.version(p)
+    return out
+
+
+@dataclass
+class RunsFolder:
+    root: Path   # runs/NAME
+
+    def stage_dir(self, stage: str) -> Path:
+        return self.root / stage
+
+    def output_dir(self, stage: str, output: str) -> Path:
+        """Where ``stage`` publishes its output ``output`` (whether or not it has run)."""
+        return self.stage_dir(stage) / output
+
+    def scratch(self, stage: str) -> Path:
+        return self.root / ".scratch" / stage
+
+    def checkpoints(self, stage: str, key: str | None = None) -> Path:
+        d = self.root / ".checkpoints" / stage
+        return d / key[:16] if key else d
+
+    def receipt(self, stage: str) -> dict | None:
+        r = read_json(self.stage_dir(stage) / RECEIPT)
+        return r if isinstance(r, dict) and r.get("key") else None
+
+    def failure(self, stage: str) -> dict | None:
+        """The failure marker, when it is newer than the receipt."""
+        f, rec = read_json(self.stage_dir(stage) / FAILED), self.receipt(stage)
+        return f if isinstance(f, dict) and (not rec or f.get("time", 0) > rec.get("finished_ts", 0)) else None
+
+    def outputs_changed(self, stage: str, receipt: dict) -> str:
+        """How the published outputs differ from the receipt ('' if not): by fingerprint, then content hash."""
+        for name, o in receipt.get("outputs", {}).items():
+            folder = self.stage_dir(stage) / name
+            if fingerprint(folder) == o.get("files"):
+                continue
+            if not folder.exists():
+                return f"output {name} is missing"
+            if folder_digest(folder)[0] != o.get("digest"):
+                return f"output {name} was modified after publishing"
+        return ""
+
+    def snapshot(self) -> dict[str, tuple]:
+        """Fingerprint of the published stages (not scratch or checkpoints), to catch stray writes."""
+        dirs = sorted(self.root.iterdir()) if self.root.is_dir() else []
+        return {f"{d.name}/{rel}": tuple(v) for d in dirs if d.is_dir() and not d.name.startswith(".")
+                for rel, v in fingerprint(d).items()}
+
+    def publish(self, stage: str, receipt: dict) -> None:
+        """Receipt into the scratch folder, then the scratch folder renamed into place. A kill
+        between the two renames leaves no stage folder: the stage is 'missing' and reruns."""
+        scratch, final = self.scratch(stage), self.stage_dir(stage)
+        write_json(scratch / RECEIPT, receipt, fsync=True)
+        trash = self.root / ".trash" / f"{stage}-{os.getpid()}-{time.monotonic_ns()}"
+        if final.exists():
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(final, trash)
+        if os.environ.get("RUNNER_TEST_PUBLISH_PAUSE"):   # lets the kill soak hit mid-publish
+            time.sleep(float(os.environ["RUNNER_TEST_PUBLISH_PAUSE"]))
+        os.rename(scratch, final)
+        fsync_dir(final.parent)
+        shutil.rmtree(trash, ignore_errors=True)
+        shutil.rmtree(self.checkpoints(stage), ignore_errors=True)
+
+    def fail(self, stage: str, key: str, cause: str) -> None:
+        """Keep the log and a failure marker in the stage folder; drop the scratch folder."""
+        d = self.stage_dir(stage)
+        d.mkdir(parents=True, exist_ok=True)
+        log = self.scratch(stage) / "log.txt"
+        if log.exists():
+            shutil.copyfile(log, d / "log.txt")
+        write_json(d / FAILED, {"stage": stage, "key": key, "cause": cause, "time": time.time()})
+        shutil.rmtree(self.scratch(stage), ignore_errors=True)
+
+    def adopt(self, src: RunsFolder, stage: str) -> bool:
+        """Copy ``src``'s published ``stage`` here, mtimes kept so the receipt's fingerprints match and a run
+        here sees it cached when it computes the same key; False when ``src`` has not published ``stage``."""
+        rec, target = src.receipt(stage), self.stage_dir(stage)
+        if rec is None:
+            return False
+        if target.exists() and self.receipt(stage) != rec:
+            shutil.rmtree(target)
+        if not target.exists():
+            shutil.copytree(src.stage_dir(stage), target, copy_function=shutil.copy2)
+        return True
+
+    def clean(self, stage: str | None = None) -> list[str]:
+        targets = [self.stage_dir(stage), self.scratch(stage), self.checkpoints(stage)] if stage else [self.root]
+        removed = [str(t) for t in targets if t.exists()]
+        for t in removed:
+            shutil.rmtree(t)
+        return removed
+
+
 class SceneRun:
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
                  scenes_root: Path | None = None):
@@ -53,7 +183,6 @@ class SceneRun:
         root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
         self.runs = Path(root) / name
         self.folder = RunsFolder(self.runs)
-        self.executor = Executor(self.repo, self.scene, self.pipe, self.profile, self.folder)
         self._params: dict[str, dict] = {}
         self._code: dict[str, tuple[str, dict]] = {}
         f = self.folder   # its answers, under the names the CLI, bench and tests use
@@ -82,11 +211,12 @@ class SceneRun:
 
     def input_dir(self, stage: str, name: str) -> Path | None:
         """The published folder ``stage``'s input ``name`` reads (the scene folder for ``scene.dir``); None if
-        unpublished."""
+        unpublished (what a run of ``stage`` is given)."""
         ref = self.pipe.stages[stage].inputs[name]
         if ref.stage == SOURCE_STAGE:
             return self.scene.dir
-        return self.output_dir(ref.stage, ref.output) if self.receipt(ref.stage) else None
+        published = (self.receipt(ref.stage) or {}).get("outputs", {})
+        return self.output_dir(ref.stage, ref.output) if ref.output in published else None
 
     # -- the cache key ------------------------------------------------------------------------
     def params(self, stage: str) -> dict[str, Any]:
@@ -249,9 +379,103 @@ class SceneRun:
         if row.state == "done" and not force:
             return StageResult(stage, "cached", "", row.duration_s or 0.0)
         on_start()
-        receipts = {s: {**r, "state": "done", "cache_hit": got.get(s) == "cached"}   # for the report's stage table
-                    for s in self.pipe.order if (r := self.receipt(s))}
-        return self.executor.execute(stage, kp, receipts)
+        return self._execute(stage, kp, {s for s, st in got.items() if st == "cached"})
+
+    def _execute(self, stage: str, kp: KeyParts, cached: set[str]) -> StageResult:
+        """Run ``stage`` in a child process in its scratch folder, check what it wrote, then publish it (or
+        leave a failure marker); ``cached``: the stages this run took from the cache, for the report."""
+        spec, scratch = self.pipe.stages[stage], self.folder.scratch(stage)
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        job = Job(repo=str(self.repo), stage=stage, kind=spec.kind,
+                  target=str(spec.target) if spec.kind == "file" else spec.target, params=kp.params,
+                  inputs={i: str(p) if (p := self.input_dir(stage, i)) else None for i in spec.inputs},
+                  outputs={o: str(scratch / o) for o in spec.outputs},
+                  checkpoint_dir=str(self.folder.checkpoints(stage, kp.key)), scene=self.scene.name,
+                  scene_dir=str(self.scene.dir), scene_config=self.scene.config, profile=self.profile,
+                  gpu=bool(spec.resources.get("gpu")),
+                  receipts={s: {**r, "state": "done", "cache_hit": s in cached}
+                            for s in self.pipe.order if (r := self.receipt(s))})
+        Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
+        write_json(scratch / "_job.json", asdict(job))
+        before = self.folder.snapshot()
+        start, t0 = time.time(), time.monotonic()
+        returncode, peak_mb = self._spawn(scratch / "_job.json")
+        duration = time.monotonic() - t0
+        res = read_json(scratch / RESULT) or {}
+        cause = None if returncode == 0 and res.get("ok") else res.get("cause") or (
+            f"killed by signal {-returncode}" if returncode < 0 else f"exited with code {returncode}")
+        cause = cause or self._stray_writes(before) or self._check_outputs(stage)
+        if cause is None:
+            try:
+                (scratch / "_job.json").unlink()
+                (scratch / RESULT).unlink(missing_ok=True)
+                self.folder.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
+                return StageResult(stage, "ran", "", duration)
+            except OSError as e:  # disk full or unwritable runs/: nothing is published
+                why = "disk full" if e.errno == 28 else "could not write"
+                cause = f"{why} while publishing ({e.filename or e}); free space and rerun"
+        self.folder.fail(stage, kp.key, cause)
+        return StageResult(stage, "failed", cause, duration)
+
+    def _spawn(self, job_path: Path) -> tuple[int, float]:
+        """(exit code, peak memory MB) of ``python -m runner.execute JOB``."""
+        code_root = str(Path(__file__).resolve().parents[1])
+        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ,   # spinning OpenMP threads stall when cores are shared
+               "PYTHONPATH": os.pathsep.join(filter(None, [code_root, str(self.repo), os.environ.get("PYTHONPATH")]))}
+        proc = subprocess.Popen([sys.executable, "-m", "runner.execute", str(job_path)], cwd=str(self.repo),
+                                env=env, preexec_fn=_die_with_parent)
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+        except KeyboardInterrupt:
+            proc.kill()
+            proc.wait()
+            raise
+        return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024.0
+
+    def _stray_writes(self, before: dict) -> str | None:
+        after = self.folder.snapshot()
+        if after == before:
+            return None
+        for rel in set(after) - set(before):   # files it created there are removed again
+            (self.runs / rel).unlink(missing_ok=True)
+        changed = sorted(set(after.items()) ^ set(before.items()))
+        return (f"wrote outside its output folders: runs/{self.scene.name}/{changed[0][0]}; a stage may only write "
+                "to ctx.output(...)")
+
+    def _check_outputs(self, stage: str) -> str | None:
+        from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
+        for oname, schema in self.pipe.stages[stage].outputs.items():
+            folder = self.folder.scratch(stage) / oname
+            if not folder.exists():
+                return f"exited 0 without writing its output {oname!r} ({schema})"
+            try:
+                check_artifact(folder, schema, f"{stage}.{oname}")
+            except ArtifactError as e:
+                return str(e)
+        return None
+
+    def _receipt(self, stage: str, kp: KeyParts, res: dict, start: float, duration: float, peak_mb: float) -> dict:
+        spec = self.pipe.stages[stage]
+        outputs = {}
+        for oname, schema in spec.outputs.items():
+            d, fp, _ = folder_digest(self.folder.scratch(stage) / oname)
+            outputs[oname] = {"schema": schema, "digest": d, "files": fp}
+        return {"stage": stage, "key": kp.key, "code_digest": kp.code, "code_files": kp.code_files,
+                "params": kp.params, "inputs": kp.inputs, "input_refs": {k: r.label for k, r in spec.inputs.items()},
+                "outputs": outputs, "versions": versions(),
+                "start": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_ts": time.time(),
+                "duration_s": round(duration, 3), "peak_mem_mb": round(peak_mb, 1), "profile": self.profile,
+                "scene": self.scene.name, "host": platform.node(), "resources": spec.resources,
+                "extra": res.get("extra", {})}
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGKILL when the runner dies, so a killed run leaves no orphan writing."""
+    import ctypes
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
 def _changed(old: dict, new: dict) -> list[str]:
