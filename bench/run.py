@@ -6,7 +6,7 @@ section) and prints markdown tables. Variant scenes (ablations, the gt depth bac
 points, real photos, the ``rendered`` scenes of suites.yaml) live in
 ``runs/_bench/scenes/<name>/scene.yaml`` and run in ``runs/_bench/runs/<name>/``; variants that
 differ from their base only in params adopt the base's published folders of every stage those
-params leave untouched (``Pipeline.unaffected``, ``RunsFolder.adopt``: the DAG and the cache layout are the
+params leave untouched (``Pipeline.unaffected``, ``SceneRun.adopt``: the DAG and the cache layout are the
 runner's; the copies keep their mtimes, so they count as cached: checked and recorded per variant).
 """
 from __future__ import annotations
@@ -93,7 +93,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     sr = ctx.scene_run(vname, bench=True)
     copied = []
     if not cfg_over:                                       # a changed scene config reruns everything
-        copied = [s for s in sr.pipe.unaffected(params or {}) if sr.folder.adopt(base_sr.folder, s)]
+        copied = [s for s in sr.pipe.unaffected(params or {}) if sr.adopt(base_sr, s)]
     states = {r.stage: r.state for r in sr.states()}
     ok = all(states.get(s) == "done" for s in copied)
     base_states = {r.stage: r.state for r in base_sr.states()} if copied else {}

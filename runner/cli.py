@@ -34,7 +34,7 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[St
     results: list[StageResult] = []
     for i, s in enumerate(stages, 1):
         tag = f"[{i}/{len(stages)}] {sr.scene.name}/{s}"
-        log = os.path.relpath(sr.folder.scratch(s) / "log.txt")
+        log = os.path.relpath(sr.scratch(s) / "log.txt")
         res = sr.run_stage(s, s in force, results, lambda: print(f"{tag}: running (log: {log})", flush=True))
         results.append(res)
         print(f"{tag}: {outcome(res)}", flush=True)

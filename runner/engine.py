@@ -79,22 +79,23 @@ def versions() -> dict[str, str]:
     return out
 
 
-@dataclass
+@dataclass(eq=False)   # a SceneRun is one, hashed by identity
 class RunsFolder:
-    root: Path   # runs/NAME
+    """runs/NAME: where a scene's stages publish (the layout above), their receipts and failure markers."""
+    runs: Path
 
     def stage_dir(self, stage: str) -> Path:
-        return self.root / stage
+        return self.runs / stage
 
     def output_dir(self, stage: str, output: str) -> Path:
         """Where ``stage`` publishes its output ``output`` (whether or not it has run)."""
         return self.stage_dir(stage) / output
 
     def scratch(self, stage: str) -> Path:
-        return self.root / ".scratch" / stage
+        return self.runs / ".scratch" / stage
 
     def checkpoints(self, stage: str, key: str | None = None) -> Path:
-        d = self.root / ".checkpoints" / stage
+        d = self.runs / ".checkpoints" / stage
         return d / key[:16] if key else d
 
     def receipt(self, stage: str) -> dict | None:
@@ -120,7 +121,7 @@ class RunsFolder:
 
     def snapshot(self) -> dict[str, tuple]:
         """Fingerprint of the published stages (not scratch or checkpoints), to catch stray writes."""
-        dirs = sorted(self.root.iterdir()) if self.root.is_dir() else []
+        dirs = sorted(self.runs.iterdir()) if self.runs.is_dir() else []
         return {f"{d.name}/{rel}": tuple(v) for d in dirs if d.is_dir() and not d.name.startswith(".")
                 for rel, v in fingerprint(d).items()}
 
@@ -129,7 +130,7 @@ class RunsFolder:
         between the two renames leaves no stage folder: the stage is 'missing' and reruns."""
         scratch, final = self.scratch(stage), self.stage_dir(stage)
         write_json(scratch / RECEIPT, receipt, fsync=True)
-        trash = self.root / ".trash" / f"{stage}-{os.getpid()}-{time.monotonic_ns()}"
+        trash = self.runs / ".trash" / f"{stage}-{os.getpid()}-{time.monotonic_ns()}"
         if final.exists():
             trash.parent.mkdir(parents=True, exist_ok=True)
             os.rename(final, trash)
@@ -163,14 +164,15 @@ class RunsFolder:
         return True
 
     def clean(self, stage: str | None = None) -> list[str]:
-        targets = [self.stage_dir(stage), self.scratch(stage), self.checkpoints(stage)] if stage else [self.root]
+        targets = [self.stage_dir(stage), self.scratch(stage), self.checkpoints(stage)] if stage else [self.runs]
         removed = [str(t) for t in targets if t.exists()]
         for t in removed:
             shutil.rmtree(t)
         return removed
 
 
-class SceneRun:
+class SceneRun(RunsFolder):
+    """One scene under one pipeline in its runs folder (runs/NAME)."""
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
                  scenes_root: Path | None = None):
         self.repo = Path(repo).resolve()
@@ -181,12 +183,9 @@ class SceneRun:
             raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
         root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
-        self.runs = Path(root) / name
-        self.folder = RunsFolder(self.runs)
+        super().__init__(Path(root) / name)
         self._params: dict[str, dict] = {}
         self._code: dict[str, tuple[str, dict]] = {}
-        f = self.folder   # its answers, under the names the CLI, bench and tests use
-        self.stage_dir, self.receipt, self.output_dir, self.clean = f.stage_dir, f.receipt, f.output_dir, f.clean
 
     def available(self, stage: str) -> bool:
         return module_available(self.pipe.stages[stage])
@@ -351,7 +350,7 @@ class SceneRun:
             return row("stale" if rec else "missing", problem), kp
         if kp.key != rec["key"]:
             return row("stale", "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"), kp
-        changed = self.folder.outputs_changed(stage, rec)
+        changed = self.outputs_changed(stage, rec)
         return row("stale" if changed else "done", changed), kp
 
     def states(self) -> list[StatusRow]:
@@ -362,7 +361,7 @@ class SceneRun:
             up = [(r, rows[r.stage].state) for r in self.pipe.stages[s].inputs.values() if r.stage in rows]
             blocked = [r.stage for r, st in up if st != "done" and not (r.optional and st == "not_implemented")]
             row = rows[s] = self.verdict(s, blocked)[0]
-            if row.state != "not_implemented" and (failed := self.folder.failure(s)):
+            if row.state != "not_implemented" and (failed := self.failure(s)):
                 row.state, row.reason = "failed", failed.get("cause", "")
         return list(rows.values())
 
@@ -384,21 +383,21 @@ class SceneRun:
     def _execute(self, stage: str, kp: KeyParts, cached: set[str]) -> StageResult:
         """Run ``stage`` in a child process in its scratch folder, check what it wrote, then publish it (or
         leave a failure marker); ``cached``: the stages this run took from the cache, for the report."""
-        spec, scratch = self.pipe.stages[stage], self.folder.scratch(stage)
+        spec, scratch = self.pipe.stages[stage], self.scratch(stage)
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
         job = Job(repo=str(self.repo), stage=stage, kind=spec.kind,
                   target=str(spec.target) if spec.kind == "file" else spec.target, params=kp.params,
                   inputs={i: str(p) if (p := self.input_dir(stage, i)) else None for i in spec.inputs},
                   outputs={o: str(scratch / o) for o in spec.outputs},
-                  checkpoint_dir=str(self.folder.checkpoints(stage, kp.key)), scene=self.scene.name,
+                  checkpoint_dir=str(self.checkpoints(stage, kp.key)), scene=self.scene.name,
                   scene_dir=str(self.scene.dir), scene_config=self.scene.config, profile=self.profile,
                   gpu=bool(spec.resources.get("gpu")),
                   receipts={s: {**r, "state": "done", "cache_hit": s in cached}
                             for s in self.pipe.order if (r := self.receipt(s))})
         Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
         write_json(scratch / "_job.json", asdict(job))
-        before = self.folder.snapshot()
+        before = self.snapshot()
         start, t0 = time.time(), time.monotonic()
         returncode, peak_mb = self._spawn(scratch / "_job.json")
         duration = time.monotonic() - t0
@@ -410,12 +409,12 @@ class SceneRun:
             try:
                 (scratch / "_job.json").unlink()
                 (scratch / RESULT).unlink(missing_ok=True)
-                self.folder.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
+                self.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
                 return StageResult(stage, "ran", "", duration)
             except OSError as e:  # disk full or unwritable runs/: nothing is published
                 why = "disk full" if e.errno == 28 else "could not write"
                 cause = f"{why} while publishing ({e.filename or e}); free space and rerun"
-        self.folder.fail(stage, kp.key, cause)
+        self.fail(stage, kp.key, cause)
         return StageResult(stage, "failed", cause, duration)
 
     def _spawn(self, job_path: Path) -> tuple[int, float]:
@@ -434,7 +433,7 @@ class SceneRun:
         return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024.0
 
     def _stray_writes(self, before: dict) -> str | None:
-        after = self.folder.snapshot()
+        after = self.snapshot()
         if after == before:
             return None
         for rel in set(after) - set(before):   # files it created there are removed again
@@ -446,7 +445,7 @@ class SceneRun:
     def _check_outputs(self, stage: str) -> str | None:
         from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
         for oname, schema in self.pipe.stages[stage].outputs.items():
-            folder = self.folder.scratch(stage) / oname
+            folder = self.scratch(stage) / oname
             if not folder.exists():
                 return f"exited 0 without writing its output {oname!r} ({schema})"
             try:
@@ -459,7 +458,7 @@ class SceneRun:
         spec = self.pipe.stages[stage]
         outputs = {}
         for oname, schema in spec.outputs.items():
-            d, fp, _ = folder_digest(self.folder.scratch(stage) / oname)
+            d, fp, _ = folder_digest(self.scratch(stage) / oname)
             outputs[oname] = {"schema": schema, "digest": d, "files": fp}
         return {"stage": stage, "key": kp.key, "code_digest": kp.code, "code_files": kp.code_files,
                 "params": kp.params, "inputs": kp.inputs, "input_refs": {k: r.label for k, r in spec.inputs.items()},

@@ -1,5 +1,5 @@
 """What tools (the bench) ask of a scene's runs instead of rebuilding the DAG or the layout: ``Pipeline``'s
-orders, ``SceneRun.input_dir``, ``RunsFolder.adopt``."""
+orders, ``SceneRun.input_dir`` and ``adopt``."""
 from __future__ import annotations
 
 import os
@@ -66,11 +66,11 @@ def test_adopt_stage_is_seen_as_cached(tmp_path):
     (tmp_path / "scenes" / "s2" / "images").mkdir(parents=True)
     (tmp_path / "scenes" / "s2" / "images" / "note.txt").write_text("a scene file")
     dst = scene_run(tmp_path, "s2")
-    assert dst.folder.adopt(src.folder, "a") and dst.folder.adopt(src.folder, "b")
+    assert dst.adopt(src, "a") and dst.adopt(src, "b")
     mt = os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns
     assert mt == os.stat(src.stage_dir("a") / "out" / "x.txt").st_mtime_ns
     states = {r.stage: r.state for r in dst.states()}
     assert states == {"a": "done", "b": "done", "c": "missing"}
-    assert dst.folder.adopt(src.folder, "a") and os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
+    assert dst.adopt(src, "a") and os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
     (tmp_path / "scenes" / "s3" / "images").mkdir(parents=True)
-    assert not dst.folder.adopt(scene_run(tmp_path, "s3").folder, "a")   # nothing published there
+    assert not dst.adopt(scene_run(tmp_path, "s3"), "a")   # nothing published there
