@@ -13,7 +13,7 @@ from pathlib import Path
 from .context import RunError, SpecError
 from .engine import SceneRun, StageResult
 from .files import SceneLock
-from .spec import SOURCE_STAGE, did_you_mean, field_docs, load_params_class, load_pipeline, module_available
+from .spec import did_you_mean, field_docs, load_params_class, load_pipeline, module_available
 
 REPO = Path(os.environ.get("RUNNER_REPO") or Path(__file__).resolve().parents[1])
 SCENES = Path(os.environ["RUNNER_SCENES_DIR"]) if os.environ.get("RUNNER_SCENES_DIR") else None
@@ -43,10 +43,6 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[St
     return results
 
 
-def _dask_task(sr: SceneRun, stage: str, force: bool, *upstream: StageResult) -> StageResult:
-    return sr.run_stage(stage, force, upstream)
-
-
 def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[list[StageResult]]:
     """Each stage a Dask task on a LocalCluster (127.0.0.1) or DASK_SCHEDULER_ADDRESS's cluster (runs/ shared by
     all workers), so scenes and independent stages run in parallel; ``resources`` become worker resources."""
@@ -62,9 +58,9 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[li
             futs: dict = {}
             for s in stages:
                 spec = sr.pipe.stages[s]
-                deps = [futs[r.stage] for r in spec.inputs.values() if r.stage in futs]
+                deps = [futs[r.stage] for r in spec.inputs.values() if r.stage in futs]   # run_stage gets their results
                 res = {k: float(v) for k, v in spec.resources.items() if k in have and k != "cpus"}
-                futs[s] = client.submit(_dask_task, sr, s, s in force, *deps, resources=res or None,
+                futs[s] = client.submit(sr.run_stage, s, s in force, deps, resources=res or None,
                                         key=f"{sr.scene.name}-{s}-{os.getpid()}", pure=False)
             futures.append((sr, futs))
         for sr, futs in futures:
@@ -75,17 +71,15 @@ def run_dask(runs: list[tuple[SceneRun, list[str]]], force: set[str]) -> list[li
 
 def _selected(sr: SceneRun, args) -> list[str]:
     """The stages ``args`` select: known, implemented if named, valid params, with --only their upstream run."""
-    stages = sr.select(args.only, args.from_, args.until)
+    stages = sr.select(args.only, args.from_, args.until, args.force)
     for s in set(args.only or []) | set(args.until or []) | set(args.force or []):
-        if s not in sr.pipe.stages:   # a --force name: select checked the others
-            raise SpecError(f"--force {s}: unknown stage{did_you_mean(s, sr.pipe.stages)}")
         if not sr.available(s):
             raise SpecError(f"stage {s!r} is not implemented yet (no module {sr.pipe.stages[s].target}); "
                             "it cannot be run on its own")
     sr.validate(stages)
     for s in stages if args.only else []:
-        for r in sr.pipe.stages[s].inputs.values():
-            if r.stage != SOURCE_STAGE and r.stage not in stages and not r.optional and sr.receipt(r.stage) is None:
+        for name, r in sr.pipe.stages[s].inputs.items():
+            if r.stage not in stages and not r.optional and sr.input_dir(s, name) is None:
                 raise RunError(f"stage {s} needs {r.stage}.{r.output}, which has not been run; run "
                                f"'python -m runner run {sr.scene.name} --until {r.stage}' first")
     return stages

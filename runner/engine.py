@@ -196,21 +196,20 @@ class SceneRun(RunsFolder):
             if self.available(s):
                 self.params(s)
 
-    def select(self, only=None, from_=None, until=None) -> list[str]:
-        """Stages in DAG order that are in ``only``, ``from_`` or downstream, ``until`` or upstream (each given)."""
+    def select(self, only=None, from_=None, until=None, force=None) -> list[str]:
+        """Stages in DAG order in ``only``, ``from_`` or downstream, ``until`` or upstream (``force``: only checked)."""
         sel = set(self.pipe.order)
         for flag, names, grow in (("--only", only, lambda s: []), ("--from", from_, self.pipe.downstream),
-                                  ("--until", until, self.pipe.upstream)):
+                                  ("--until", until, self.pipe.upstream), ("--force", force, None)):
             for s in names or []:
                 if s not in self.pipe.stages:
                     raise SpecError(f"{flag} {s}: unknown stage{did_you_mean(s, self.pipe.stages)}")
-            if names:
+            if names and grow:
                 sel &= {x for s in names for x in (s, *grow(s))}
         return [s for s in self.pipe.order if s in sel]
 
     def input_dir(self, stage: str, name: str) -> Path | None:
-        """The published folder ``stage``'s input ``name`` reads (the scene folder for ``scene.dir``); None if
-        unpublished (what a run of ``stage`` is given)."""
+        """The published folder ``stage``'s input ``name`` reads (``scene.dir``: the scene's); None if unpublished."""
         ref = self.pipe.stages[stage].inputs[name]
         if ref.stage == SOURCE_STAGE:
             return self.scene.dir
@@ -282,19 +281,6 @@ class SceneRun(RunsFolder):
                 write_json(cache_path, new)
         return text_digest(canonical_json(cfg), d)
 
-    def input_digest(self, stage: str, iname: str) -> tuple[str | None, str]:
-        """(digest or None if absent, problem) of one input, from upstream receipts."""
-        ref = self.pipe.stages[stage].inputs[iname]
-        if ref.stage == SOURCE_STAGE:
-            return self.scene_digest, ""
-        if (up := self.receipt(ref.stage)) is None:
-            absent = "not run yet" if self.available(ref.stage) else "not implemented yet"
-            return None, f"needs {ref.stage}.{ref.output}, which is {absent}"
-        o = up.get("outputs", {}).get(ref.output)
-        if o is None:
-            return None, f"needs {ref.stage}.{ref.output}, which {ref.stage}'s receipt does not list"
-        return o["digest"], ""
-
     def param_file_digests(self, params: dict[str, Any]) -> dict[str, str]:
         """Content digests of the files or folders string params name, so replacing such a file reruns the stage."""
         out: dict[str, str] = {}
@@ -311,11 +297,15 @@ class SceneRun(RunsFolder):
         code, per = self.code_digest(stage)
         params = self.params(stage)
         inputs: dict[str, str | None] = {}
-        for iname, ref in self.pipe.stages[stage].inputs.items():
-            d, problem = self.input_digest(stage, iname)
-            if problem and not ref.optional:
-                return None, problem
-            inputs[iname] = None if problem else d
+        for iname, ref in self.pipe.stages[stage].inputs.items():   # each input's digest, from upstream receipts
+            if ref.stage == SOURCE_STAGE:
+                inputs[iname] = self.scene_digest
+                continue
+            up = self.receipt(ref.stage)
+            if (o := (up or {}).get("outputs", {}).get(ref.output)) is None and not ref.optional:
+                absent = "not run yet" if self.available(ref.stage) else "not implemented yet"
+                return None, f"needs {ref.label}, which is {absent if up is None else 'not in its receipt'}"
+            inputs[iname] = o and o["digest"]   # None: optional and absent
         inputs.update({f"param:{k}": d for k, d in self.param_file_digests(params).items()})
         key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
         return KeyParts(code, per, params, inputs, key), ""
@@ -334,9 +324,8 @@ class SceneRun(RunsFolder):
 
     # -- state and running --------------------------------------------------------------------
     def verdict(self, stage: str, blocked_by: Sequence[str] = ()) -> tuple[StatusRow, KeyParts | None]:
-        """The one rule for a stage's state (and its key parts): not_implemented without its code; missing or
-        stale, with why, while it cannot be keyed (an input from a stage in ``blocked_by``, or unpublished
-        upstream); stale when its receipt stands for another key or its outputs changed after publishing; else done."""
+        """The one rule for a stage's state (and key parts): not_implemented; missing or stale, with why, while it
+        cannot be keyed (an input from ``blocked_by`` or unpublished), its key or outputs changed; else done."""
         spec, rec = self.pipe.stages[stage], self.receipt(stage) or {}
         row = partial(StatusRow, stage, key=rec.get("key", "")[:12],
                       **{k: rec.get(k) for k in ("duration_s", "finished", "peak_mem_mb")})
@@ -354,8 +343,7 @@ class SceneRun(RunsFolder):
         return row("stale" if changed else "done", changed), kp
 
     def states(self) -> list[StatusRow]:
-        """The state of every stage, in DAG order (an input from a stage not done blocks, an optional one
-        unless that stage is not implemented)."""
+        """Every stage's state in DAG order; an input from a stage not done blocks (optional: unless unimplemented)."""
         rows: dict[str, StatusRow] = {}
         for s in self.pipe.order:
             up = [(r, rows[r.stage].state) for r in self.pipe.stages[s].inputs.values() if r.stage in rows]
@@ -381,8 +369,7 @@ class SceneRun(RunsFolder):
         return self._execute(stage, kp, {s for s, st in got.items() if st == "cached"})
 
     def _execute(self, stage: str, kp: KeyParts, cached: set[str]) -> StageResult:
-        """Run ``stage`` in a child process in its scratch folder, check what it wrote, then publish it (or
-        leave a failure marker); ``cached``: the stages this run took from the cache, for the report."""
+        """Run ``stage`` in a child process, check what it wrote, publish it or leave a failure marker."""
         spec, scratch = self.pipe.stages[stage], self.scratch(stage)
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)

@@ -457,10 +457,6 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
                 raise TypeError(f"{where}: expected {len(args)} items, got {len(value)}")
             return [check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
         return [check_value(v, args[0] if args else Any, f"{where}[{i}]") for i, v in enumerate(value)]
-    if origin is dict or hint is dict:
-        if not isinstance(value, dict):
-            raise TypeError(f"{where}: expected a mapping, got {value!r}")
-        return {str(k): v for k, v in value.items()}
     raise TypeError(f"{where}: unsupported Params type {_type_name(hint)}")
 
 
