@@ -50,12 +50,9 @@ def resolve_param_path(value: str, scene_dir: Path, repo: Path) -> Path | None:
 @dataclass(frozen=True)
 class SceneInfo:
     """Read-only facts about the scene being processed."""
-
     name: str
-    #: scene folder (scenes/NAME); may not exist for a purely synthetic scene
-    dir: Path
-    #: the parsed scene.yaml (read-only mapping; empty when there is none)
-    config: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    dir: Path                            # scenes/NAME; may not exist for a purely synthetic scene
+    config: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))   # scene.yaml, read-only
     profile: str = "quick"
 
     def path(self, rel: str, what: str = "path") -> Path:

@@ -1,5 +1,5 @@
 """One scene under one pipeline: ``SceneRun`` plans, keys, runs a stage in a child process (execute.py) and
-publishes it by rename into its ``RunsFolder``. key(stage) = hash(stage id, digest of its code files, its resolved
+publishes it by rename into its runs folder. key(stage) = hash(stage id, digest of its code files, its resolved
 params as canonical JSON, the content digest of every input artifact and of every file or folder a string param
 names); ``verdict`` is the one rule for a stage's state that status, run and explain tell.
 
@@ -49,8 +49,8 @@ class StageResult:
 
 
 @dataclass
-class KeyParts:
-    code: str
+class KeyParts:   # the receipt holds them under these names
+    code_digest: str
     code_files: dict[str, str]
     params: dict[str, Any]
     inputs: dict[str, str | None]   # input name -> digest (None = optional and absent)
@@ -79,11 +79,23 @@ def versions() -> dict[str, str]:
     return out
 
 
-@dataclass(eq=False)   # a SceneRun is one, hashed by identity
-class RunsFolder:
-    """runs/NAME: where a scene's stages publish (the layout above), their receipts and failure markers."""
-    runs: Path
+class SceneRun:
+    """One scene under one pipeline in its runs folder (runs/NAME)."""
+    def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
+                 scenes_root: Path | None = None):
+        self.repo = Path(repo).resolve()
+        self.scene: Scene = load_scene(self.repo, name, scenes_root)
+        self.pipe: Pipeline = load_pipeline(self.repo, self.scene)
+        self.profile = profile or self.scene.config.get("profile") or self.pipe.default_profile
+        if self.profile not in self.pipe.profiles:
+            raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
+                            f"(known: {', '.join(sorted(self.pipe.profiles))})")
+        root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
+        self.runs = Path(root) / name
+        self._params: dict[str, dict] = {}
+        self._code: dict[str, tuple[str, dict]] = {}
 
+    # -- the runs folder (the layout above): receipts, failure markers, publish by rename ---------------
     def stage_dir(self, stage: str) -> Path:
         return self.runs / stage
 
@@ -151,7 +163,7 @@ class RunsFolder:
         write_json(d / FAILED, {"stage": stage, "key": key, "cause": cause, "time": time.time()})
         shutil.rmtree(self.scratch(stage), ignore_errors=True)
 
-    def adopt(self, src: RunsFolder, stage: str) -> bool:
+    def adopt(self, src: SceneRun, stage: str) -> bool:
         """Copy ``src``'s published ``stage`` here, mtimes kept so the receipt's fingerprints match and a run
         here sees it cached when it computes the same key; False when ``src`` has not published ``stage``."""
         rec, target = src.receipt(stage), self.stage_dir(stage)
@@ -170,23 +182,7 @@ class RunsFolder:
             shutil.rmtree(t)
         return removed
 
-
-class SceneRun(RunsFolder):
-    """One scene under one pipeline in its runs folder (runs/NAME)."""
-    def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
-                 scenes_root: Path | None = None):
-        self.repo = Path(repo).resolve()
-        self.scene: Scene = load_scene(self.repo, name, scenes_root)
-        self.pipe: Pipeline = load_pipeline(self.repo, self.scene)
-        self.profile = profile or self.scene.config.get("profile") or self.pipe.default_profile
-        if self.profile not in self.pipe.profiles:
-            raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
-                            f"(known: {', '.join(sorted(self.pipe.profiles))})")
-        root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
-        super().__init__(Path(root) / name)
-        self._params: dict[str, dict] = {}
-        self._code: dict[str, tuple[str, dict]] = {}
-
+    # -- planning -------------------------------------------------------------------------------
     def available(self, stage: str) -> bool:
         return module_available(self.pipe.stages[stage])
 
@@ -248,9 +244,7 @@ class SceneRun(RunsFolder):
                 raise SpecError(f"{where.at(e.key)}: {e}") from None
         try:
             build(cls, resolved)
-        except ParamError as e:
-            raise SpecError(f"{spec.where.at('params')}: {e}") from None
-        except Exception as e:  # noqa: BLE001 - Params.__post_init__ validation
+        except Exception as e:  # noqa: BLE001 - a required param without a value, Params.__post_init__ validation
             raise SpecError(f"{spec.where.at('params')}: stage {stage!r}: invalid params: {e}") from None
         cache.parent.mkdir(parents=True, exist_ok=True)
         write_json(cache, {"resolved": resolved})
@@ -313,7 +307,7 @@ class SceneRun(RunsFolder):
     def explain_diff(self, stage: str, kp: KeyParts, rec: dict) -> list[str]:
         """Why ``kp`` differs from the receipt ``rec``: code files, params and inputs, one line each."""
         out = []
-        if kp.code != rec.get("code_digest"):
+        if kp.code_digest != rec.get("code_digest"):
             files = _changed(rec.get("code_files", {}), kp.code_files)
             out.append(f"code changed: {', '.join(files) or 'stage definition'}")
         old_p, refs = rec.get("params", {}), self.pipe.stages[stage].inputs
@@ -447,8 +441,7 @@ class SceneRun(RunsFolder):
         for oname, schema in spec.outputs.items():
             d, fp, _ = folder_digest(self.scratch(stage) / oname)
             outputs[oname] = {"schema": schema, "digest": d, "files": fp}
-        return {"stage": stage, "key": kp.key, "code_digest": kp.code, "code_files": kp.code_files,
-                "params": kp.params, "inputs": kp.inputs, "input_refs": {k: r.label for k, r in spec.inputs.items()},
+        return {"stage": stage, **asdict(kp), "input_refs": {k: r.label for k, r in spec.inputs.items()},
                 "outputs": outputs, "versions": versions(),
                 "start": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_ts": time.time(),

@@ -69,11 +69,14 @@ def _route_output(log_path: Path, stage: str) -> tuple[logging.Logger, IO[str]]:
 
 
 def _cause(e: BaseException) -> str:
+    """A failure in one line: bad input as it says, no memory or disk with the fix, else the type and first line."""
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    if isinstance(e, StageInputError):
+        return msg or "bad input"
     if isinstance(e, MemoryError):
         return "out of memory (MemoryError); lower the resolution/batch params"
-    if isinstance(e, OSError) and getattr(e, "errno", None) == 28:
+    if isinstance(e, OSError) and e.errno == 28:
         return f"disk full while writing ({e.filename or 'output'}); free space and rerun"
-    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
     return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
@@ -106,11 +109,8 @@ def main(job_path: str) -> int:
     log, console = _route_output(scratch / "log.txt", job.stage)
     try:
         cause = _run_command(job, log) if job.kind == "command" else _run_module(job, log, console)
-    except StageInputError as e:
-        log.error("%s", e)
-        cause = str(e).splitlines()[0] if str(e) else "bad input"
-    except BaseException as e:  # noqa: BLE001 - every failure is reported as one line + traceback in the log
-        log.error("%s", traceback.format_exc())
+    except BaseException as e:  # noqa: BLE001 - every failure is reported as one line (+ traceback in the log)
+        log.error("%s", e if isinstance(e, StageInputError) else traceback.format_exc())
         cause = _cause(e)
     write_json(scratch / RESULT, {"ok": cause is None, **({"cause": cause} if cause else {})})
     return 0 if cause is None else 1

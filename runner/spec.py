@@ -213,10 +213,9 @@ class Pipeline:
 
 
 def _find_spec(target: str):
-    try:
+    with contextlib.suppress(ModuleNotFoundError, ValueError):
         return importlib.util.find_spec(target)
-    except (ModuleNotFoundError, ValueError):
-        return None
+    return None
 
 
 def module_available(spec: StageSpec) -> bool:
