@@ -92,10 +92,7 @@ def cmd_run(args) -> int:
     with contextlib.ExitStack() as locks:
         for sr, _ in runs:
             locks.enter_context(SceneLock(sr.runs / ".lock", sr.scene.name))
-        if args.executor == "dask":
-            summaries = run_dask(runs, force)
-        else:
-            summaries = [run_scene_local(sr, st, force) for sr, st in runs]
+        summaries = run_dask(runs, force) if args.executor == "dask" else [run_scene_local(*r, force) for r in runs]
     for (sr, _), results in zip(runs, summaries):
         for f in (r for r in results if r.state == "failed"):
             log = os.path.relpath(sr.stage_dir(f.stage) / "log.txt")
@@ -109,18 +106,17 @@ def cmd_run(args) -> int:
     return int(any(r.state == "failed" for results in summaries for r in results))
 
 
-def cmd_status(args) -> int:
+def cmd_status(args) -> None:
     sr = _scene_run(args.name, args.profile)
     rows = sr.states()
     if args.json:
         print(json.dumps({"scene": args.name, "profile": sr.profile, "stages": [asdict(r) for r in rows]}, indent=1))
-        return 0
+        return
     print(f"scene {args.name} (profile {sr.profile}, runs in {os.path.relpath(sr.runs)}/)")
     print(f"{'stage':<12} {'state':<16} {'key':<13} {'time':>8}  reason")
     for r in rows:
         t = f"{r.duration_s:.1f}s" if r.duration_s is not None else "-"
         print(f"{r.stage:<12} {r.state:<16} {r.key or '-':<13} {t:>8}  {r.reason}")
-    return 0
 
 
 def _scene_stage(args) -> tuple[SceneRun, str]:
@@ -130,7 +126,7 @@ def _scene_stage(args) -> tuple[SceneRun, str]:
     return sr, s
 
 
-def cmd_explain(args) -> int:
+def cmd_explain(args) -> None:
     sr, s = _scene_stage(args)
     row, kp = sr.verdict(s)
     new = kp.key[:12] if kp else ""
@@ -138,10 +134,9 @@ def cmd_explain(args) -> int:
             "not_implemented": "cannot run"}[row.state]
     keys = f" (key {row.key} -> {new})" if row.key and new and row.key != new else f" (key {new})" if new else ""
     print(f"{s}: {what}{keys}" + (f": {row.reason}" if row.reason else ""))
-    return 0
 
 
-def cmd_list(args) -> int:
+def cmd_list(args) -> None:
     pipe = load_pipeline(REPO)
     for s in pipe.order:
         spec = pipe.stages[s]
@@ -149,24 +144,21 @@ def cmd_list(args) -> int:
         ins = ", ".join(f"{k}<-{r.label}" for k, r in spec.inputs.items())
         outs = ", ".join(f"{k}:{v}" for k, v in spec.outputs.items())
         print(f"{s:<12} {spec.description}{mark}\n{'':<12}   in: {ins}\n{'':<12}   out: {outs}")
-    return 0
 
 
-def cmd_params(args) -> int:
+def cmd_params(args) -> None:
     sr, s = _scene_stage(args)
     params = sr.params(s)   # checked first: a stage that does not import is named by file:line
     docs = field_docs(load_params_class(sr.pipe.stages[s]))
     for k, v in params.items():
         print(f"{k} = {json.dumps(v)}    # {docs.get(k, '')}")
-    return 0
 
 
-def cmd_clean(args) -> int:
+def cmd_clean(args) -> None:
     sr = _scene_run(args.name)
     with SceneLock(sr.runs / ".lock", args.name) if sr.runs.exists() else contextlib.nullcontext():
         removed = sr.clean(args.stage)
     print("removed " + (", ".join(os.path.relpath(r) for r in removed) if removed else "nothing"))
-    return 0
 
 
 COMMANDS = {  # name: (function, help, [(argument, options)])
@@ -195,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
             sp.add_argument(arg, **opts)
     args = p.parse_args(argv)
     try:
-        return COMMANDS[args.cmd][0](args)
+        return COMMANDS[args.cmd][0](args) or 0   # a command that returns nothing succeeded
     except (SpecError, RunError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -59,8 +59,7 @@ class KeyParts:   # the receipt holds them under these names
 
 @dataclass
 class StatusRow:
-    """A stage's state against its receipt, one line of ``runner status``: not_implemented, missing (never
-    published), stale or done, with why; failed (in status) when its last run failed after the receipt."""
+    """One line of ``runner status``: a stage's verdict (or failed: its last run failed after the receipt)."""
     stage: str
     state: str = ""
     reason: str = ""

@@ -89,7 +89,7 @@ def _run_command(job: Job, log: logging.Logger) -> str | None:
     return f"command {argv[0]} exited with code {rc}" if rc != 0 else None
 
 
-def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> str | None:
+def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
     mod = import_stage(job.kind, job.target, job.stage)
     params = build(getattr(mod, "Params", None), job.params)
     scene = SceneInfo(job.scene, Path(job.scene_dir), MappingProxyType(job.scene_config), job.profile)
@@ -100,7 +100,6 @@ def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> str | None:
     log.info("start (device %s, params %s)", ctx.device, json.dumps(job.params, sort_keys=True))
     mod.run(ctx, params)
     log.info("finished")
-    return None
 
 
 def main(job_path: str) -> int:

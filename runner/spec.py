@@ -440,9 +440,8 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
     if origin is Literal:
         if value in args and type(value) in {type(a) for a in args}:
             return value
-        bare_on = isinstance(value, bool) and "on" in args
-        hint_yaml = " (YAML reads a bare on/off as a boolean: quote it)" if bare_on else ""
-        raise TypeError(f"{where}: expected one of {list(args)}, got {value!r}{hint_yaml}")
+        quote = " (YAML reads a bare on/off as a boolean: quote it)" if isinstance(value, bool) and "on" in args else ""
+        raise TypeError(f"{where}: expected one of {list(args)}, got {value!r}{quote}")
     if hint in SCALARS:
         ok, what = SCALARS[hint]
         if not ok(value):
