@@ -51,13 +51,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="sdf Params for the fusion")
     a = ap.parse_args(argv)
     import yaml
-    from runner.spec import ParamError, build, check_overrides
+    from runner.context import SpecError
+    from runner.spec import Where, build, check_overrides
     from stages.sdf import Params
     given = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}    # typed, checked as scene.yaml is
     try:
-        overrides = {k: getattr(build(Params, check_overrides(Params, given, "sdf")), k) for k in given}
-    except ParamError as e:
-        print(f"--set: {e}", file=sys.stderr)
+        overrides = {k: getattr(build(Params, check_overrides(Params, given, "sdf", Where("--set"))), k) for k in given}
+    except SpecError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     for row in score_target(a.run_dir, a.carve, a.out, overrides):
         print(f"{a.run_dir} {row['variant']}: chamfer {100 * row['chamfer_rel']:.3f} % (acc {100 * row['accuracy_rel']:.3f}, "

@@ -30,7 +30,7 @@ from . import __version__
 from .context import SpecError, resolve_param_path
 from .execute import RESULT, Job
 from .files import canonical_json, file_sha, fingerprint, folder_digest, fsync_dir, read_json, text_digest, write_json
-from .spec import (SOURCE_STAGE, ParamError, Pipeline, Scene, Where, build, check_overrides, code_files, defaults,
+from .spec import (SOURCE_STAGE, Pipeline, Scene, Where, build, check_overrides, code_files, defaults,
                    did_you_mean, load_params_class, load_pipeline, load_scene, module_available)
 
 RECEIPT = "_stage.json"
@@ -237,10 +237,7 @@ class SceneRun:
                             f"{type(e).__name__}: {e}") from None
         resolved = defaults(cls)
         for values, where in layers:
-            try:
-                resolved.update(check_overrides(cls, values, stage))
-            except ParamError as e:
-                raise SpecError(f"{where.at(e.key)}: {e}") from None
+            resolved.update(check_overrides(cls, values, stage, where))
         try:
             build(cls, resolved)
         except Exception as e:  # noqa: BLE001 - a required param without a value, Params.__post_init__ validation

@@ -401,14 +401,6 @@ def import_stage(kind: str, target: str | Path, name: str):
 
 
 # -- stage params against the stage's Params dataclass ------------------------------------------
-class ParamError(Exception):
-    """(key, message): the caller adds file:line."""
-
-    def __init__(self, key: str, message: str):
-        super().__init__(message)
-        self.key = key
-
-
 def did_you_mean(name: str, options) -> str:
     m = difflib.get_close_matches(str(name), [str(o) for o in options], n=1, cutoff=0.5)
     return f"; did you mean {m[0]!r}?" if m else f"; known: {', '.join(sorted(map(str, options))) or 'none'}"
@@ -483,20 +475,20 @@ def defaults(params_cls: type | None) -> dict[str, Any]:
             if (d := _default(f)) is not dataclasses.MISSING}
 
 
-def check_overrides(params_cls: type | None, overrides: dict, stage: str) -> dict[str, Any]:
-    """Check one layer of overrides; returns canonical values. Raises ParamError(key, msg)."""
+def check_overrides(params_cls: type | None, overrides: dict, stage: str, where: Where) -> dict[str, Any]:
+    """One layer of overrides, written at ``where``, as canonical values; a SpecError names the key's line."""
     if not isinstance(overrides, dict):
-        raise ParamError("", f"params of stage {stage!r} must be a mapping, got {overrides!r}")
+        raise SpecError(f"{where.at()}: params of stage {stage!r} must be a mapping, got {overrides!r}")
     if params_cls is None:  # stages without a Params dataclass (shell commands) take free params
         return dict(overrides)
     hints, out = typing.get_type_hints(params_cls), {}
     for k, v in overrides.items():
         if k not in hints:
-            raise ParamError(k, f"stage {stage!r} has no param {k!r}{did_you_mean(k, hints)}")
+            raise SpecError(f"{where.at(k)}: stage {stage!r} has no param {k!r}{did_you_mean(k, hints)}")
         try:
             out[k] = check_value(v, hints[k], f"{stage}.{k}")
         except TypeError as e:
-            raise ParamError(k, str(e)) from None
+            raise SpecError(f"{where.at(k)}: {e}") from None
     return out
 
 
@@ -512,5 +504,5 @@ def build(params_cls: type | None, resolved: dict[str, Any]) -> Any:
     kw = {k: tuple(v) if isinstance(v, list) and _is_tuple(hints.get(k)) else v for k, v in resolved.items()}
     for f in dataclasses.fields(params_cls):
         if f.name not in kw and _default(f) is dataclasses.MISSING:
-            raise ParamError(f.name, f"required param {f.name!r} has no value; set it in pipeline.yaml or scene.yaml")
+            raise SpecError(f"required param {f.name!r} has no value; set it in pipeline.yaml or scene.yaml")
     return params_cls(**kw)
