@@ -216,11 +216,10 @@ class SceneRun:
         """Resolved, type-checked params: Params defaults < pipeline.yaml < profile < scene.yaml (cached
         on disk by code digest + layers, so a fully cached run does not import every stage)."""
         if stage not in self._params:
-            spec, in_scene = self.pipe.stages[stage], self.scene.where.under("params", stage)
-            scene_params = (self.scene.config.get("params") or {}).get(stage) or {}   # check_overrides checks it
-            in_profile = self.pipe.where.under("profiles", self.profile, stage)
+            spec, profile = self.pipe.stages[stage], self.pipe.profiles[self.profile]
             layers = [(spec.params, spec.where.under("params")),   # each layer's values, where they are written
-                      (self.pipe.profiles[self.profile].get(stage) or {}, in_profile), (scene_params, in_scene)]
+                      (profile.get(stage) or {}, self.pipe.where.under("profiles", self.profile, stage)),
+                      (self.scene.config.get("params", {}).get(stage) or {}, self.scene.where.under("params", stage))]
             cache = (self.runs.parent / ".cache" / "params" / f"{stage}-"
                      f"{text_digest(self.code_digest(stage)[0], canonical_json([v for v, _ in layers]))[:32]}.json")
             hit = read_json(cache)
@@ -278,8 +277,7 @@ class SceneRun:
             vals = v if isinstance(v, list) else [v]
             for i, x in enumerate(vals):
                 if isinstance(x, str) and x and len(x) <= 4096 and "\n" not in x:
-                    p = resolve_param_path(x, self.scene.dir, self.repo)
-                    if p is not None:
+                    if (p := resolve_param_path(x, self.scene.dir, self.repo)) is not None:
                         out[k if len(vals) == 1 else f"{k}[{i}]"] = folder_digest(p)[0]
         return out
 
@@ -321,10 +319,8 @@ class SceneRun:
                       **{k: rec.get(k) for k in ("duration_s", "finished", "peak_mem_mb")})
         if not self.available(stage):
             return row("not_implemented", f"not implemented yet (no module {spec.target})"), None
-        if blocked_by:
-            kp, problem = None, f"upstream {', '.join(dict.fromkeys(blocked_by))} not done"
-        else:
-            kp, problem = self.key_parts(stage)
+        blocked = f"upstream {', '.join(dict.fromkeys(blocked_by))} not done"
+        kp, problem = (None, blocked) if blocked_by else self.key_parts(stage)
         if kp is None or not rec:
             return row("stale" if rec else "missing", problem), kp
         if kp.key != rec["key"]:
@@ -370,8 +366,7 @@ class SceneRun:
                   checkpoint_dir=str(self.checkpoints(stage, kp.key)), scene=self.scene.name,
                   scene_dir=str(self.scene.dir), scene_config=self.scene.config, profile=self.profile,
                   gpu=bool(spec.resources.get("gpu")),
-                  receipts={s: {**r, "state": "done", "cache_hit": s in cached}
-                            for s in self.pipe.order if (r := self.receipt(s))})
+                  receipts={s: {**r, "cache_hit": s in cached} for s in self.pipe.order if (r := self.receipt(s))})
         Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
         write_json(scratch / "_job.json", asdict(job))
         before = self.snapshot()

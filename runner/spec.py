@@ -132,9 +132,8 @@ def load_scene(repo: Path, name: str, scenes_root: Path | None = None) -> Scene:
             data, where = {}, Where(f"scenes/{name}/scene.yaml")
         else:
             known = sorted([*builtins, *(p.name for p in root.glob("*") if p.is_dir())])   # no folder: no names
-            raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, no scenes/{name}/scene.yaml and no "
-                            f"built-in scene of that name{did_you_mean(name, known)}; "
-                            f"put photos in scenes/{name}/images/")
+            raise SpecError(f"scene {name!r}: no scenes/{name}/images/ folder, scenes/{name}/scene.yaml or built-in "
+                            f"scene of that name{did_you_mean(name, known)}; put photos in scenes/{name}/images/")
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise SpecError(f"{where.label}:1: a scene.yaml must be a mapping of keys (source, poses, params, ...)")
