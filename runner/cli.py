@@ -19,10 +19,6 @@ REPO = Path(os.environ.get("RUNNER_REPO") or Path(__file__).resolve().parents[1]
 SCENES = Path(os.environ["RUNNER_SCENES_DIR"]) if os.environ.get("RUNNER_SCENES_DIR") else None
 
 
-def _scene_run(name: str, profile: str | None = None) -> SceneRun:
-    return SceneRun(REPO, name, profile=profile, scenes_root=SCENES)
-
-
 def outcome(res: StageResult) -> str:
     """How a stage's console line ends."""
     done = {"ran": f"ran in {res.duration_s:.1f} s", "cached": "cached", "failed": "FAILED"}
@@ -87,7 +83,8 @@ def _selected(sr: SceneRun, args) -> list[str]:
 
 def cmd_run(args) -> int:
     t0 = time.monotonic()
-    runs = [(sr, _selected(sr, args)) for sr in (_scene_run(n, args.profile) for n in args.names)]
+    scene_runs = [SceneRun(REPO, n, args.profile, scenes_root=SCENES) for n in args.names]
+    runs = [(sr, _selected(sr, args)) for sr in scene_runs]
     force = set(args.force or [])
     with contextlib.ExitStack() as locks:
         for sr, _ in runs:
@@ -107,7 +104,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_status(args) -> None:
-    sr = _scene_run(args.name, args.profile)
+    sr = SceneRun(REPO, args.name, args.profile, scenes_root=SCENES)
     rows = sr.states()
     if args.json:
         print(json.dumps({"scene": args.name, "profile": sr.profile, "stages": [asdict(r) for r in rows]}, indent=1))
@@ -120,7 +117,7 @@ def cmd_status(args) -> None:
 
 
 def _scene_stage(args) -> tuple[SceneRun, str]:
-    sr, s = _scene_run(args.name, args.profile), args.stage
+    sr, s = SceneRun(REPO, args.name, args.profile, scenes_root=SCENES), args.stage
     if s not in sr.pipe.stages:
         raise SpecError(f"unknown stage {s!r}{did_you_mean(s, sr.pipe.stages)}")
     return sr, s
@@ -155,7 +152,7 @@ def cmd_params(args) -> None:
 
 
 def cmd_clean(args) -> None:
-    sr = _scene_run(args.name)
+    sr = SceneRun(REPO, args.name, scenes_root=SCENES)
     with SceneLock(sr.runs / ".lock", args.name) if sr.runs.exists() else contextlib.nullcontext():
         removed = sr.clean(args.stage)
     print("removed " + (", ".join(os.path.relpath(r) for r in removed) if removed else "nothing"))

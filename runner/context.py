@@ -60,9 +60,8 @@ class SceneInfo:
         if not isinstance(rel, str) or not rel:
             raise StageInputError(f"scene.yaml: {what} must be a non-empty relative path, got {rel!r}")
         if (p := within(self.dir, rel)) is None:
-            raise StageInputError(
-                f"scene.yaml: {what} {rel!r} points outside the scene folder {self.dir}; "
-                "put the file inside the scene folder and use a relative path")
+            raise StageInputError(f"scene.yaml: {what} {rel!r} points outside the scene folder {self.dir}; "
+                                  "put the file inside the scene folder and use a relative path")
         return p
 
 

@@ -89,8 +89,7 @@ class SceneRun:
         if self.profile not in self.pipe.profiles:
             raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
-        root = runs_root or Path(os.environ.get("RUNNER_RUNS_DIR", self.repo / "runs"))
-        self.runs = Path(root) / name
+        self.runs = Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs") / name
         self._params: dict[str, dict] = {}
         self._code: dict[str, tuple[str, dict]] = {}
 

@@ -94,9 +94,8 @@ def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
     params = build(getattr(mod, "Params", None), job.params)
     scene = SceneInfo(job.scene, Path(job.scene_dir), MappingProxyType(job.scene_config), job.profile)
     ctx = StageContext(job.stage, scene, {k: (Path(v) if v else None) for k, v in job.inputs.items()},
-                       {k: Path(v) for k, v in job.outputs.items()}, Path(job.checkpoint_dir),
-                       device=pick_device(job.gpu), log=log, receipts=job.receipts, console=console,
-                       repo=Path(job.repo))
+                       {k: Path(v) for k, v in job.outputs.items()}, Path(job.checkpoint_dir), pick_device(job.gpu),
+                       log=log, receipts=job.receipts, console=console, repo=Path(job.repo))
     log.info("start (device %s, params %s)", ctx.device, json.dumps(job.params, sort_keys=True))
     mod.run(ctx, params)
     log.info("finished")

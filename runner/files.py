@@ -65,7 +65,6 @@ def read_json(path: Path) -> Any:
 
 def fingerprint(folder: Path) -> Fingerprint:
     """rel path -> [size, mtime_ns] for every file under ``folder`` (a file: under "."; empty if missing)."""
-    folder = Path(folder)
     if folder.is_file():
         return {".": [(st := folder.stat()).st_size, st.st_mtime_ns]}
     out: Fingerprint = {}
