@@ -6,7 +6,7 @@ section) and prints markdown tables. Variant scenes (ablations, the gt depth bac
 points, real photos, the ``rendered`` scenes of suites.yaml) live in
 ``runs/_bench/scenes/<name>/scene.yaml`` and run in ``runs/_bench/runs/<name>/``; variants that
 differ from their base only in params adopt the base's published folders of every stage those
-params leave untouched (``Pipeline.unaffected``, ``SceneRun.adopt``: the DAG and the cache layout are the
+params leave untouched (``Pipeline.unaffected``, ``RunsFolder.adopt``: the DAG and the cache layout are the
 runner's; the copies keep their mtimes, so they count as cached: checked and recorded per variant).
 """
 from __future__ import annotations
@@ -93,7 +93,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     sr = ctx.scene_run(vname, bench=True)
     copied = []
     if not cfg_over:                                       # a changed scene config reruns everything
-        copied = [s for s in sr.pipe.unaffected(params or {}) if sr.adopt(base_sr, s)]
+        copied = [s for s in sr.pipe.unaffected(params or {}) if sr.folder.adopt(base_sr.folder, s)]
     states = {r.stage: r.state for r in sr.states()}
     ok = all(states.get(s) == "done" for s in copied)
     base_states = {r.stage: r.state for r in base_sr.states()} if copied else {}
@@ -125,13 +125,13 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
     stages = sr.pipe.upstream(before) if before else sr.select(until=until or None)
     until = until or before
     sr.validate(stages)
-    sr.runs.mkdir(parents=True, exist_ok=True)
+    sr.folder.root.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     if until:      # only upstream wanted: when it is all done, no lock is needed (another run may hold it)
         st = {r.stage: r.state for r in sr.states()}
         if all(st.get(s) in ("done", "not_implemented") for s in stages):
             return {"states": {s: "cached" for s in stages}, "wall_s": round(time.monotonic() - t0, 2), "failed": {}}
-    lock = SceneLock(sr.runs / ".lock", name)
+    lock = SceneLock(sr.folder.root / ".lock", name)
     deadline = time.monotonic() + float(os.environ.get("BENCH_LOCK_WAIT", 1800))
     while True:    # the machine is shared: wait for another run of the same scene to finish
         try:
@@ -156,14 +156,14 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
     sr = ctx.scene_run(name, bench=bench)
     stages = {}
     for s in sr.pipe.order:              # DAG order: the tables keep it
-        rec = sr.receipt(s)
+        rec = sr.folder.receipt(s)
         if rec:
             stages[s] = {"duration_s": rec.get("duration_s"), "peak_mem_mb": rec.get("peak_mem_mb")}
     out: dict[str, Any] = {"scene": name, "stages": stages}
-    mpath = sr.output_dir("evaluate", "metrics") / "metrics.json"
+    mpath = sr.folder.output_dir("evaluate", "metrics") / "metrics.json"
     if mpath.is_file():
         out.update(summarize_metrics(json.loads(mpath.read_text())))
-    cidx = sr.output_dir("sfm", "cameras") / "index.json"
+    cidx = sr.folder.output_dir("sfm", "cameras") / "index.json"
     if cidx.is_file():
         ci = json.loads(cidx.read_text())
         st = ci.get("stats") or {}
@@ -172,14 +172,14 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
                       "mean_reprojection_error_px": st.get("mean_reprojection_error_px"),
                       "points": st.get("points"), "bound_radius": (ci.get("bounds") or {}).get("radius")}
     out["total_stage_s"] = round(sum((v.get("duration_s") or 0) for v in stages.values()), 1)
-    sidx = sr.output_dir("sdf", "model") / "index.json"
+    sidx = sr.folder.output_dir("sdf", "model") / "index.json"
     if sidx.is_file():
         si = json.loads(sidx.read_text())
         thr = si.get("throughput") or {}
         out["sdf_samples_per_s"] = thr.get("samples_per_s_fwd_bwd")
         out["sdf_iterations_per_s"] = thr.get("iterations_per_s")
         out["sdf_iterations"] = sr.params("sdf").get("iterations") if sr.available("sdf") else None
-    midx = sr.output_dir("mesh", "mesh") / "index.json"
+    midx = sr.folder.output_dir("mesh", "mesh") / "index.json"
     if midx.is_file():
         mi = json.loads(midx.read_text())
         out["mesh_stats"] = {k: mi[k] for k in ("vertices", "faces", "stats") if k in mi}
@@ -450,7 +450,7 @@ def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics
     from .crosscheck import crosscheck
     m = json.loads(metrics.read_text())
     P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
-    gt = sr.output_dir("ingest", "gt")
+    gt = sr.folder.output_dir("ingest", "gt")
     gi = json.loads((gt / "index.json").read_text())
     gv, gf, _ = read_ply(gt / gi["mesh"])
     rv, rf, _ = read_ply(mesh_dir / "mesh.ply")
@@ -458,7 +458,7 @@ def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics
     rv = rv @ T[:3, :3].T + T[:3, 3]
     gt_cams = _gt_cameras(gt, gi.get("cameras"))
     masks = sr.input_dir("evaluate", "masks")
-    est = read_camera_set(sr.output_dir("sfm", "cameras"))[0]
+    est = read_camera_set(sr.folder.output_dir("sfm", "cameras"))[0]
     cull = _cull_views(gi, gt, gt_cams, masks, est, T) if P.cull_masks else None
     size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
     ctx.echo(f"== crosscheck {name} on the {which} ({mesh_dir})")
@@ -480,7 +480,7 @@ def section_crosscheck(ctx: Ctx, cfg: list, scenes: list[str] | None) -> dict:
                 sr = ctx.scene_run(name, bench=bench)
             except Exception:  # noqa: BLE001 - not a scene in that root
                 continue
-            md, mj = sr.output_dir("mesh", "mesh"), sr.output_dir("evaluate", "metrics") / "metrics.json"
+            md, mj = sr.folder.output_dir("mesh", "mesh"), sr.folder.output_dir("evaluate", "metrics") / "metrics.json"
             if (md / "mesh.ply").is_file() and mj.is_file():
                 cands.append(("pipeline mesh", sr, md, mj))
                 break
@@ -612,7 +612,7 @@ def gt_poses_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None
     from stages.common.camera_formats import write_transforms_json
     from stages.common.cameras import read_camera_set
     sr = ctx.scene_run(base, bench=base_bench)
-    cams = read_camera_set(sr.output_dir("ingest", "gt"), "cameras.json")[0]
+    cams = read_camera_set(sr.folder.output_dir("ingest", "gt"), "cameras.json")[0]
     (ctx.bench_scenes / vname).mkdir(parents=True, exist_ok=True)
     write_transforms_json(ctx.bench_scenes / vname / "transforms.json", cams)
     cfg = {k: v for k, v in sr.scene.config.items() if k != "params"}

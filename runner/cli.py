@@ -30,7 +30,7 @@ def run_scene_local(sr: SceneRun, stages: list[str], force: set[str]) -> list[St
     results: list[StageResult] = []
     for i, s in enumerate(stages, 1):
         tag = f"[{i}/{len(stages)}] {sr.scene.name}/{s}"
-        log = os.path.relpath(sr.scratch(s) / "log.txt")
+        log = os.path.relpath(sr.folder.scratch(s) / "log.txt")
         res = sr.run_stage(s, s in force, results, lambda: print(f"{tag}: running (log: {log})", flush=True))
         results.append(res)
         print(f"{tag}: {outcome(res)}", flush=True)
@@ -88,18 +88,18 @@ def cmd_run(args) -> int:
     force = set(args.force or [])
     with contextlib.ExitStack() as locks:
         for sr, _ in runs:
-            locks.enter_context(SceneLock(sr.runs / ".lock", sr.scene.name))
+            locks.enter_context(SceneLock(sr.folder.root / ".lock", sr.scene.name))
         summaries = run_dask(runs, force) if args.executor == "dask" else [run_scene_local(*r, force) for r in runs]
     for (sr, _), results in zip(runs, summaries):
         for f in (r for r in results if r.state == "failed"):
-            log = os.path.relpath(sr.stage_dir(f.stage) / "log.txt")
+            log = os.path.relpath(sr.folder.stage_dir(f.stage) / "log.txt")
             print(f"error: stage {f.stage} failed: {f.message} (log: {log})", file=sys.stderr)
             profile = f" --profile {args.profile}" if args.profile else ""
             print(f"  upstream stays cached; after fixing, resume with: python -m runner run {sr.scene.name}{profile}"
                   f"   (or: make scene NAME={sr.scene.name})", file=sys.stderr)
         n = {k: sum(r.state == k for r in results) for k in ("ran", "cached", "failed")}
         print(f"{sr.scene.name}: {n['ran']} stage(s) ran, {n['cached']} cached, {n['failed']} failed "
-              f"in {time.monotonic() - t0:.1f} s; outputs in {os.path.relpath(sr.runs)}/")
+              f"in {time.monotonic() - t0:.1f} s; outputs in {os.path.relpath(sr.folder.root)}/")
     return int(any(r.state == "failed" for results in summaries for r in results))
 
 
@@ -109,7 +109,7 @@ def cmd_status(args) -> None:
     if args.json:
         print(json.dumps({"scene": args.name, "profile": sr.profile, "stages": [asdict(r) for r in rows]}, indent=1))
         return
-    print(f"scene {args.name} (profile {sr.profile}, runs in {os.path.relpath(sr.runs)}/)")
+    print(f"scene {args.name} (profile {sr.profile}, runs in {os.path.relpath(sr.folder.root)}/)")
     print(f"{'stage':<12} {'state':<16} {'key':<13} {'time':>8}  reason")
     for r in rows:
         t = f"{r.duration_s:.1f}s" if r.duration_s is not None else "-"
@@ -153,8 +153,8 @@ def cmd_params(args) -> None:
 
 def cmd_clean(args) -> None:
     sr = SceneRun(REPO, args.name, scenes_root=SCENES)
-    with SceneLock(sr.runs / ".lock", args.name) if sr.runs.exists() else contextlib.nullcontext():
-        removed = sr.clean(args.stage)
+    with SceneLock(sr.folder.root / ".lock", args.name) if sr.folder.root.exists() else contextlib.nullcontext():
+        removed = sr.folder.clean(args.stage)
     print("removed " + (", ".join(os.path.relpath(r) for r in removed) if removed else "nothing"))
 
 

@@ -1,15 +1,7 @@
-"""One scene under one pipeline: ``SceneRun`` plans, keys, runs a stage in a child process (execute.py) and
-publishes it by rename into its runs folder. key(stage) = hash(stage id, digest of its code files, its resolved
-params as canonical JSON, the content digest of every input artifact and of every file or folder a string param
-names); ``verdict`` is the one rule for a stage's state that status, run and explain tell.
-
-    runs/NAME/<stage>/<output>/...    published outputs (one folder per declared output)
-    runs/NAME/<stage>/_stage.json     receipt: key, code/params/input digests, output digests, timings
-    runs/NAME/<stage>/log.txt         the stage's log (also kept when it fails, beside _failed.json)
-    runs/NAME/.scratch/<stage>/       where a running stage writes; renamed into place when valid
-    runs/NAME/.checkpoints/<stage>/<key>/   survives an interruption of the same key
-    runs/NAME/.lock                   one run per scene
-"""
+"""One scene under one pipeline: ``SceneRun`` plans, keys and runs a stage in a child process (execute.py), which
+its runs folder ``folder`` (files.RunsFolder) publishes by rename. key(stage) = hash(stage id, digest of its code
+files, its resolved params as canonical JSON, the content digest of every input artifact and of every file or folder
+a string param names); ``verdict`` is the one rule for a stage's state that status, run and explain tell."""
 from __future__ import annotations
 
 import contextlib
@@ -29,12 +21,9 @@ from typing import Any, Callable, Iterable, Sequence
 from . import __version__
 from .context import SpecError, resolve_param_path
 from .execute import RESULT, Job
-from .files import canonical_json, file_sha, fingerprint, folder_digest, fsync_dir, read_json, text_digest, write_json
+from .files import RunsFolder, canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
 from .spec import (SOURCE_STAGE, Pipeline, Scene, Where, build, check_overrides, code_files, defaults,
                    did_you_mean, load_params_class, load_pipeline, load_scene, module_available)
-
-RECEIPT = "_stage.json"
-FAILED = "_failed.json"
 
 VERSION_PKGS = ("numpy", "torch", "pycolmap", "opencv-contrib-python-headless", "onnxruntime", "OpenImageIO",
                 "pymeshlab", "scikit-image", "PyWavelets", "scipy", "dask")
@@ -79,7 +68,7 @@ def versions() -> dict[str, str]:
 
 
 class SceneRun:
-    """One scene under one pipeline in its runs folder (runs/NAME)."""
+    """One scene under one pipeline, with its runs folder ``folder`` (runs/NAME)."""
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
                  scenes_root: Path | None = None):
         self.repo = Path(repo).resolve()
@@ -89,96 +78,9 @@ class SceneRun:
         if self.profile not in self.pipe.profiles:
             raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
-        self.runs = Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs") / name
+        self.folder = RunsFolder(Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs") / name)
         self._params: dict[str, dict] = {}
         self._code: dict[str, tuple[str, dict]] = {}
-
-    # -- the runs folder (the layout above): receipts, failure markers, publish by rename ---------------
-    def stage_dir(self, stage: str) -> Path:
-        return self.runs / stage
-
-    def output_dir(self, stage: str, output: str) -> Path:
-        """Where ``stage`` publishes its output ``output`` (whether or not it has run)."""
-        return self.stage_dir(stage) / output
-
-    def scratch(self, stage: str) -> Path:
-        return self.runs / ".scratch" / stage
-
-    def checkpoints(self, stage: str, key: str | None = None) -> Path:
-        d = self.runs / ".checkpoints" / stage
-        return d / key[:16] if key else d
-
-    def receipt(self, stage: str) -> dict | None:
-        r = read_json(self.stage_dir(stage) / RECEIPT)
-        return r if isinstance(r, dict) and r.get("key") else None
-
-    def failure(self, stage: str) -> dict | None:
-        """The failure marker, when it is newer than the receipt."""
-        f, rec = read_json(self.stage_dir(stage) / FAILED), self.receipt(stage)
-        return f if isinstance(f, dict) and (not rec or f.get("time", 0) > rec.get("finished_ts", 0)) else None
-
-    def outputs_changed(self, stage: str, receipt: dict) -> str:
-        """How the published outputs differ from the receipt ('' if not): by fingerprint, then content hash."""
-        for name, o in receipt.get("outputs", {}).items():
-            folder = self.stage_dir(stage) / name
-            if fingerprint(folder) == o.get("files"):
-                continue
-            if not folder.exists():
-                return f"output {name} is missing"
-            if folder_digest(folder)[0] != o.get("digest"):
-                return f"output {name} was modified after publishing"
-        return ""
-
-    def snapshot(self) -> dict[str, tuple]:
-        """Fingerprint of the published stages (not scratch or checkpoints), to catch stray writes."""
-        dirs = sorted(self.runs.iterdir()) if self.runs.is_dir() else []
-        return {f"{d.name}/{rel}": tuple(v) for d in dirs if d.is_dir() and not d.name.startswith(".")
-                for rel, v in fingerprint(d).items()}
-
-    def publish(self, stage: str, receipt: dict) -> None:
-        """Receipt into the scratch folder, then the scratch folder renamed into place. A kill
-        between the two renames leaves no stage folder: the stage is 'missing' and reruns."""
-        scratch, final = self.scratch(stage), self.stage_dir(stage)
-        write_json(scratch / RECEIPT, receipt, fsync=True)
-        trash = self.runs / ".trash" / f"{stage}-{os.getpid()}-{time.monotonic_ns()}"
-        if final.exists():
-            trash.parent.mkdir(parents=True, exist_ok=True)
-            os.rename(final, trash)
-        if os.environ.get("RUNNER_TEST_PUBLISH_PAUSE"):   # lets the kill soak hit mid-publish
-            time.sleep(float(os.environ["RUNNER_TEST_PUBLISH_PAUSE"]))
-        os.rename(scratch, final)
-        fsync_dir(final.parent)
-        shutil.rmtree(trash, ignore_errors=True)
-        shutil.rmtree(self.checkpoints(stage), ignore_errors=True)
-
-    def fail(self, stage: str, key: str, cause: str) -> None:
-        """Keep the log and a failure marker in the stage folder; drop the scratch folder."""
-        d = self.stage_dir(stage)
-        d.mkdir(parents=True, exist_ok=True)
-        log = self.scratch(stage) / "log.txt"
-        if log.exists():
-            shutil.copyfile(log, d / "log.txt")
-        write_json(d / FAILED, {"stage": stage, "key": key, "cause": cause, "time": time.time()})
-        shutil.rmtree(self.scratch(stage), ignore_errors=True)
-
-    def adopt(self, src: SceneRun, stage: str) -> bool:
-        """Copy ``src``'s published ``stage`` here, mtimes kept so the receipt's fingerprints match and a run
-        here sees it cached when it computes the same key; False when ``src`` has not published ``stage``."""
-        rec, target = src.receipt(stage), self.stage_dir(stage)
-        if rec is None:
-            return False
-        if target.exists() and self.receipt(stage) != rec:
-            shutil.rmtree(target)
-        if not target.exists():
-            shutil.copytree(src.stage_dir(stage), target, copy_function=shutil.copy2)
-        return True
-
-    def clean(self, stage: str | None = None) -> list[str]:
-        targets = [self.stage_dir(stage), self.scratch(stage), self.checkpoints(stage)] if stage else [self.runs]
-        removed = [str(t) for t in targets if t.exists()]
-        for t in removed:
-            shutil.rmtree(t)
-        return removed
 
     # -- planning -------------------------------------------------------------------------------
     def available(self, stage: str) -> bool:
@@ -207,8 +109,8 @@ class SceneRun:
         ref = self.pipe.stages[stage].inputs[name]
         if ref.stage == SOURCE_STAGE:
             return self.scene.dir
-        published = (self.receipt(ref.stage) or {}).get("outputs", {})
-        return self.output_dir(ref.stage, ref.output) if ref.output in published else None
+        published = (self.folder.receipt(ref.stage) or {}).get("outputs", {})
+        return self.folder.output_dir(ref.stage, ref.output) if ref.output in published else None
 
     # -- the cache key ------------------------------------------------------------------------
     def params(self, stage: str) -> dict[str, Any]:
@@ -219,7 +121,7 @@ class SceneRun:
             layers = [(spec.params, spec.where.under("params")),   # each layer's values, where they are written
                       (profile.get(stage) or {}, self.pipe.where.under("profiles", self.profile, stage)),
                       (self.scene.config.get("params", {}).get(stage) or {}, self.scene.where.under("params", stage))]
-            cache = (self.runs.parent / ".cache" / "params" / f"{stage}-"
+            cache = (self.folder.root.parent / ".cache" / "params" / f"{stage}-"
                      f"{text_digest(self.code_digest(stage)[0], canonical_json([v for v, _ in layers]))[:32]}.json")
             hit = read_json(cache)
             self._params[stage] = hit["resolved"] if isinstance(hit, dict) and "resolved" in hit \
@@ -258,14 +160,14 @@ class SceneRun:
         """The scene folder's content (scene.yaml's keys count through the config, not the file, so
         a scene.yaml copy of a built-in scene shares the built-in's upstream cache)."""
         cfg = {k: v for k, v in self.scene.config.items() if k not in ("params", "profile", "stages")}
-        cache_path, d = self.runs / ".scene_digest.json", "none"
+        cache_path, d = self.folder.root / ".scene_digest.json", "none"
         if self.scene.dir.is_dir():
             cache = read_json(cache_path)
             _, _, new = folder_digest(self.scene.dir, cache if isinstance(cache, dict) else None)
             new.pop("scene.yaml", None)
             d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
             if new != cache:
-                self.runs.mkdir(parents=True, exist_ok=True)
+                self.folder.root.mkdir(parents=True, exist_ok=True)
                 write_json(cache_path, new)
         return text_digest(canonical_json(cfg), d)
 
@@ -288,7 +190,7 @@ class SceneRun:
             if ref.stage == SOURCE_STAGE:
                 inputs[iname] = self.scene_digest
                 continue
-            up = self.receipt(ref.stage)
+            up = self.folder.receipt(ref.stage)
             if (o := (up or {}).get("outputs", {}).get(ref.output)) is None and not ref.optional:
                 absent = "not run yet" if self.available(ref.stage) else "not implemented yet"
                 return None, f"needs {ref.label}, which is {absent if up is None else 'not in its receipt'}"
@@ -313,7 +215,7 @@ class SceneRun:
     def verdict(self, stage: str, blocked_by: Sequence[str] = ()) -> tuple[StatusRow, KeyParts | None]:
         """The one rule for a stage's state (and key parts): not_implemented; missing or stale, with why, while it
         cannot be keyed (an input from ``blocked_by`` or unpublished), its key or outputs changed; else done."""
-        spec, rec = self.pipe.stages[stage], self.receipt(stage) or {}
+        spec, rec = self.pipe.stages[stage], self.folder.receipt(stage) or {}
         row = partial(StatusRow, stage, key=rec.get("key", "")[:12],
                       **{k: rec.get(k) for k in ("duration_s", "finished", "peak_mem_mb")})
         if not self.available(stage):
@@ -324,7 +226,7 @@ class SceneRun:
             return row("stale" if rec else "missing", problem), kp
         if kp.key != rec["key"]:
             return row("stale", "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"), kp
-        changed = self.outputs_changed(stage, rec)
+        changed = self.folder.outputs_changed(stage, rec)
         return row("stale" if changed else "done", changed), kp
 
     def states(self) -> list[StatusRow]:
@@ -334,7 +236,7 @@ class SceneRun:
             up = [(r, rows[r.stage].state) for r in self.pipe.stages[s].inputs.values() if r.stage in rows]
             blocked = [r.stage for r, st in up if st != "done" and not (r.optional and st == "not_implemented")]
             row = rows[s] = self.verdict(s, blocked)[0]
-            if row.state != "not_implemented" and (failed := self.failure(s)):
+            if row.state != "not_implemented" and (failed := self.folder.failure(s)):
                 row.state, row.reason = "failed", failed.get("cause", "")
         return list(rows.values())
 
@@ -355,20 +257,21 @@ class SceneRun:
 
     def _execute(self, stage: str, kp: KeyParts, cached: set[str]) -> StageResult:
         """Run ``stage`` in a child process, check what it wrote, publish it or leave a failure marker."""
-        spec, scratch = self.pipe.stages[stage], self.scratch(stage)
+        spec, scratch = self.pipe.stages[stage], self.folder.scratch(stage)
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
         job = Job(repo=str(self.repo), stage=stage, kind=spec.kind,
                   target=str(spec.target) if spec.kind == "file" else spec.target, params=kp.params,
                   inputs={i: str(p) if (p := self.input_dir(stage, i)) else None for i in spec.inputs},
                   outputs={o: str(scratch / o) for o in spec.outputs},
-                  checkpoint_dir=str(self.checkpoints(stage, kp.key)), scene=self.scene.name,
+                  checkpoint_dir=str(self.folder.checkpoints(stage, kp.key)), scene=self.scene.name,
                   scene_dir=str(self.scene.dir), scene_config=self.scene.config, profile=self.profile,
                   gpu=bool(spec.resources.get("gpu")),
-                  receipts={s: {**r, "cache_hit": s in cached} for s in self.pipe.order if (r := self.receipt(s))})
+                  receipts={s: {**r, "cache_hit": s in cached} for s in self.pipe.order
+                            if (r := self.folder.receipt(s))})
         Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
         write_json(scratch / "_job.json", asdict(job))
-        before = self.snapshot()
+        before = self.folder.snapshot()
         start, t0 = time.time(), time.monotonic()
         returncode, peak_mb = self._spawn(scratch / "_job.json")
         duration = time.monotonic() - t0
@@ -380,12 +283,12 @@ class SceneRun:
             try:
                 (scratch / "_job.json").unlink()
                 (scratch / RESULT).unlink(missing_ok=True)
-                self.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
+                self.folder.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
                 return StageResult(stage, "ran", "", duration)
             except OSError as e:  # disk full or unwritable runs/: nothing is published
                 why = "disk full" if e.errno == 28 else "could not write"
                 cause = f"{why} while publishing ({e.filename or e}); free space and rerun"
-        self.fail(stage, kp.key, cause)
+        self.folder.fail(stage, kp.key, cause)
         return StageResult(stage, "failed", cause, duration)
 
     def _spawn(self, job_path: Path) -> tuple[int, float]:
@@ -404,11 +307,11 @@ class SceneRun:
         return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024.0
 
     def _stray_writes(self, before: dict) -> str | None:
-        after = self.snapshot()
+        after = self.folder.snapshot()
         if after == before:
             return None
         for rel in set(after) - set(before):   # files it created there are removed again
-            (self.runs / rel).unlink(missing_ok=True)
+            (self.folder.root / rel).unlink(missing_ok=True)
         changed = sorted(set(after.items()) ^ set(before.items()))
         return (f"wrote outside its output folders: runs/{self.scene.name}/{changed[0][0]}; a stage may only write "
                 "to ctx.output(...)")
@@ -416,7 +319,7 @@ class SceneRun:
     def _check_outputs(self, stage: str) -> str | None:
         from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
         for oname, schema in self.pipe.stages[stage].outputs.items():
-            folder = self.scratch(stage) / oname
+            folder = self.folder.scratch(stage) / oname
             if not folder.exists():
                 return f"exited 0 without writing its output {oname!r} ({schema})"
             try:
@@ -429,7 +332,7 @@ class SceneRun:
         spec = self.pipe.stages[stage]
         outputs = {}
         for oname, schema in spec.outputs.items():
-            d, fp, _ = folder_digest(self.scratch(stage) / oname)
+            d, fp, _ = folder_digest(self.folder.scratch(stage) / oname)
             outputs[oname] = {"schema": schema, "digest": d, "files": fp}
         return {"stage": stage, **asdict(kp), "input_refs": {k: r.label for k, r in spec.inputs.items()},
                 "outputs": outputs, "versions": versions(),

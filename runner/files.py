@@ -1,15 +1,26 @@
 """Files: written so that a reader or a kill never sees half of one (``atomic_write``, the one rule
-for the runner and the stages), digested cheaply on rerun, and the scene lock. A folder's digest is
-sha256 over (relative path, sha256 of content) of every file, sorted; its fingerprint tells it unchanged."""
+for the runner and the stages), digested cheaply on rerun, the scene lock, and a scene's runs folder
+(``RunsFolder``: files only, no pipeline). A folder's digest is sha256 over (relative path, sha256 of
+content) of every file, sorted; its fingerprint tells it unchanged.
+
+    runs/NAME/<stage>/<output>/...    published outputs (one folder per declared output)
+    runs/NAME/<stage>/_stage.json     receipt: key, code/params/input digests, output digests, timings
+    runs/NAME/<stage>/log.txt         the stage's log (also kept when it fails, beside _failed.json)
+    runs/NAME/.scratch/<stage>/       where a running stage writes; renamed into place when valid
+    runs/NAME/.checkpoints/<stage>/<key>/   survives an interruption of the same key
+    runs/NAME/.lock                   one run per scene
+"""
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
 import os
+import shutil
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
 
@@ -18,6 +29,8 @@ import psutil
 from .context import RunError
 
 Fingerprint = dict[str, list[int]]
+RECEIPT = "_stage.json"
+FAILED = "_failed.json"
 
 
 @contextlib.contextmanager
@@ -153,3 +166,94 @@ class SceneLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+@dataclass
+class RunsFolder:
+    root: Path   # runs/NAME
+
+    def stage_dir(self, stage: str) -> Path:
+        return self.root / stage
+
+    def output_dir(self, stage: str, output: str) -> Path:
+        """Where ``stage`` publishes its output ``output`` (whether or not it has run)."""
+        return self.stage_dir(stage) / output
+
+    def scratch(self, stage: str) -> Path:
+        return self.root / ".scratch" / stage
+
+    def checkpoints(self, stage: str, key: str | None = None) -> Path:
+        d = self.root / ".checkpoints" / stage
+        return d / key[:16] if key else d
+
+    def receipt(self, stage: str) -> dict | None:
+        r = read_json(self.stage_dir(stage) / RECEIPT)
+        return r if isinstance(r, dict) and r.get("key") else None
+
+    def failure(self, stage: str) -> dict | None:
+        """The failure marker, when it is newer than the receipt."""
+        f, rec = read_json(self.stage_dir(stage) / FAILED), self.receipt(stage)
+        return f if isinstance(f, dict) and (not rec or f.get("time", 0) > rec.get("finished_ts", 0)) else None
+
+    def outputs_changed(self, stage: str, receipt: dict) -> str:
+        """How the published outputs differ from the receipt ('' if not): by fingerprint, then content hash."""
+        for name, o in receipt.get("outputs", {}).items():
+            folder = self.output_dir(stage, name)
+            if fingerprint(folder) == o.get("files"):
+                continue
+            if not folder.exists():
+                return f"output {name} is missing"
+            if folder_digest(folder)[0] != o.get("digest"):
+                return f"output {name} was modified after publishing"
+        return ""
+
+    def snapshot(self) -> dict[str, tuple]:
+        """Fingerprint of the published stages (not scratch or checkpoints), to catch stray writes."""
+        dirs = sorted(self.root.iterdir()) if self.root.is_dir() else []
+        return {f"{d.name}/{rel}": tuple(v) for d in dirs if d.is_dir() and not d.name.startswith(".")
+                for rel, v in fingerprint(d).items()}
+
+    def publish(self, stage: str, receipt: dict) -> None:
+        """Receipt into the scratch folder, then the scratch folder renamed into place. A kill
+        between the two renames leaves no stage folder: the stage is 'missing' and reruns."""
+        scratch, final = self.scratch(stage), self.stage_dir(stage)
+        write_json(scratch / RECEIPT, receipt, fsync=True)
+        trash = self.root / ".trash" / f"{stage}-{os.getpid()}-{time.monotonic_ns()}"
+        if final.exists():
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(final, trash)
+        if os.environ.get("RUNNER_TEST_PUBLISH_PAUSE"):   # lets the kill soak hit mid-publish
+            time.sleep(float(os.environ["RUNNER_TEST_PUBLISH_PAUSE"]))
+        os.rename(scratch, final)
+        fsync_dir(final.parent)
+        shutil.rmtree(trash, ignore_errors=True)
+        shutil.rmtree(self.checkpoints(stage), ignore_errors=True)
+
+    def fail(self, stage: str, key: str, cause: str) -> None:
+        """Keep the log and a failure marker in the stage folder; drop the scratch folder."""
+        d = self.stage_dir(stage)
+        d.mkdir(parents=True, exist_ok=True)
+        log = self.scratch(stage) / "log.txt"
+        if log.exists():
+            shutil.copyfile(log, d / "log.txt")
+        write_json(d / FAILED, {"stage": stage, "key": key, "cause": cause, "time": time.time()})
+        shutil.rmtree(self.scratch(stage), ignore_errors=True)
+
+    def adopt(self, src: RunsFolder, stage: str) -> bool:
+        """Copy ``src``'s published ``stage`` here, mtimes kept so the receipt's fingerprints match and a run
+        here sees it cached when it computes the same key; False when ``src`` has not published ``stage``."""
+        rec, target = src.receipt(stage), self.stage_dir(stage)
+        if rec is None:
+            return False
+        if target.exists() and self.receipt(stage) != rec:
+            shutil.rmtree(target)
+        if not target.exists():
+            shutil.copytree(src.stage_dir(stage), target, copy_function=shutil.copy2)
+        return True
+
+    def clean(self, stage: str | None = None) -> list[str]:
+        targets = [self.stage_dir(stage), self.scratch(stage), self.checkpoints(stage)] if stage else [self.root]
+        removed = [str(t) for t in targets if t.exists()]
+        for t in removed:
+            shutil.rmtree(t)
+        return removed

@@ -336,15 +336,15 @@ def test_custom_stage_refused(fake, capfd, case):
 
 def test_disk_full_while_publishing(fake, capfd, monkeypatch):
     repo, root = fake
-    from runner import engine
-    real = engine.write_json
+    from runner import files
+    real = files.write_json
 
     def full(path, data, **kw):
-        if Path(path).name == engine.RECEIPT:
+        if Path(path).name == files.RECEIPT:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         return real(path, data, **kw)
 
-    monkeypatch.setattr(engine, "write_json", full)
+    monkeypatch.setattr(files, "write_json", full)
     _refused(capfd, repo, root, "run", "s1", "--until", "b", needles=("stage b failed", "disk full while publishing"))
 
 

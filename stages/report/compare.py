@@ -41,7 +41,7 @@ def locate(name: str) -> RunReport:
         return RunReport(parts[-3] if parts[-2:] == ("report", "report") else
                          parts[-2] if parts[-1] == "report" else parts[-1], p)
     from runner.engine import SceneRun
-    folder = SceneRun(REPO, name).stage_dir("report") / "report"
+    folder = SceneRun(REPO, name).folder.stage_dir("report") / "report"
     if not (folder / "report.json").is_file():
         raise StageInputError(f"{folder}: run {name!r} has no published report; run 'make scene NAME={name}' first")
     return RunReport(name, folder)

@@ -53,7 +53,8 @@ def test_input_dir_follows_the_wiring(tmp_path):
     assert sr.input_dir("d", "src") is None                       # c has not published yet
     run_all(tmp_path)
     sr = scene_run(tmp_path)
-    assert sr.input_dir("d", "src") == sr.runs / "c" / "out" and sr.input_dir("d", "other") == sr.runs / "a" / "out"
+    runs = sr.folder.root
+    assert sr.input_dir("d", "src") == runs / "c" / "out" and sr.input_dir("d", "other") == runs / "a" / "out"
     assert (sr.input_dir("d", "src") / "x.txt").read_text().endswith("v")
 
 
@@ -66,11 +67,11 @@ def test_adopt_stage_is_seen_as_cached(tmp_path):
     (tmp_path / "scenes" / "s2" / "images").mkdir(parents=True)
     (tmp_path / "scenes" / "s2" / "images" / "note.txt").write_text("a scene file")
     dst = scene_run(tmp_path, "s2")
-    assert dst.adopt(src, "a") and dst.adopt(src, "b")
-    mt = os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns
-    assert mt == os.stat(src.stage_dir("a") / "out" / "x.txt").st_mtime_ns
+    assert dst.folder.adopt(src.folder, "a") and dst.folder.adopt(src.folder, "b")
+    mt = os.stat(dst.folder.stage_dir("a") / "out" / "x.txt").st_mtime_ns
+    assert mt == os.stat(src.folder.stage_dir("a") / "out" / "x.txt").st_mtime_ns
     states = {r.stage: r.state for r in dst.states()}
     assert states == {"a": "done", "b": "done", "c": "missing"}
-    assert dst.adopt(src, "a") and os.stat(dst.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
+    assert dst.folder.adopt(src.folder, "a") and os.stat(dst.folder.stage_dir("a") / "out" / "x.txt").st_mtime_ns == mt
     (tmp_path / "scenes" / "s3" / "images").mkdir(parents=True)
-    assert not dst.adopt(scene_run(tmp_path, "s3"), "a")   # nothing published there
+    assert not dst.folder.adopt(scene_run(tmp_path, "s3").folder, "a")   # nothing published there
