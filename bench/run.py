@@ -101,7 +101,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     same = all(states.get(s) == base_states.get(s) for s in copied)
     keys_match = True                    # the variant computes the base's cache key for every copied stage
     for s in copied:
-        kv, kb = sr.key_parts(s)[0], base_sr.key_parts(s)[0]
+        kv, kb = sr.keys.key_parts(s)[0], base_sr.keys.key_parts(s)[0]
         keys_match &= kv is not None and kb is not None and kv.key == kb.key
     if copied and not ok:
         why = (f"the base itself is not up to date there ({ {s: base_states.get(s) for s in base_stale} }; "
@@ -178,7 +178,7 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
         thr = si.get("throughput") or {}
         out["sdf_samples_per_s"] = thr.get("samples_per_s_fwd_bwd")
         out["sdf_iterations_per_s"] = thr.get("iterations_per_s")
-        out["sdf_iterations"] = sr.params("sdf").get("iterations") if sr.available("sdf") else None
+        out["sdf_iterations"] = sr.keys.params("sdf").get("iterations") if sr.available("sdf") else None
     midx = sr.folder.output_dir("mesh", "mesh") / "index.json"
     if midx.is_file():
         mi = json.loads(midx.read_text())
@@ -398,7 +398,7 @@ def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -
     st = fuse(seen["images"], seen["cameras"], gt if gt_depth else seen["depth"], seen["masks"], mesh_dir,
               gt_depth=gt_depth)
     t_fuse = time.monotonic() - t0
-    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
+    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.keys.params("evaluate"))
     t0 = time.monotonic()
     # a mesh fused from GT depth with GT cameras is in the GT frame already: no camera alignment
     # (cameras=None), and culling uses the GT masks; a depth_set mesh is in the sfm frame like ours
@@ -449,7 +449,7 @@ def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics
     from stages.evaluate import _cull_views, _gt_cameras  # noqa: PLC2701 - same culling as the evaluator
     from .crosscheck import crosscheck
     m = json.loads(metrics.read_text())
-    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
+    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.keys.params("evaluate"))
     gt = sr.folder.output_dir("ingest", "gt")
     gi = json.loads((gt / "index.json").read_text())
     gv, gf, _ = read_ply(gt / gi["mesh"])

@@ -145,7 +145,7 @@ def cmd_list(args) -> None:
 
 def cmd_params(args) -> None:
     sr, s = _scene_stage(args)
-    params = sr.params(s)   # checked first: a stage that does not import is named by file:line
+    params = sr.keys.params(s)   # checked first: a stage that does not import is named by file:line
     docs = field_docs(load_params_class(sr.pipe.stages[s]))
     for k, v in params.items():
         print(f"{k} = {json.dumps(v)}    # {docs.get(k, '')}")

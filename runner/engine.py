@@ -1,7 +1,8 @@
-"""One scene under one pipeline: ``SceneRun`` plans, keys and runs a stage in a child process (execute.py), which
-its runs folder ``folder`` (files.RunsFolder) publishes by rename. key(stage) = hash(stage id, digest of its code
-files, its resolved params as canonical JSON, the content digest of every input artifact and of every file or folder
-a string param names); ``verdict`` is the one rule for a stage's state that status, run and explain tell."""
+"""One scene under one pipeline: ``SceneRun`` plans and runs a stage in a child process (execute.py), which its runs
+folder ``folder`` (files.RunsFolder) publishes by rename; its ``keys`` (CacheKeys) are the params, digests and why a
+key changed. key(stage) = hash(stage id, digest of its code files, its resolved params as canonical JSON, the content
+digest of every input artifact and of every file or folder a string param names); ``verdict`` is the one rule for a
+stage's state that status, run and explain tell."""
 from __future__ import annotations
 
 import contextlib
@@ -38,15 +39,6 @@ class StageResult:
 
 
 @dataclass
-class KeyParts:   # the receipt holds them under these names
-    code_digest: str
-    code_files: dict[str, str]
-    params: dict[str, Any]
-    inputs: dict[str, str | None]   # input name -> digest (None = optional and absent)
-    key: str                        # text_digest(stage, code, params, inputs)
-
-
-@dataclass
 class StatusRow:
     """One line of ``runner status``: a stage's verdict (or failed: its last run failed after the receipt)."""
     stage: str
@@ -56,6 +48,119 @@ class StatusRow:
     duration_s: float | None = None
     finished: str | None = None
     peak_mem_mb: float | None = None
+
+
+@dataclass
+class KeyParts:   # the receipt holds them under these names
+    code_digest: str
+    code_files: dict[str, str]
+    params: dict[str, Any]
+    inputs: dict[str, str | None]   # input name -> digest (None = optional and absent)
+    key: str                        # text_digest(stage, code, params, inputs)
+
+
+class CacheKeys:
+    """The params, digests and key parts of ``sr``'s stages."""
+    def __init__(self, sr: SceneRun):
+        self.sr = sr
+        self._code: dict[str, tuple[str, dict]] = {}
+
+    def params(self, stage: str) -> dict[str, Any]:
+        """Resolved, type-checked params: Params defaults < pipeline.yaml < profile < scene.yaml (cached
+        on disk by code digest + layers, so a fully cached run does not import every stage)."""
+        sr = self.sr
+        spec, profile = sr.pipe.stages[stage], sr.pipe.profiles[sr.profile]
+        layers = [(spec.params, spec.where.under("params")),   # each layer's values, where they are written
+                  (profile.get(stage) or {}, sr.pipe.where.under("profiles", sr.profile, stage)),
+                  (sr.scene.config.get("params", {}).get(stage) or {}, sr.scene.where.under("params", stage))]
+        cache = (sr.folder.root.parent / ".cache" / "params" / f"{stage}-"
+                 f"{text_digest(self.code_digest(stage)[0], canonical_json([v for v, _ in layers]))[:32]}.json")
+        hit = read_json(cache)
+        return hit["resolved"] if isinstance(hit, dict) and "resolved" in hit else self._resolve(stage, layers, cache)
+
+    def _resolve(self, stage: str, layers: list[tuple[dict, Where]], cache: Path) -> dict[str, Any]:
+        spec = self.sr.pipe.stages[stage]
+        try:
+            cls = load_params_class(spec)
+        except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
+            raise SpecError(f"{spec.where.at('run')}: stage {stage!r}: importing {spec.target} failed: "
+                            f"{type(e).__name__}: {e}") from None
+        resolved = defaults(cls)
+        for values, where in layers:
+            resolved.update(check_overrides(cls, values, stage, where))
+        try:
+            build(cls, resolved)
+        except Exception as e:  # noqa: BLE001 - a required param without a value, Params.__post_init__ validation
+            raise SpecError(f"{spec.where.at('params')}: stage {stage!r}: invalid params: {e}") from None
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        write_json(cache, {"resolved": resolved})
+        return resolved
+
+    def code_digest(self, stage: str) -> tuple[str, dict[str, str]]:
+        if stage not in self._code:
+            spec, repo = self.sr.pipe.stages[stage], self.sr.repo
+            per = {(r.relative_to(repo).as_posix() if (r := f.resolve()).is_relative_to(repo) else str(f)):
+                   file_sha(f) for f in code_files(spec, repo)}
+            extra = canonical_json([spec.kind, spec.target if spec.kind != "file" else "file"])
+            self._code[stage] = (text_digest(extra, canonical_json(per)), per)
+        return self._code[stage]
+
+    @cached_property
+    def scene_digest(self) -> str:
+        """The scene folder's content (scene.yaml's keys count through the config, not the file, so
+        a scene.yaml copy of a built-in scene shares the built-in's upstream cache)."""
+        scene, runs = self.sr.scene, self.sr.folder.root
+        cfg = {k: v for k, v in scene.config.items() if k not in ("params", "profile", "stages")}
+        cache_path, d = runs / ".scene_digest.json", "none"
+        if scene.dir.is_dir():
+            cache = read_json(cache_path)
+            _, _, new = folder_digest(scene.dir, cache if isinstance(cache, dict) else None)
+            new.pop("scene.yaml", None)
+            d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
+            if new != cache:
+                runs.mkdir(parents=True, exist_ok=True)
+                write_json(cache_path, new)
+        return text_digest(canonical_json(cfg), d)
+
+    def param_file_digests(self, params: dict[str, Any]) -> dict[str, str]:
+        """Content digests of the files or folders string params name, so replacing such a file reruns the stage."""
+        out: dict[str, str] = {}
+        for k, v in params.items():
+            vals = v if isinstance(v, list) else [v]
+            for i, x in enumerate(vals):
+                if isinstance(x, str) and x and len(x) <= 4096 and "\n" not in x:
+                    if (p := resolve_param_path(x, self.sr.scene.dir, self.sr.repo)) is not None:
+                        out[k if len(vals) == 1 else f"{k}[{i}]"] = folder_digest(p)[0]
+        return out
+
+    def key_parts(self, stage: str) -> tuple[KeyParts | None, str]:
+        code, per = self.code_digest(stage)
+        params = self.params(stage)
+        inputs: dict[str, str | None] = {}
+        for iname, ref in self.sr.pipe.stages[stage].inputs.items():   # each input's digest, from upstream receipts
+            if ref.stage == SOURCE_STAGE:
+                inputs[iname] = self.scene_digest
+                continue
+            up = self.sr.folder.receipt(ref.stage)
+            if (o := (up or {}).get("outputs", {}).get(ref.output)) is None and not ref.optional:
+                absent = "not run yet" if self.sr.available(ref.stage) else "not implemented yet"
+                return None, f"needs {ref.label}, which is {absent if up is None else 'not in its receipt'}"
+            inputs[iname] = o and o["digest"]   # None: optional and absent
+        inputs.update({f"param:{k}": d for k, d in self.param_file_digests(params).items()})
+        key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
+        return KeyParts(code, per, params, inputs, key), ""
+
+    def explain_diff(self, stage: str, kp: KeyParts, rec: dict) -> list[str]:
+        """Why ``kp`` differs from the receipt ``rec``: code files, params and inputs, one line each."""
+        out = []
+        if kp.code_digest != rec.get("code_digest"):
+            files = _changed(rec.get("code_files", {}), kp.code_files)
+            out.append(f"code changed: {', '.join(files) or 'stage definition'}")
+        old_p, refs = rec.get("params", {}), self.sr.pipe.stages[stage].inputs
+        out += [f"param {k}: {json.dumps(old_p.get(k, '<unset>'))} -> {json.dumps(kp.params.get(k, '<unset>'))}"
+                for k in _changed(old_p, kp.params)]
+        return out + [f"input {k} ({refs[k].label if k in refs else k}) changed content"
+                      for k in _changed(rec.get("inputs", {}), kp.inputs)]
 
 
 def versions() -> dict[str, str]:
@@ -68,7 +173,7 @@ def versions() -> dict[str, str]:
 
 
 class SceneRun:
-    """One scene under one pipeline, with its runs folder ``folder`` (runs/NAME)."""
+    """One scene under one pipeline, with its runs folder ``folder`` (runs/NAME) and cache ``keys``."""
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
                  scenes_root: Path | None = None):
         self.repo = Path(repo).resolve()
@@ -79,8 +184,7 @@ class SceneRun:
             raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
         self.folder = RunsFolder(Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs") / name)
-        self._params: dict[str, dict] = {}
-        self._code: dict[str, tuple[str, dict]] = {}
+        self.keys = CacheKeys(self)
 
     # -- planning -------------------------------------------------------------------------------
     def available(self, stage: str) -> bool:
@@ -90,7 +194,7 @@ class SceneRun:
         """Resolve params of every implemented stage so bad params fail before anything runs."""
         for s in stages or self.pipe.order:
             if self.available(s):
-                self.params(s)
+                self.keys.params(s)
 
     def select(self, only=None, from_=None, until=None, force=None) -> list[str]:
         """Stages in DAG order in ``only``, ``from_`` or downstream, ``until`` or upstream (``force``: only checked)."""
@@ -112,105 +216,6 @@ class SceneRun:
         published = (self.folder.receipt(ref.stage) or {}).get("outputs", {})
         return self.folder.output_dir(ref.stage, ref.output) if ref.output in published else None
 
-    # -- the cache key ------------------------------------------------------------------------
-    def params(self, stage: str) -> dict[str, Any]:
-        """Resolved, type-checked params: Params defaults < pipeline.yaml < profile < scene.yaml (cached
-        on disk by code digest + layers, so a fully cached run does not import every stage)."""
-        if stage not in self._params:
-            spec, profile = self.pipe.stages[stage], self.pipe.profiles[self.profile]
-            layers = [(spec.params, spec.where.under("params")),   # each layer's values, where they are written
-                      (profile.get(stage) or {}, self.pipe.where.under("profiles", self.profile, stage)),
-                      (self.scene.config.get("params", {}).get(stage) or {}, self.scene.where.under("params", stage))]
-            cache = (self.folder.root.parent / ".cache" / "params" / f"{stage}-"
-                     f"{text_digest(self.code_digest(stage)[0], canonical_json([v for v, _ in layers]))[:32]}.json")
-            hit = read_json(cache)
-            self._params[stage] = hit["resolved"] if isinstance(hit, dict) and "resolved" in hit \
-                else self._resolve(stage, layers, cache)
-        return self._params[stage]
-
-    def _resolve(self, stage: str, layers: list[tuple[dict, Where]], cache: Path) -> dict[str, Any]:
-        spec = self.pipe.stages[stage]
-        try:
-            cls = load_params_class(spec)
-        except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error
-            raise SpecError(f"{spec.where.at('run')}: stage {stage!r}: importing {spec.target} failed: "
-                            f"{type(e).__name__}: {e}") from None
-        resolved = defaults(cls)
-        for values, where in layers:
-            resolved.update(check_overrides(cls, values, stage, where))
-        try:
-            build(cls, resolved)
-        except Exception as e:  # noqa: BLE001 - a required param without a value, Params.__post_init__ validation
-            raise SpecError(f"{spec.where.at('params')}: stage {stage!r}: invalid params: {e}") from None
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        write_json(cache, {"resolved": resolved})
-        return resolved
-
-    def code_digest(self, stage: str) -> tuple[str, dict[str, str]]:
-        if stage not in self._code:
-            spec = self.pipe.stages[stage]
-            per = {(r.relative_to(self.repo).as_posix() if (r := f.resolve()).is_relative_to(self.repo) else str(f)):
-                   file_sha(f) for f in code_files(spec, self.repo)}
-            extra = canonical_json([spec.kind, spec.target if spec.kind != "file" else "file"])
-            self._code[stage] = (text_digest(extra, canonical_json(per)), per)
-        return self._code[stage]
-
-    @cached_property
-    def scene_digest(self) -> str:
-        """The scene folder's content (scene.yaml's keys count through the config, not the file, so
-        a scene.yaml copy of a built-in scene shares the built-in's upstream cache)."""
-        cfg = {k: v for k, v in self.scene.config.items() if k not in ("params", "profile", "stages")}
-        cache_path, d = self.folder.root / ".scene_digest.json", "none"
-        if self.scene.dir.is_dir():
-            cache = read_json(cache_path)
-            _, _, new = folder_digest(self.scene.dir, cache if isinstance(cache, dict) else None)
-            new.pop("scene.yaml", None)
-            d = text_digest(*[f"{k}:{v[2]}" for k, v in sorted(new.items())]) if new else "none"
-            if new != cache:
-                self.folder.root.mkdir(parents=True, exist_ok=True)
-                write_json(cache_path, new)
-        return text_digest(canonical_json(cfg), d)
-
-    def param_file_digests(self, params: dict[str, Any]) -> dict[str, str]:
-        """Content digests of the files or folders string params name, so replacing such a file reruns the stage."""
-        out: dict[str, str] = {}
-        for k, v in params.items():
-            vals = v if isinstance(v, list) else [v]
-            for i, x in enumerate(vals):
-                if isinstance(x, str) and x and len(x) <= 4096 and "\n" not in x:
-                    if (p := resolve_param_path(x, self.scene.dir, self.repo)) is not None:
-                        out[k if len(vals) == 1 else f"{k}[{i}]"] = folder_digest(p)[0]
-        return out
-
-    def key_parts(self, stage: str) -> tuple[KeyParts | None, str]:
-        code, per = self.code_digest(stage)
-        params = self.params(stage)
-        inputs: dict[str, str | None] = {}
-        for iname, ref in self.pipe.stages[stage].inputs.items():   # each input's digest, from upstream receipts
-            if ref.stage == SOURCE_STAGE:
-                inputs[iname] = self.scene_digest
-                continue
-            up = self.folder.receipt(ref.stage)
-            if (o := (up or {}).get("outputs", {}).get(ref.output)) is None and not ref.optional:
-                absent = "not run yet" if self.available(ref.stage) else "not implemented yet"
-                return None, f"needs {ref.label}, which is {absent if up is None else 'not in its receipt'}"
-            inputs[iname] = o and o["digest"]   # None: optional and absent
-        inputs.update({f"param:{k}": d for k, d in self.param_file_digests(params).items()})
-        key = text_digest(stage, code, canonical_json(params), canonical_json(inputs))
-        return KeyParts(code, per, params, inputs, key), ""
-
-    def explain_diff(self, stage: str, kp: KeyParts, rec: dict) -> list[str]:
-        """Why ``kp`` differs from the receipt ``rec``: code files, params and inputs, one line each."""
-        out = []
-        if kp.code_digest != rec.get("code_digest"):
-            files = _changed(rec.get("code_files", {}), kp.code_files)
-            out.append(f"code changed: {', '.join(files) or 'stage definition'}")
-        old_p, refs = rec.get("params", {}), self.pipe.stages[stage].inputs
-        out += [f"param {k}: {json.dumps(old_p.get(k, '<unset>'))} -> {json.dumps(kp.params.get(k, '<unset>'))}"
-                for k in _changed(old_p, kp.params)]
-        return out + [f"input {k} ({refs[k].label if k in refs else k}) changed content"
-                      for k in _changed(rec.get("inputs", {}), kp.inputs)]
-
     # -- state and running --------------------------------------------------------------------
     def verdict(self, stage: str, blocked_by: Sequence[str] = ()) -> tuple[StatusRow, KeyParts | None]:
         """The one rule for a stage's state (and key parts): not_implemented; missing or stale, with why, while it
@@ -221,11 +226,11 @@ class SceneRun:
         if not self.available(stage):
             return row("not_implemented", f"not implemented yet (no module {spec.target})"), None
         blocked = f"upstream {', '.join(dict.fromkeys(blocked_by))} not done"
-        kp, problem = (None, blocked) if blocked_by else self.key_parts(stage)
+        kp, problem = (None, blocked) if blocked_by else self.keys.key_parts(stage)
         if kp is None or not rec:
             return row("stale" if rec else "missing", problem), kp
         if kp.key != rec["key"]:
-            return row("stale", "; ".join(self.explain_diff(stage, kp, rec)) or "key changed"), kp
+            return row("stale", "; ".join(self.keys.explain_diff(stage, kp, rec)) or "key changed"), kp
         changed = self.folder.outputs_changed(stage, rec)
         return row("stale" if changed else "done", changed), kp
 
