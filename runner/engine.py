@@ -1,8 +1,8 @@
-"""One scene under one pipeline: ``SceneRun`` plans and runs a stage in a child process (execute.py), which its runs
-folder ``folder`` (files.RunsFolder) publishes by rename; its ``keys`` (CacheKeys) are the params, digests and why a
-key changed. key(stage) = hash(stage id, digest of its code files, its resolved params as canonical JSON, the content
-digest of every input artifact and of every file or folder a string param names); ``verdict`` is the one rule for a
-stage's state that status, run and explain tell."""
+"""One scene under one pipeline: ``SceneRun`` plans (``verdict`` is the one rule for a stage's state that status,
+run and explain tell) through its parts ``folder`` (files.RunsFolder: receipts, publish by rename), ``keys``
+(CacheKeys: params, digests, why a key changed) and ``executor`` (Executor: a stage in a child process, execute.py).
+key(stage) = hash(stage id, digest of its code files, its resolved params as canonical JSON, the content digest of
+every input artifact and of every file or folder a string param names)."""
 from __future__ import annotations
 
 import contextlib
@@ -163,6 +163,11 @@ class CacheKeys:
                       for k in _changed(rec.get("inputs", {}), kp.inputs)]
 
 
+def _changed(old: dict, new: dict) -> list[str]:
+    """The keys set differently (or on one side only) in ``old`` and ``new``, sorted."""
+    return sorted(k for k in old.keys() | new.keys() if k not in old or k not in new or old[k] != new[k])
+
+
 def versions() -> dict[str, str]:
     from importlib import metadata
     out = {"python": platform.python_version(), "runner": __version__}
@@ -172,8 +177,106 @@ def versions() -> dict[str, str]:
     return out
 
 
+class Executor:
+    """Runs a stage of ``sr`` in a child process (execute.py) in its scratch folder, checks it and publishes it."""
+    def __init__(self, sr: SceneRun):
+        self.sr = sr
+
+    def execute(self, stage: str, kp: KeyParts, cached: set[str]) -> StageResult:
+        """Run ``stage`` in a child process, check what it wrote, publish it or leave a failure marker."""
+        sr, spec, scratch = self.sr, self.sr.pipe.stages[stage], self.sr.folder.scratch(stage)
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        job = Job(repo=str(sr.repo), stage=stage, kind=spec.kind,
+                  target=str(spec.target) if spec.kind == "file" else spec.target, params=kp.params,
+                  inputs={i: str(p) if (p := sr.input_dir(stage, i)) else None for i in spec.inputs},
+                  outputs={o: str(scratch / o) for o in spec.outputs},
+                  checkpoint_dir=str(sr.folder.checkpoints(stage, kp.key)), scene=sr.scene.name,
+                  scene_dir=str(sr.scene.dir), scene_config=sr.scene.config, profile=sr.profile,
+                  gpu=bool(spec.resources.get("gpu")),
+                  receipts={s: {**r, "cache_hit": s in cached} for s in sr.pipe.order if (r := sr.folder.receipt(s))})
+        Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
+        write_json(scratch / "_job.json", asdict(job))
+        before = sr.folder.snapshot()
+        start, t0 = time.time(), time.monotonic()
+        returncode, peak_mb = self._spawn(scratch / "_job.json")
+        duration = time.monotonic() - t0
+        res = read_json(scratch / RESULT) or {}
+        cause = None if returncode == 0 and res.get("ok") else res.get("cause") or (
+            f"killed by signal {-returncode}" if returncode < 0 else f"exited with code {returncode}")
+        cause = cause or self._stray_writes(before) or self._check_outputs(stage)
+        if cause is None:
+            try:
+                (scratch / "_job.json").unlink()
+                (scratch / RESULT).unlink(missing_ok=True)
+                sr.folder.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
+                return StageResult(stage, "ran", "", duration)
+            except OSError as e:  # disk full or unwritable runs/: nothing is published
+                why = "disk full" if e.errno == 28 else "could not write"
+                cause = f"{why} while publishing ({e.filename or e}); free space and rerun"
+        sr.folder.fail(stage, kp.key, cause)
+        return StageResult(stage, "failed", cause, duration)
+
+    def _spawn(self, job_path: Path) -> tuple[int, float]:
+        """(exit code, peak memory MB) of ``python -m runner.execute JOB``."""
+        code_root, repo = str(Path(__file__).resolve().parents[1]), str(self.sr.repo)
+        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ,   # spinning OpenMP threads stall when cores are shared
+               "PYTHONPATH": os.pathsep.join(filter(None, [code_root, repo, os.environ.get("PYTHONPATH")]))}
+        proc = subprocess.Popen([sys.executable, "-m", "runner.execute", str(job_path)], cwd=repo,
+                                env=env, preexec_fn=_die_with_parent)
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+        except KeyboardInterrupt:
+            proc.kill()
+            proc.wait()
+            raise
+        return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024.0
+
+    def _stray_writes(self, before: dict) -> str | None:
+        after = self.sr.folder.snapshot()
+        if after == before:
+            return None
+        for rel in set(after) - set(before):   # files it created there are removed again
+            (self.sr.folder.root / rel).unlink(missing_ok=True)
+        changed = sorted(set(after.items()) ^ set(before.items()))
+        return (f"wrote outside its output folders: runs/{self.sr.scene.name}/{changed[0][0]}; a stage may only "
+                "write to ctx.output(...)")
+
+    def _check_outputs(self, stage: str) -> str | None:
+        from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
+        for oname, schema in self.sr.pipe.stages[stage].outputs.items():
+            folder = self.sr.folder.scratch(stage) / oname
+            if not folder.exists():
+                return f"exited 0 without writing its output {oname!r} ({schema})"
+            try:
+                check_artifact(folder, schema, f"{stage}.{oname}")
+            except ArtifactError as e:
+                return str(e)
+        return None
+
+    def _receipt(self, stage: str, kp: KeyParts, res: dict, start: float, duration: float, peak_mb: float) -> dict:
+        spec, outputs = self.sr.pipe.stages[stage], {}
+        for oname, schema in spec.outputs.items():
+            d, fp, _ = folder_digest(self.sr.folder.scratch(stage) / oname)
+            outputs[oname] = {"schema": schema, "digest": d, "files": fp}
+        return {"stage": stage, **asdict(kp), "input_refs": {k: r.label for k, r in spec.inputs.items()},
+                "outputs": outputs, "versions": versions(),
+                "start": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_ts": time.time(),
+                "duration_s": round(duration, 3), "peak_mem_mb": round(peak_mb, 1), "profile": self.sr.profile,
+                "scene": self.sr.scene.name, "host": platform.node(), "resources": spec.resources,
+                "extra": res.get("extra", {})}
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGKILL when the runner dies, so a killed run leaves no orphan writing."""
+    import ctypes
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
 class SceneRun:
-    """One scene under one pipeline, with its runs folder ``folder`` (runs/NAME) and cache ``keys``."""
+    """One scene under one pipeline, its runs folder ``folder`` (runs/NAME), cache ``keys`` and ``executor``."""
     def __init__(self, repo: Path, name: str, profile: str | None = None, runs_root: Path | None = None,
                  scenes_root: Path | None = None):
         self.repo = Path(repo).resolve()
@@ -185,8 +288,8 @@ class SceneRun:
                             f"(known: {', '.join(sorted(self.pipe.profiles))})")
         self.folder = RunsFolder(Path(runs_root or os.environ.get("RUNNER_RUNS_DIR") or self.repo / "runs") / name)
         self.keys = CacheKeys(self)
+        self.executor = Executor(self)
 
-    # -- planning -------------------------------------------------------------------------------
     def available(self, stage: str) -> bool:
         return module_available(self.pipe.stages[stage])
 
@@ -216,7 +319,6 @@ class SceneRun:
         published = (self.folder.receipt(ref.stage) or {}).get("outputs", {})
         return self.folder.output_dir(ref.stage, ref.output) if ref.output in published else None
 
-    # -- state and running --------------------------------------------------------------------
     def verdict(self, stage: str, blocked_by: Sequence[str] = ()) -> tuple[StatusRow, KeyParts | None]:
         """The one rule for a stage's state (and key parts): not_implemented; missing or stale, with why, while it
         cannot be keyed (an input from ``blocked_by`` or unpublished), its key or outputs changed; else done."""
@@ -258,103 +360,4 @@ class SceneRun:
         if row.state == "done" and not force:
             return StageResult(stage, "cached", "", row.duration_s or 0.0)
         on_start()
-        return self._execute(stage, kp, {s for s, st in got.items() if st == "cached"})
-
-    def _execute(self, stage: str, kp: KeyParts, cached: set[str]) -> StageResult:
-        """Run ``stage`` in a child process, check what it wrote, publish it or leave a failure marker."""
-        spec, scratch = self.pipe.stages[stage], self.folder.scratch(stage)
-        shutil.rmtree(scratch, ignore_errors=True)
-        scratch.mkdir(parents=True)
-        job = Job(repo=str(self.repo), stage=stage, kind=spec.kind,
-                  target=str(spec.target) if spec.kind == "file" else spec.target, params=kp.params,
-                  inputs={i: str(p) if (p := self.input_dir(stage, i)) else None for i in spec.inputs},
-                  outputs={o: str(scratch / o) for o in spec.outputs},
-                  checkpoint_dir=str(self.folder.checkpoints(stage, kp.key)), scene=self.scene.name,
-                  scene_dir=str(self.scene.dir), scene_config=self.scene.config, profile=self.profile,
-                  gpu=bool(spec.resources.get("gpu")),
-                  receipts={s: {**r, "cache_hit": s in cached} for s in self.pipe.order
-                            if (r := self.folder.receipt(s))})
-        Path(job.checkpoint_dir).mkdir(parents=True, exist_ok=True)
-        write_json(scratch / "_job.json", asdict(job))
-        before = self.folder.snapshot()
-        start, t0 = time.time(), time.monotonic()
-        returncode, peak_mb = self._spawn(scratch / "_job.json")
-        duration = time.monotonic() - t0
-        res = read_json(scratch / RESULT) or {}
-        cause = None if returncode == 0 and res.get("ok") else res.get("cause") or (
-            f"killed by signal {-returncode}" if returncode < 0 else f"exited with code {returncode}")
-        cause = cause or self._stray_writes(before) or self._check_outputs(stage)
-        if cause is None:
-            try:
-                (scratch / "_job.json").unlink()
-                (scratch / RESULT).unlink(missing_ok=True)
-                self.folder.publish(stage, self._receipt(stage, kp, res, start, duration, peak_mb))
-                return StageResult(stage, "ran", "", duration)
-            except OSError as e:  # disk full or unwritable runs/: nothing is published
-                why = "disk full" if e.errno == 28 else "could not write"
-                cause = f"{why} while publishing ({e.filename or e}); free space and rerun"
-        self.folder.fail(stage, kp.key, cause)
-        return StageResult(stage, "failed", cause, duration)
-
-    def _spawn(self, job_path: Path) -> tuple[int, float]:
-        """(exit code, peak memory MB) of ``python -m runner.execute JOB``."""
-        code_root = str(Path(__file__).resolve().parents[1])
-        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ,   # spinning OpenMP threads stall when cores are shared
-               "PYTHONPATH": os.pathsep.join(filter(None, [code_root, str(self.repo), os.environ.get("PYTHONPATH")]))}
-        proc = subprocess.Popen([sys.executable, "-m", "runner.execute", str(job_path)], cwd=str(self.repo),
-                                env=env, preexec_fn=_die_with_parent)
-        try:
-            _, status, usage = os.wait4(proc.pid, 0)
-        except KeyboardInterrupt:
-            proc.kill()
-            proc.wait()
-            raise
-        return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024.0
-
-    def _stray_writes(self, before: dict) -> str | None:
-        after = self.folder.snapshot()
-        if after == before:
-            return None
-        for rel in set(after) - set(before):   # files it created there are removed again
-            (self.folder.root / rel).unlink(missing_ok=True)
-        changed = sorted(set(after.items()) ^ set(before.items()))
-        return (f"wrote outside its output folders: runs/{self.scene.name}/{changed[0][0]}; a stage may only write "
-                "to ctx.output(...)")
-
-    def _check_outputs(self, stage: str) -> str | None:
-        from data_schemas.payload import ArtifactError, check_artifact   # numpy: not for the child
-        for oname, schema in self.pipe.stages[stage].outputs.items():
-            folder = self.folder.scratch(stage) / oname
-            if not folder.exists():
-                return f"exited 0 without writing its output {oname!r} ({schema})"
-            try:
-                check_artifact(folder, schema, f"{stage}.{oname}")
-            except ArtifactError as e:
-                return str(e)
-        return None
-
-    def _receipt(self, stage: str, kp: KeyParts, res: dict, start: float, duration: float, peak_mb: float) -> dict:
-        spec = self.pipe.stages[stage]
-        outputs = {}
-        for oname, schema in spec.outputs.items():
-            d, fp, _ = folder_digest(self.folder.scratch(stage) / oname)
-            outputs[oname] = {"schema": schema, "digest": d, "files": fp}
-        return {"stage": stage, **asdict(kp), "input_refs": {k: r.label for k, r in spec.inputs.items()},
-                "outputs": outputs, "versions": versions(),
-                "start": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
-                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished_ts": time.time(),
-                "duration_s": round(duration, 3), "peak_mem_mb": round(peak_mb, 1), "profile": self.profile,
-                "scene": self.scene.name, "host": platform.node(), "resources": spec.resources,
-                "extra": res.get("extra", {})}
-
-
-def _die_with_parent() -> None:
-    """In the child: get SIGKILL when the runner dies, so a killed run leaves no orphan writing."""
-    import ctypes
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
-def _changed(old: dict, new: dict) -> list[str]:
-    """The keys set differently (or on one side only) in ``old`` and ``new``, sorted."""
-    return sorted(k for k in old.keys() | new.keys() if k not in old or k not in new or old[k] != new[k])
+        return self.executor.execute(stage, kp, {s for s, st in got.items() if st == "cached"})

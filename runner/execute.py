@@ -1,4 +1,4 @@
-"""The child process of one stage run: ``python -m runner.execute JOB.json``, started by SceneRun in the
+"""The child process of one stage run: ``python -m runner.execute JOB.json``, started by the Executor in the
 stage's scratch folder, calls ``run(ctx, params)`` or the command with its output going to log.txt there,
 and writes ``_result.json`` beside it: ``ok`` or a one-line ``cause``."""
 from __future__ import annotations
