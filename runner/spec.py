@@ -1,7 +1,7 @@
 """What a user writes, validated before anything runs: pipeline.yaml (the DAG), scene.yaml and the
 built-in scenes (runner/builtin_scenes.yaml). YAML is loaded safely with the line of every key, so
 every error names ``file:LINE`` and the fix. Stage params are checked against the stage's frozen ``Params``
-dataclass (SceneRun.params layers them): unknown keys refused with "did you mean", values type-checked (int,
+dataclass (CacheKeys.params layers them): unknown keys refused with "did you mean", values type-checked (int,
 float, bool, str, ``X | None``, ``Literal``, ``tuple``/``list``) and normalised to canonical JSON values."""
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """What tools (the bench) ask of a scene's runs instead of rebuilding the DAG or the layout: ``Pipeline``'s
-orders, ``SceneRun.input_dir`` and ``adopt``."""
+orders, ``SceneRun.input_dir`` and ``RunsFolder.adopt``."""
 from __future__ import annotations
 
 import os
