@@ -12,6 +12,7 @@ runner's; the copies keep their mtimes, so they count as cached: checked and rec
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -118,7 +119,7 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
     their upstream, or only what ``before`` depends on; returns states and wall time."""
     from runner.cli import run_scene_local
     from runner.context import RunError
-    from runner.files import SceneLock
+    from runner.files import scene_lock
     sr = ctx.scene_run(name, bench=bench)
     if isinstance(until, str):
         until = [until]
@@ -131,21 +132,18 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
         st = {r.stage: r.state for r in sr.states()}
         if all(st.get(s) in ("done", "not_implemented") for s in stages):
             return {"states": {s: "cached" for s in stages}, "wall_s": round(time.monotonic() - t0, 2), "failed": {}}
-    lock = SceneLock(sr.folder.root / ".lock", name)
     deadline = time.monotonic() + float(os.environ.get("BENCH_LOCK_WAIT", 1800))
-    while True:    # the machine is shared: wait for another run of the same scene to finish
-        try:
-            lock.acquire()
-            break
-        except RunError as e:
-            if time.monotonic() > deadline:
-                raise
-            ctx.echo(f"waiting: {e}")
-            time.sleep(15)
-    try:
+    with contextlib.ExitStack() as lock:
+        while True:    # the machine is shared: wait for another run of the same scene to finish
+            try:
+                lock.enter_context(scene_lock(sr.folder.root / ".lock", name))
+                break
+            except RunError as e:
+                if time.monotonic() > deadline:
+                    raise
+                ctx.echo(f"waiting: {e}")
+                time.sleep(15)
         results = run_scene_local(sr, stages, set())
-    finally:
-        lock.release()
     wall = time.monotonic() - t0
     return {"states": {r.stage: r.state for r in results}, "wall_s": round(wall, 2),
             "failed": {r.stage: r.message for r in results if r.state == "failed"}}

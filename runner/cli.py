@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .context import RunError, SpecError
 from .engine import SceneRun, StageResult
-from .files import SceneLock
+from .files import scene_lock
 from .spec import did_you_mean, field_docs, load_params_class, load_pipeline, module_available
 
 REPO = Path(os.environ.get("RUNNER_REPO") or Path(__file__).resolve().parents[1])
@@ -88,7 +88,7 @@ def cmd_run(args) -> int:
     force = set(args.force or [])
     with contextlib.ExitStack() as locks:
         for sr, _ in runs:
-            locks.enter_context(SceneLock(sr.folder.root / ".lock", sr.scene.name))
+            locks.enter_context(scene_lock(sr.folder.root / ".lock", sr.scene.name))
         summaries = run_dask(runs, force) if args.executor == "dask" else [run_scene_local(*r, force) for r in runs]
     for (sr, _), results in zip(runs, summaries):
         for f in (r for r in results if r.state == "failed"):
@@ -153,7 +153,7 @@ def cmd_params(args) -> None:
 
 def cmd_clean(args) -> None:
     sr = SceneRun(REPO, args.name, scenes_root=SCENES)
-    with SceneLock(sr.folder.root / ".lock", args.name) if sr.folder.root.exists() else contextlib.nullcontext():
+    with scene_lock(sr.folder.root / ".lock", args.name) if sr.folder.root.exists() else contextlib.nullcontext():
         removed = sr.folder.clean(args.stage)
     print("removed " + (", ".join(os.path.relpath(r) for r in removed) if removed else "nothing"))
 
