@@ -23,7 +23,7 @@ from . import __version__
 from .context import SpecError, resolve_param_path
 from .execute import RESULT, Job
 from .files import RunsFolder, canonical_json, file_sha, folder_digest, read_json, text_digest, write_json
-from .spec import (SOURCE_STAGE, Pipeline, Scene, Where, build, check_overrides, code_files, defaults,
+from .spec import (SOURCE_STAGE, Pipeline, Scene, build, check_overrides, code_files, defaults,
                    did_you_mean, load_params_class, load_pipeline, load_scene, module_available)
 
 VERSION_PKGS = ("numpy", "torch", "pycolmap", "opencv-contrib-python-headless", "onnxruntime", "OpenImageIO",
@@ -75,11 +75,8 @@ class CacheKeys:
                   (sr.scene.config.get("params", {}).get(stage) or {}, sr.scene.where.under("params", stage))]
         cache = (sr.folder.root.parent / ".cache" / "params" / f"{stage}-"
                  f"{text_digest(self.code_digest(stage)[0], canonical_json([v for v, _ in layers]))[:32]}.json")
-        hit = read_json(cache)
-        return hit["resolved"] if isinstance(hit, dict) and "resolved" in hit else self._resolve(stage, layers, cache)
-
-    def _resolve(self, stage: str, layers: list[tuple[dict, Where]], cache: Path) -> dict[str, Any]:
-        spec = self.sr.pipe.stages[stage]
+        if isinstance(hit := read_json(cache), dict) and "resolved" in hit:
+            return hit["resolved"]
         try:
             cls = load_params_class(spec)
         except Exception as e:  # noqa: BLE001 - a stage that does not import is a clear error

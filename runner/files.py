@@ -51,16 +51,6 @@ def atomic_write(path: Path, mode: str = "w", fsync: bool = False) -> Iterator[I
         raise
 
 
-def fsync_dir(path: Path) -> None:
-    """Make a rename inside ``path`` durable (best effort: not every filesystem allows it)."""
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def write_json(path: Path, data: Any, default: Callable[[Any], Any] | None = None, fsync: bool = False) -> None:
     """Atomic JSON (indent 1, sorted keys, trailing newline); ``default`` converts other types."""
     with atomic_write(path, fsync=fsync) as f:
@@ -216,7 +206,12 @@ class RunsFolder:
         if os.environ.get("RUNNER_TEST_PUBLISH_PAUSE"):   # lets the kill soak hit mid-publish
             time.sleep(float(os.environ["RUNNER_TEST_PUBLISH_PAUSE"]))
         os.rename(scratch, final)
-        fsync_dir(final.parent)
+        with contextlib.suppress(OSError):   # the rename made durable (best effort: not every filesystem allows it)
+            fd = os.open(final.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         shutil.rmtree(trash, ignore_errors=True)
         shutil.rmtree(self.checkpoints(stage), ignore_errors=True)
 
