@@ -6,12 +6,13 @@ section) and prints markdown tables. Variant scenes (ablations, the gt depth bac
 points, real photos, the ``rendered`` scenes of suites.yaml) live in
 ``runs/_bench/scenes/<name>/scene.yaml`` and run in ``runs/_bench/runs/<name>/``; variants that
 differ from their base only in params adopt the base's published folders of every stage those
-params leave untouched (runner.api: the DAG and the cache layout are the runner's; the copies keep
-their mtimes, so they count as cached: checked and recorded per variant).
+params leave untouched (``Pipeline.unaffected``, ``RunsFolder.adopt``: the DAG and the cache layout are the
+runner's; the copies keep their mtimes, so they count as cached: checked and recorded per variant).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -69,7 +70,6 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     """Write runs/_bench/scenes/<vname>/scene.yaml = base scene's keys + params (+ cfg_over) and
     adopt the base's published stages that ``params`` leave untouched (none with ``cfg_over``).
     Returns what was copied and whether the runner sees the copies as cached."""
-    from runner.api import adopt_stage, unaffected_stages
     from runner.spec import load_scene
     base_sr = ctx.scene_run(base, bench=base_bench)
     bscene = base_sr.scene
@@ -94,7 +94,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     sr = ctx.scene_run(vname, bench=True)
     copied = []
     if not cfg_over:                                       # a changed scene config reruns everything
-        copied = [s for s in unaffected_stages(sr, params or {}) if adopt_stage(base_sr, sr, s)]
+        copied = [s for s in sr.pipe.unaffected(params or {}) if sr.folder.adopt(base_sr.folder, s)]
     states = {r.stage: r.state for r in sr.states()}
     ok = all(states.get(s) == "done" for s in copied)
     base_states = {r.stage: r.state for r in base_sr.states()} if copied else {}
@@ -102,7 +102,7 @@ def make_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None, cf
     same = all(states.get(s) == base_states.get(s) for s in copied)
     keys_match = True                    # the variant computes the base's cache key for every copied stage
     for s in copied:
-        kv, kb = sr.key_parts(s)[0], base_sr.key_parts(s)[0]
+        kv, kb = sr.keys.key_parts(s)[0], base_sr.keys.key_parts(s)[0]
         keys_match &= kv is not None and kb is not None and kv.key == kb.key
     if copied and not ok:
         why = (f"the base itself is not up to date there ({ {s: base_states.get(s) for s in base_stale} }; "
@@ -117,37 +117,33 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
                  before: str | None = None) -> dict:
     """Run every stale stage of a scene (under its lock), or only ``until`` (a stage or several) and
     their upstream, or only what ``before`` depends on; returns states and wall time."""
-    from runner.api import upstream_stages
     from runner.cli import run_scene_local
-    from runner.errors import RunError
-    from runner.files import SceneLock
+    from runner.context import RunError
+    from runner.files import scene_lock
     sr = ctx.scene_run(name, bench=bench)
     if isinstance(until, str):
         until = [until]
-    stages = upstream_stages(sr, before) if before else sr.select(until=until or None)
+    stages = sr.pipe.upstream(before) if before else sr.select(until=until or None)
     until = until or before
     sr.validate(stages)
-    sr.runs.mkdir(parents=True, exist_ok=True)
+    sr.folder.root.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     if until:      # only upstream wanted: when it is all done, no lock is needed (another run may hold it)
         st = {r.stage: r.state for r in sr.states()}
         if all(st.get(s) in ("done", "not_implemented") for s in stages):
             return {"states": {s: "cached" for s in stages}, "wall_s": round(time.monotonic() - t0, 2), "failed": {}}
-    lock = SceneLock(sr.runs / ".lock", name)
     deadline = time.monotonic() + float(os.environ.get("BENCH_LOCK_WAIT", 1800))
-    while True:    # the machine is shared: wait for another run of the same scene to finish
-        try:
-            lock.acquire()
-            break
-        except RunError as e:
-            if time.monotonic() > deadline:
-                raise
-            ctx.echo(f"waiting: {e}")
-            time.sleep(15)
-    try:
+    with contextlib.ExitStack() as lock:
+        while True:    # the machine is shared: wait for another run of the same scene to finish
+            try:
+                lock.enter_context(scene_lock(sr.folder.root / ".lock", name))
+                break
+            except RunError as e:
+                if time.monotonic() > deadline:
+                    raise
+                ctx.echo(f"waiting: {e}")
+                time.sleep(15)
         results = run_scene_local(sr, stages, set())
-    finally:
-        lock.release()
     wall = time.monotonic() - t0
     return {"states": {r.stage: r.state for r in results}, "wall_s": round(wall, 2),
             "failed": {r.stage: r.message for r in results if r.state == "failed"}}
@@ -155,18 +151,17 @@ def run_pipeline(ctx: Ctx, name: str, bench: bool = False, until: str | list[str
 
 def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
     """Metrics (metrics.json) and per-stage time / peak memory (receipts) of a scene's runs."""
-    from runner.api import stage_order
     sr = ctx.scene_run(name, bench=bench)
     stages = {}
-    for s in stage_order(sr):            # DAG order: the tables keep it
-        rec = sr.receipt(s)
+    for s in sr.pipe.order:              # DAG order: the tables keep it
+        rec = sr.folder.receipt(s)
         if rec:
             stages[s] = {"duration_s": rec.get("duration_s"), "peak_mem_mb": rec.get("peak_mem_mb")}
     out: dict[str, Any] = {"scene": name, "stages": stages}
-    mpath = sr.output_dir("evaluate", "metrics") / "metrics.json"
+    mpath = sr.folder.output_dir("evaluate", "metrics") / "metrics.json"
     if mpath.is_file():
         out.update(summarize_metrics(json.loads(mpath.read_text())))
-    cidx = sr.output_dir("sfm", "cameras") / "index.json"
+    cidx = sr.folder.output_dir("sfm", "cameras") / "index.json"
     if cidx.is_file():
         ci = json.loads(cidx.read_text())
         st = ci.get("stats") or {}
@@ -175,14 +170,14 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
                       "mean_reprojection_error_px": st.get("mean_reprojection_error_px"),
                       "points": st.get("points"), "bound_radius": (ci.get("bounds") or {}).get("radius")}
     out["total_stage_s"] = round(sum((v.get("duration_s") or 0) for v in stages.values()), 1)
-    sidx = sr.output_dir("sdf", "model") / "index.json"
+    sidx = sr.folder.output_dir("sdf", "model") / "index.json"
     if sidx.is_file():
         si = json.loads(sidx.read_text())
         thr = si.get("throughput") or {}
         out["sdf_samples_per_s"] = thr.get("samples_per_s_fwd_bwd")
         out["sdf_iterations_per_s"] = thr.get("iterations_per_s")
-        out["sdf_iterations"] = sr.params("sdf").get("iterations") if sr.available("sdf") else None
-    midx = sr.output_dir("mesh", "mesh") / "index.json"
+        out["sdf_iterations"] = sr.keys.params("sdf").get("iterations") if sr.available("sdf") else None
+    midx = sr.folder.output_dir("mesh", "mesh") / "index.json"
     if midx.is_file():
         mi = json.loads(midx.read_text())
         out["mesh_stats"] = {k: mi[k] for k in ("vertices", "faces", "stats") if k in mi}
@@ -385,14 +380,12 @@ def peer_stages(ctx: Ctx, name: str, bench: bool = False) -> list[str]:
 def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -> dict:
     """TSDF fusion of the depth maps (and images, cameras, masks) the fitted stage reads, or of the
     GT depth, scored like our mesh."""
-    from runner.api import input_dir
-    from runner.params import build
-    from runner.spec import load_params_class
+    from runner.spec import build, load_params_class
     from stages.evaluate import evaluate
     from .tsdf import fuse
     sr = ctx.scene_run(name, bench=bench)
-    seen = {k: input_dir(sr, FITTED, k) for k in PEER_INPUTS}
-    gt = input_dir(sr, "evaluate", "gt")
+    seen = {k: sr.input_dir(FITTED, k) for k in PEER_INPUTS}
+    gt = sr.input_dir("evaluate", "gt")
     missing = [k for k in ("images", "cameras", "depth") if seen[k] is None] + ([] if gt else ["gt"])
     if missing:
         raise RuntimeError(f"{name}: {', '.join(missing)} not published yet; run the scene until {FITTED}'s inputs")
@@ -403,7 +396,7 @@ def tsdf_eval(ctx: Ctx, name: str, bench: bool, gt_depth: bool, out_dir: Path) -
     st = fuse(seen["images"], seen["cameras"], gt if gt_depth else seen["depth"], seen["masks"], mesh_dir,
               gt_depth=gt_depth)
     t_fuse = time.monotonic() - t0
-    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
+    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.keys.params("evaluate"))
     t0 = time.monotonic()
     # a mesh fused from GT depth with GT cameras is in the GT frame already: no camera alignment
     # (cameras=None), and culling uses the GT masks; a depth_set mesh is in the sfm frame like ours
@@ -448,24 +441,22 @@ def section_peer(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
 
 
 def _crosscheck_one(ctx: Ctx, name: str, which: str, sr, mesh_dir: Path, metrics: Path) -> dict:
-    from runner.params import build
-    from runner.spec import load_params_class
+    from runner.spec import build, load_params_class
     from stages.common.cameras import read_camera_set
     from stages.common.io import read_ply
-    from runner.api import input_dir
     from stages.evaluate import _cull_views, _gt_cameras  # noqa: PLC2701 - same culling as the evaluator
     from .crosscheck import crosscheck
     m = json.loads(metrics.read_text())
-    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.params("evaluate"))
-    gt = sr.output_dir("ingest", "gt")
+    P = build(load_params_class(sr.pipe.stages["evaluate"]), sr.keys.params("evaluate"))
+    gt = sr.folder.output_dir("ingest", "gt")
     gi = json.loads((gt / "index.json").read_text())
     gv, gf, _ = read_ply(gt / gi["mesh"])
     rv, rf, _ = read_ply(mesh_dir / "mesh.ply")
     T = np.array(m.get("gt_from_rec") or np.eye(4))
     rv = rv @ T[:3, :3].T + T[:3, 3]
     gt_cams = _gt_cameras(gt, gi.get("cameras"))
-    masks = input_dir(sr, "evaluate", "masks")
-    est = read_camera_set(sr.output_dir("sfm", "cameras"))[0]
+    masks = sr.input_dir("evaluate", "masks")
+    est = read_camera_set(sr.folder.output_dir("sfm", "cameras"))[0]
     cull = _cull_views(gi, gt, gt_cams, masks, est, T) if P.cull_masks else None
     size = max((max(mk.shape) for _, _, mk in cull), default=0) if cull else 0
     ctx.echo(f"== crosscheck {name} on the {which} ({mesh_dir})")
@@ -487,7 +478,7 @@ def section_crosscheck(ctx: Ctx, cfg: list, scenes: list[str] | None) -> dict:
                 sr = ctx.scene_run(name, bench=bench)
             except Exception:  # noqa: BLE001 - not a scene in that root
                 continue
-            md, mj = sr.output_dir("mesh", "mesh"), sr.output_dir("evaluate", "metrics") / "metrics.json"
+            md, mj = sr.folder.output_dir("mesh", "mesh"), sr.folder.output_dir("evaluate", "metrics") / "metrics.json"
             if (md / "mesh.ply").is_file() and mj.is_file():
                 cands.append(("pipeline mesh", sr, md, mj))
                 break
@@ -619,7 +610,7 @@ def gt_poses_variant(ctx: Ctx, base: str, vname: str, params: dict | None = None
     from stages.common.camera_formats import write_transforms_json
     from stages.common.cameras import read_camera_set
     sr = ctx.scene_run(base, bench=base_bench)
-    cams = read_camera_set(sr.output_dir("ingest", "gt"), "cameras.json")[0]
+    cams = read_camera_set(sr.folder.output_dir("ingest", "gt"), "cameras.json")[0]
     (ctx.bench_scenes / vname).mkdir(parents=True, exist_ok=True)
     write_transforms_json(ctx.bench_scenes / vname / "transforms.json", cams)
     cfg = {k: v for k, v in sr.scene.config.items() if k != "params"}
