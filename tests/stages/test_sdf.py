@@ -362,8 +362,9 @@ def test_depth_robust_rel_keeps_the_square_for_inliers_and_fades_an_outliers_pul
     pred = (prior * torch.tensor([1.001, 0.999, 1.0005, 1.3])).requires_grad_(True)
     conf = torch.tensor([1.0, 0.5, 1.0, 0.2])
     plain = L.depth_mse(pred, prior, conf)
-    assert float(plain) == pytest.approx(float((conf * (pred - prior) ** 2).sum() / conf.sum()), rel=1e-6)
-    assert float(L.depth_mse(pred, prior, conf, 0.0)) == float(plain)
+    with torch.no_grad():
+        assert float(plain) == pytest.approx(float((conf * (pred - prior) ** 2).sum() / conf.sum()), rel=1e-6)
+        assert float(L.depth_mse(pred, prior, conf, 0.0)) == float(plain)
     g_sq = torch.autograd.grad(plain, pred)[0]
     g_rb = torch.autograd.grad(L.depth_mse(pred, prior, conf, 0.01), pred)[0]
     assert torch.allclose(g_rb[:3], g_sq[:3], rtol=0.02)
@@ -779,7 +780,7 @@ def test_batched_patch_term_matches_a_per_ray_loop_with_grid_sample(tmp_path):
         per_view.setdefault(v, []).append((loss, bool(rp.var() > MIN_PATCH_VAR)))
     want = sum(len(r) * (torch.stack([x for x, ok in r if ok]).mean() if any(ok for _, ok in r) else 0.0)
                for r in per_view.values()) / sel.numel()
-    assert float(got) == pytest.approx(float(want), abs=1e-5) and 0.0 < float(got) < 1.0
+    assert float(got.detach()) == pytest.approx(float(want.detach()), abs=1e-5) and 0.0 < float(got.detach()) < 1.0
     g_got, g_want = torch.autograd.grad(got, t, retain_graph=True)[0], torch.autograd.grad(want, t)[0]
     assert torch.allclose(g_got, g_want, atol=1e-5) and float(g_want.abs().max()) > 1e-3
 
