@@ -26,7 +26,7 @@ resolution: 256
 seed: 0
 params:
   wavelet_ae: {steps: 120, checkpoint_every: 20}
-  sdf: {iterations: 240, rays: 256, checkpoint_every: 20}
+  sdf: {warm_steps: 80, warm_points: 4096, iterations: 240, rays: 256, patch_rays: 256, checkpoint_every: 20}
   mesh: {resolution: 96}
 """
 TRAINING = {"wavelet_ae", "sdf"}
@@ -178,7 +178,8 @@ def test_kill_soak(tmp_path):
     assert any(l.startswith("sdf") for l in resumed), "no sdf attempt resumed from its checkpoint"
     for s in sorted(TRAINING):
         rec = json.loads((ref_runs / s / "_stage.json").read_text())
-        rate = rec["params"].get("iterations", rec["params"].get("steps")) / max(rec["duration_s"], 1e-9)
+        steps = rec["params"].get("steps") or rec["params"]["iterations"] + rec["params"]["warm_steps"]
+        rate = steps / max(rec["duration_s"], 1e-9)
         ages = [a for x, a in lost if x == s and a is not None]
         every = rec["params"]["checkpoint_every"]
         est = sum(min(a * rate, every) for a in ages)

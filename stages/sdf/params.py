@@ -133,6 +133,8 @@ class Params:
     """Depth pixels below this confidence are not fused."""
     warm_inv_s: float = 200.0
     """NeuS sharpness s when volume rendering starts after a warm start (the surface is already there)."""
+    s_from: Literal["all", "color"] = "all"
+    """Which rendering losses move the NeuS sharpness s: all (NeuS), or the colour and patch terms only, s held constant in the mask and depth terms (they still shape the surface): their rays that disagree with it (a thin part not grown yet, a bad prior depth) otherwise blur s, and with it the whole surface (at the warm start's end on the tower they pushed s down, the colour was neutral)."""
     s_floor: float = 0.0
     """Lowest NeuS sharpness s in the rendering phase (0 = none): after each step a learned s below it is set back to it, so the rendering losses cannot blur the warm start's surface, while s still rises above it freely."""
     # -- Table 3 ablation switches ------------------------------------------------------------------

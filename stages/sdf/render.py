@@ -40,6 +40,9 @@ class RenderOut:
     sdf: torch.Tensor            # [N, S]
     inv_s: torch.Tensor          # [] NeuS sharpness
     hit: torch.Tensor            # [N] bool: the ray meets the sphere
+    opacity_geo: torch.Tensor    # [N] the opacity with s held (``Params.s_from: color``; else ``opacity``)
+    depth_t_geo: torch.Tensor    # [N] depth_t with s held (else ``depth_t``)
+    depth_full_geo: torch.Tensor  # [N] depth_full with s held (else ``depth_full``)
 
 
 class OccupancyGrid:
@@ -215,8 +218,16 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
     depth_t = (w * tm).sum(-1) / opacity.clamp_min(1e-4)
     depth_full = (w * tm).sum(-1) + (1.0 - opacity) * far   # what is not the SDF's lies beyond the sphere
     nrm = (w[..., None] * normal.reshape(n, -1, 3)).sum(1)
+    opacity_geo, depth_t_geo, depth_full_geo = opacity, depth_t, depth_full
+    if p.s_from == "color" and torch.is_grad_enabled():   # the same weights, s a constant in their graph
+        w_geo = weights_from_alpha(_section_alpha(sdf - iter_cos * dists * 0.5, sdf + iter_cos * dists * 0.5,
+                                                  inv_s.detach()) * hit[:, None])
+        opacity_geo = w_geo.sum(-1)
+        depth_t_geo = (w_geo * tm).sum(-1) / opacity_geo.clamp_min(1e-4)
+        depth_full_geo = (w_geo * tm).sum(-1) + (1.0 - opacity_geo) * far
     return RenderOut(color=color, opacity=opacity, depth_t=depth_t, depth_full=depth_full, normal=nrm, grad=grad, eik_grad=eik_grad,
-                     eik_inside=eik_inside, weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit)
+                     eik_inside=eik_inside, weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit, opacity_geo=opacity_geo,
+                     depth_t_geo=depth_t_geo, depth_full_geo=depth_full_geo)
 
 
 def eikonal_gradients(net, fused, pts: torch.Tensor, sample_grad: torch.Tensor | None,

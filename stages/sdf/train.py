@@ -157,7 +157,7 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
     lit = slice(0, p.rays) if net.background is not None else fg   # a background model explains bg pixels too
     terms = {"color": (L.color_l1 if p.no_ce else L.color_bce)(r.color[lit], rgb[lit])}
     if data.mask is not None and p.w_mask > 0 and net.background is None:   # a rendered background: no mask loss
-        terms["mask"] = (L.mask_l1 if p.no_ce else L.mask_bce)(r.opacity, data.mask[idx].to(dev))
+        terms["mask"] = (L.mask_l1 if p.no_ce else L.mask_bce)(r.opacity_geo, data.mask[idx].to(dev))
     if p.w_eikonal > 0 and not p.no_eikonal:
         terms["eikonal"] = L.eikonal(r.eik_grad, r.eik_inside)
     if data.depth is not None and p.w_depth > 0 and not p.no_depth:
@@ -165,7 +165,7 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
         # with a rendered background nothing else asks for opacity where the prior sees a surface (no
         # mask loss, and the background could paint it): the composite's depth puts what is missing
         # at the sphere's exit, so a missing surface costs what its depth error does
-        pred = r.depth_full if net.background is not None else r.depth_t
+        pred = r.depth_full_geo if net.background is not None else r.depth_t_geo
         cf = cf * r.hit * (cf >= p.depth_conf_min)        # no SDF depth off the sphere; no prior below the floor
         terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg], p.depth_robust_rel)
     if p.w_patch > 0:
@@ -217,7 +217,8 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
     when it holds a state of the same digest. ``stop_after``: return after that many total steps."""
     dev = torch.device(device)
     net.to(dev)
-    opt = torch.optim.Adam(net.param_groups(p), betas=(0.9, 0.99), eps=1e-15)
+    # fused: one kernel over all parameters (the 512^2 fine planes made the per-tensor loop ~35 ms a step here)
+    opt = torch.optim.Adam(net.param_groups(p), betas=(0.9, 0.99), eps=1e-15, fused=dev.type in ("cpu", "cuda"))
     gen = torch.Generator().manual_seed(p.seed)
     occ = OccupancyGrid(OCC_RES)
     warm = warm_steps(p, vol)

@@ -389,6 +389,40 @@ def test_depth_robust_rel_reaches_the_rendering_step(tmp_path):
     assert term(0.01) < term(0.0) / 5
 
 
+def test_s_from_color_holds_s_in_the_mask_and_depth_terms_and_leaves_their_values(tmp_path):
+    """With ``s_from: color`` the mask and depth terms keep their values and still reach the SDF, but not s;
+    the colour term still moves s. With ``all`` the mask term moves s too."""
+    from stages.sdf import build_wavelet_planes, read_wavelet_features
+    from stages.sdf.losses import PatchViews
+    from stages.sdf.rays import build_pools, load_inputs
+    from stages.sdf.render import OccupancyGrid
+    from stages.sdf.train import neus_step
+    sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
+    data, _ = load_inputs(sc["images"], sc["cameras"], sc["depth"], sc["masks"], None, 0)
+    build_pools(data, 1.0)
+    feats, _, _ = read_wavelet_features(sc["wavelet"], False)
+
+    def grads(s_from):
+        p = Params(**{**QUICK, "plane_res": 16, "w_patch": 0.0, "s_from": s_from, "init_radius": 0.3})
+        torch.manual_seed(0)
+        net = SDFNetwork(p, 4, build_wavelet_planes(data, feats, p.plane_res, 1))
+        terms, _, _ = neus_step(net, data, p, torch.Generator().manual_seed(0), torch.device("cpu"), 1.0,
+                                OccupancyGrid(16), False, None)
+        out = {}
+        for k in ("color", "mask", "depth"):
+            g_s, g_mlp = torch.autograd.grad(terms[k], [net.variance, net.sdf.last.weight], retain_graph=True,
+                                             allow_unused=True)
+            out[k] = (float(terms[k]), 0.0 if g_s is None else abs(float(g_s)), float(g_mlp.abs().sum()))
+        return out
+
+    full, held = grads("all"), grads("color")
+    for k in ("mask", "depth"):
+        assert held[k][0] == pytest.approx(full[k][0], rel=1e-6)           # the same loss value
+        assert held[k][1] == 0.0 and full[k][1] > 0                         # s: held / moved
+        assert held[k][2] == pytest.approx(full[k][2], rel=1e-5) and held[k][2] > 0   # the SDF: the same pull
+    assert held["color"][1] == pytest.approx(full["color"][1], rel=1e-6) and held["color"][1] > 0
+
+
 def _ablations(tmp_path, switches):
     sc = make_sphere_scene(tmp_path / "scene", views=4, res=16)
     for sw in switches:
