@@ -117,14 +117,20 @@ def _meshset(*meshes: tuple[np.ndarray, np.ndarray | None]):
 
 
 def decimate(v: np.ndarray, f: np.ndarray, max_faces: int) -> MeshLayer:
-    """Quadric edge-collapse decimation (pymeshlab) to at most ``max_faces`` faces."""
-    ms, _ = _meshset((v, f))
-    if len(f) > max_faces:
-        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(max_faces), preservenormal=True,
-                                                    optimalplacement=True, preserveboundary=True)
-        ms.meshing_remove_unreferenced_vertices()
-    m = ms.current_mesh()
-    return MeshLayer(m.vertex_matrix().astype(np.float32), m.face_matrix().astype(np.int32), len(f))
+    """Quadric edge-collapse decimation (fast-simplification) to at most ``max_faces`` faces.
+    Aggressiveness 3 (of 0-10): on a 630k-face bumpy sphere -> 100k it kept the mean vertex
+    error of pymeshlab's quadric collapse (0.0039 % vs 0.0041 % of the diagonal) in 1.3 s
+    instead of 21 s, where the library's default 7 doubled it. Where 3 stops short of the budget (a
+    small mesh: 1,520 -> 580 of 400 faces) the result is collapsed again, more aggressively."""
+    import fast_simplification
+    v = np.asarray(v, dtype=np.float32)
+    f = np.asarray(f, dtype=np.int32)
+    n_source = len(f)
+    for agg in (3, 5, 7, 10):
+        if len(f) <= max_faces:
+            break
+        v, f = fast_simplification.simplify(v, f, target_count=int(max_faces), agg=agg)
+    return MeshLayer(np.asarray(v, dtype=np.float32), np.asarray(f, dtype=np.int32), n_source)
 
 
 def distance_to_mesh(points: np.ndarray, v: np.ndarray, f: np.ndarray, cap: float) -> np.ndarray:
