@@ -25,6 +25,7 @@ views: 24
 resolution: 256
 seed: 0
 params:
+  sfm: {num_threads: 1}
   wavelet_ae: {steps: 120, checkpoint_every: 20}
   sdf: {warm_steps: 80, warm_points: 4096, iterations: 240, rays: 256, patch_rays: 256, checkpoint_every: 20}
   mesh: {resolution: 96}
@@ -170,7 +171,13 @@ def test_kill_soak(tmp_path):
     mb = json.loads((kill_runs / "evaluate/metrics/metrics.json").read_text())
     print("chamfer_rel ref / resumed:", ma.get("chamfer_rel"), mb.get("chamfer_rel"))
     if ma.get("chamfer_rel") and mb.get("chamfer_rel"):
-        assert abs(ma["chamfer_rel"] - mb["chamfer_rel"]) <= 0.1 * ma["chamfer_rel"] + 1e-4
+        # the fit amplifies a last-digit change: two sdf seeds of one scene differ by up to 31 % in
+        # chamfer (the tower, docs/detail_history.md 2026-12-24). Resumed on bit-equal inputs the sdf
+        # must land within 10 %; where an upstream stage is not bit-equal, within that spread
+        inputs_equal = {"sfm", "masks", "depth", "wavelet_ae"} <= set(same)
+        tol = 0.1 if inputs_equal else 0.5
+        print(f"sdf inputs bit-equal: {inputs_equal}; chamfer tolerance {tol:.0%}")
+        assert abs(ma["chamfer_rel"] - mb["chamfer_rel"]) <= tol * ma["chamfer_rel"] + 1e-4
     _collect_resumes(kill_runs, resumed)
     print(f"training attempts that resumed from a checkpoint: {len(resumed)}")
     for line in sorted(resumed):

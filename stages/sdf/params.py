@@ -135,8 +135,8 @@ class Params:
     """NeuS sharpness s when volume rendering starts after a warm start (the surface is already there)."""
     s_from: Literal["all", "color"] = "all"
     """Which rendering losses move the NeuS sharpness s: all (NeuS), or the colour and patch terms only, s held constant in the mask and depth terms (they still shape the surface): their rays that disagree with it (a thin part not grown yet, a bad prior depth) otherwise blur s, and with it the whole surface (at the warm start's end on the tower they pushed s down, the colour was neutral)."""
-    s_floor: float = 0.0
-    """Lowest NeuS sharpness s in the rendering phase (0 = none): after each step a learned s below it is set back to it, so the rendering losses cannot blur the warm start's surface, while s still rises above it freely."""
+    s_floor: float = 400.0
+    """Lowest NeuS sharpness s in the rendering phase after a warm start (0 = none; a fit without one is not floored), where s also starts when above warm_inv_s: after each step a learned s below it is set back to it, while s still rises above it freely. A ray through a part t thick reaches at most 1 - sigmoid(-s t / 2) opacity: at 400 a part 2 % of the radius thick is 98 % opaque, at the s of about 100 the rendering losses otherwise drive it to, 73 %, and the fit erased the chair's spindles to make it so (2026-12-24: chair 1.130 -> 0.754 % over two seeds, five other scenes within their spread)."""
     # -- Table 3 ablation switches ------------------------------------------------------------------
     no_triplane: bool = False
     """Ablation: MLP on PE(x) only (no planes of any level, hence no wavelet planes)."""

@@ -267,7 +267,8 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             for t in held:
                 t.grad = None                               # Adam leaves a parameter without a gradient as it is
         opt.step()
-        if p.s_floor > 0 and step >= warm:                  # projected back onto s >= s_floor
+        if p.s_floor > 0 and warm and step >= warm:         # projected back onto s >= s_floor (a fit from
+            # scratch, without a warm start, needs a blunt s to find its surface first)
             with torch.no_grad():
                 net.variance.clamp_(min=math.log(p.s_floor) / 10.0)
         st.step = step + 1

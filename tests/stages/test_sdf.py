@@ -233,7 +233,7 @@ def test_color_warmup_holds_the_warm_start_surface_and_s_while_the_colours_learn
     geometry = [k for k in w if k not in colour and k != "variance" and w[k].is_floating_point()]
     assert colour and geometry and "planes" in geometry
     assert all(torch.equal(w[k], c[k]) for k in geometry)                # the surface is held ...
-    assert float(c["variance"]) == pytest.approx(math.log(p.warm_inv_s) / 10.0)   # ... and s at its start
+    assert float(c["variance"]) == pytest.approx(math.log(max(p.warm_inv_s, p.s_floor)) / 10.0)   # ... and s at its start
     assert any(not torch.equal(w[k], c[k]) for k in colour)              # while the colours learn
     assert any(not torch.equal(c[k], r[k]) for k in geometry)            # then the geometry moves again
 
@@ -249,7 +249,7 @@ def test_render_geometry_lr_and_ramp_scale_the_geometry_steps_and_leave_the_colo
     colour = [k for k in w if k.startswith(("color.", "bg_color"))]
     geometry = [k for k in w if k not in colour and w[k].is_floating_point() and not torch.equal(w[k], a[k])]
     assert "planes" in geometry and "variance" in geometry and any(not torch.equal(w[k], a[k]) for k in colour)
-    w["variance"] = torch.tensor(math.log(base.warm_inv_s) / 10.0)     # s is reset when rendering starts
+    w["variance"] = torch.tensor(math.log(max(base.warm_inv_s, base.s_floor)) / 10.0)   # s is reset when rendering starts
     for k in geometry:
         assert torch.allclose(b[k] - w[k], (a[k] - w[k]) / 8, atol=1e-6, rtol=1e-3), k
     for k in colour:
@@ -263,6 +263,8 @@ def test_s_floor_holds_s_at_or_above_it_through_the_rendering_phase(tmp_path):
         p = Params(**{**QUICK, "s_floor": floor, "warm_inv_s": 300.0, "lr_mlp": 0.05})
         s_end[floor] = [c["s"] for c in _fit_steps(sc, p).curve if c["phase"] == "render"]
     assert min(s_end[400.0]) >= 400.0 - 1e-3 and min(s_end[0.0]) < 400.0, s_end
+    cold = Params(**{**QUICK, "s_floor": 400.0, "warm_start": False})    # from scratch: no floor
+    assert max(c["s"] for c in _fit_steps(sc, cold).curve) < 100.0
 
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
     import importlib
