@@ -102,6 +102,15 @@ def weights_from_alpha(alpha: torch.Tensor) -> torch.Tensor:
     return alpha * trans
 
 
+def _composite_depths(w: torch.Tensor, tm: torch.Tensor, far: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Weights w [N, S] at mid-points tm [N, S] -> opacity [N], depth_t [N] (the SDF's mean depth) and
+    depth_full [N] (what is not the SDF's lies at the sphere's exit ``far``)."""
+    opacity = w.sum(-1)
+    wt = (w * tm).sum(-1)
+    return opacity, wt / opacity.clamp_min(1e-4), wt + (1.0 - opacity) * far
+
+
 def coarse_weights(t: torch.Tensor, sdf: torch.Tensor, inv_s: float) -> torch.Tensor:
     """NeuS ``up_sample`` weights over the S-1 sections of sorted samples t [N, S] with sdf [N, S]."""
     dist = (t[:, 1:] - t[:, :-1]).clamp_min(1e-6)
@@ -204,9 +213,9 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
     rgb = rgb.float().reshape(n, -1, 3)
     true_cos = (dirs * grad).sum(-1).reshape(n, -1)
     iter_cos = -(F.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal) + F.relu(-true_cos) * cos_anneal)
-    alpha = _section_alpha(sdf - iter_cos * dists * 0.5, sdf + iter_cos * dists * 0.5, inv_s) * hit[:, None]
-    w = weights_from_alpha(alpha)
-    opacity = w.sum(-1)
+    prev_sdf, next_sdf = sdf - iter_cos * dists * 0.5, sdf + iter_cos * dists * 0.5
+    w = weights_from_alpha(_section_alpha(prev_sdf, next_sdf, inv_s) * hit[:, None])
+    opacity, depth_t, depth_full = _composite_depths(w, tm, far)
     const = torch.sigmoid(net.bg_color)
     if net.background is not None:   # the NeRF beyond the sphere, behind the SDF
         with amp:
@@ -215,16 +224,11 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
     else:
         bg = const.expand(n, 3)
     color = (w[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * bg.float()
-    depth_t = (w * tm).sum(-1) / opacity.clamp_min(1e-4)
-    depth_full = (w * tm).sum(-1) + (1.0 - opacity) * far   # what is not the SDF's lies beyond the sphere
     nrm = (w[..., None] * normal.reshape(n, -1, 3)).sum(1)
     opacity_geo, depth_t_geo, depth_full_geo = opacity, depth_t, depth_full
     if p.s_from == "color" and torch.is_grad_enabled():   # the same weights, s a constant in their graph
-        w_geo = weights_from_alpha(_section_alpha(sdf - iter_cos * dists * 0.5, sdf + iter_cos * dists * 0.5,
-                                                  inv_s.detach()) * hit[:, None])
-        opacity_geo = w_geo.sum(-1)
-        depth_t_geo = (w_geo * tm).sum(-1) / opacity_geo.clamp_min(1e-4)
-        depth_full_geo = (w_geo * tm).sum(-1) + (1.0 - opacity_geo) * far
+        w_geo = weights_from_alpha(_section_alpha(prev_sdf, next_sdf, inv_s.detach()) * hit[:, None])
+        opacity_geo, depth_t_geo, depth_full_geo = _composite_depths(w_geo, tm, far)
     return RenderOut(color=color, opacity=opacity, depth_t=depth_t, depth_full=depth_full, normal=nrm, grad=grad, eik_grad=eik_grad,
                      eik_inside=eik_inside, weights=w, t=tm, sdf=sdf, inv_s=inv_s, hit=hit, opacity_geo=opacity_geo,
                      depth_t_geo=depth_t_geo, depth_full_geo=depth_full_geo)
