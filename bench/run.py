@@ -276,11 +276,16 @@ def _iters_params(iters) -> dict:
 
 def _row_params(row: str) -> dict:
     """'full' -> {}; 'no_depth+no_wavelet' -> {"sdf": {"no_depth": True, "no_wavelet": True}};
-    a part 'key=value' sets an sdf param to the YAML value: 'wavelet_lookup=pixel+no_unet'."""
+    a part 'key=value' sets an sdf param to the YAML value: 'wavelet_lookup=pixel+no_unet'; a dotted
+    key names another stage's param: 'depth.backend=gt+no_wavelet' (the GT-depth oracle of a row)."""
     if row == "full":
         return {}
-    parts = [r.split("=", 1) if "=" in r else (r, True) for r in row.split("+")]
-    return {"sdf": {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in parts}}
+    out: dict = {}
+    for part in row.split("+"):
+        k, v = part.split("=", 1) if "=" in part else (part, True)
+        stage, key = k.split(".", 1) if "." in k else ("sdf", k)
+        out.setdefault(stage, {})[key] = yaml.safe_load(v) if isinstance(v, str) else v
+    return out
 
 
 def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
@@ -305,7 +310,7 @@ def section_ablation(ctx: Ctx, cfg: dict, scenes: list[str] | None) -> dict:
                     run_pipeline(ctx, base, bench=bb)
                     rows.append({"base": base, "row": "full", "seed": 0, "variant": base, **collect(ctx, base, bench=bb)})
                     continue
-                vname = f"{base}__{row.replace('+', '_').replace('=', '-')}" + (f"__it{iters}" if iters else "") + \
+                vname = f"{base}__{row.replace('+', '_').replace('=', '-').replace('.', '_')}" + (f"__it{iters}" if iters else "") + \
                     (f"__s{seed}" if seed else "")
                 try:
                     v = make_variant(ctx, base, vname, p, base_bench=bb)

@@ -81,6 +81,7 @@ def test_merge_and_ordering_and_table():
     assert _row_params("full") == {} and _row_params("no_depth+no_wavelet") == {"sdf": {"no_depth": True, "no_wavelet": True}}
     assert _row_params("wavelet_lookup=pixel+no_unet+wavelet_fine_res=256") == {
         "sdf": {"wavelet_lookup": "pixel", "no_unet": True, "wavelet_fine_res": 256}}
+    assert _row_params("depth.backend=gt+no_wavelet") == {"depth": {"backend": "gt"}, "sdf": {"no_wavelet": True}}
     t = md_table([{"a": 1.23456, "b": {"c": None}}, {"a": 2e-5, "b": {"c": True}}], [("A", "a"), ("C", "b.c")])
     assert t.splitlines() == ["| A | C |", "|---|---|", "| 1.235 | - |", "| 2e-05 | yes |"]
 
