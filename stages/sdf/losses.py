@@ -6,6 +6,7 @@ for L1 (the NeuS colour loss) so the row measures the loss form, not the absence
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -32,6 +33,21 @@ def eikonal(grad: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tens
     if valid is not None:
         e = e[valid]
     return e.mean() if e.numel() else grad.sum() * 0
+
+
+def laplacian(sdf: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, h: float) -> torch.Tensor:
+    """Central-difference Laplacian of f at points x [K, 3] (unit frame), taps h apart on each axis ->
+    [K] (1 / unit length): 6 f-evaluations around each point plus f(x)."""
+    E = torch.eye(3, dtype=x.dtype, device=x.device) * h
+    taps = torch.cat([x[:, None], x[:, None] + E, x[:, None] - E], 1)          # [K, 7, 3]
+    f = sdf(taps.reshape(-1, 3)).reshape(x.shape[0], 7)
+    f = f.float() if f.dtype in (torch.bfloat16, torch.float16) else f        # differences need fp32 at least
+    return (f[:, 1:].sum(1) - 6.0 * f[:, 0]) / (h * h)
+
+
+def curvature(lap: torch.Tensor) -> torch.Tensor:
+    """Neuralangelo's curvature loss: mean |Laplacian f| over the points [K]."""
+    return lap.abs().mean() if lap.numel() else lap.sum() * 0
 
 
 def depth_mse(pred_z: torch.Tensor, prior_z: torch.Tensor, conf: torch.Tensor, robust_rel: float = 0.0) -> torch.Tensor:

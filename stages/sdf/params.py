@@ -54,6 +54,8 @@ class Params:
     """Scale of the depth loss's Cauchy form as a share of the prior's depth (0 = the square of Eq. 12): an error beyond it pulls on the surface less and less, so a plane-sweep outlier cannot drag the density along its ray (the depth stage's own consistency tolerance, check_rel, is 0.01)."""
     w_mask: float = 0.1
     """Weight of the mask BCE (only with masks)."""
+    w_curvature: float = 0.0
+    """Weight of Neuralangelo's curvature term (0 = off): the mean |Laplacian of f| by central differences one finest-level cell apart, at eik_points points near the surface in both phases (the warm start's fused band, the rendered rays' expected surface points). It damps the cell-scale ripple the fine levels fit to depth noise; a smooth surface of curvature radius r costs 2 / r."""
     w_patch: float = 0.5
     """Weight of the SparseNeuS patch NCC loss (0 = off): the multi-view photo-consistency that moves the surface past the fused depth."""
     patch_size: int = 5

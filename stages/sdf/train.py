@@ -136,7 +136,22 @@ def warm_step(net: SDFNetwork, vol: TSDFVolume, data: RayData, p: Params, gen: t
     if ne:
         g = torch.autograd.grad(fe, xe, torch.ones_like(fe), create_graph=True)[0]
         terms["eikonal"] = L.eikonal(g.float())
+    if p.w_curvature > 0:                               # the fused band's points nearest the surface
+        near = (fused_target & (target.abs() < 0.5 * vol.trunc)).nonzero().squeeze(1)[:p.eik_points]
+        terms["curvature"] = curvature_term(net, fused, x[near], p, bf16)
     return terms
+
+
+def curvature_h(p: Params) -> float:
+    """The curvature term's tap spacing: one cell of the finest plane level (unit frame)."""
+    return 2.0 * RADIUS / max(p.fine + (p.plane_res,))
+
+
+def curvature_term(net: SDFNetwork, fused: torch.Tensor | None, x: torch.Tensor, p: Params,
+                   bf16: bool) -> torch.Tensor:
+    """Mean |Laplacian f| at points x [K, 3] near the surface (first-order graph only)."""
+    with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
+        return L.curvature(L.laplacian(lambda q: net.sdf_only(fused, q), x.detach(), curvature_h(p)))
 
 
 def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, dev: torch.device,
@@ -168,6 +183,10 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
         pred = r.depth_full_geo if net.background is not None else r.depth_t_geo
         cf = cf * r.hit * (cf >= p.depth_conf_min)        # no SDF depth off the sphere; no prior below the floor
         terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg], p.depth_robust_rel)
+    if p.w_curvature > 0:                               # at the expected surface point of opaque rays
+        opaque = (r.opacity.detach() > 0.5).nonzero().squeeze(1)[:p.eik_points]
+        x = o[opaque] + d[opaque] * r.depth_t.detach()[opaque, None]      # depth_t: opacity-normalised
+        terms["curvature"] = curvature_term(net, fused, x, p, bf16)
     if p.w_patch > 0:
         terms["patch"] = patch_loss(net, fused, data, p, gen, dev, occ, patch)
     return terms, psnr(rgb[fg].numpy(), r.color[fg].detach().float().cpu().numpy()), r.inv_s.detach()
@@ -188,7 +207,7 @@ def patch_loss(net: SDFNetwork, fused: torch.Tensor | None, data: RayData, p: Pa
 
 def weighted(terms: dict[str, torch.Tensor], p: Params) -> torch.Tensor:
     w = {"tsdf": 1.0, "color": 1.0, "background": 1.0, "mask": p.w_mask, "eikonal": p.w_eikonal, "depth": p.w_depth,
-         "patch": p.w_patch}
+         "patch": p.w_patch, "curvature": p.w_curvature}
     return sum(w[k] * v for k, v in terms.items())
 
 

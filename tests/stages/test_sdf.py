@@ -266,6 +266,31 @@ def test_s_floor_holds_s_at_or_above_it_through_the_rendering_phase(tmp_path):
     cold = Params(**{**QUICK, "s_floor": 400.0, "warm_start": False})    # from scratch: no floor
     assert max(c["s"] for c in _fit_steps(sc, cold).curve) < 100.0
 
+def test_laplacian_is_two_over_r_on_a_sphere_and_the_ripple_s_on_a_rippled_plane():
+    from stages.sdf.losses import curvature, laplacian
+    rng = torch.Generator().manual_seed(0)
+    u = torch.nn.functional.normalize(torch.randn(200, 3, generator=rng, dtype=torch.float64), dim=-1)
+    for r, tol in ((0.5, 1e-4), (0.05, 1e-2)):  # a body and a thin part: 2 / r, to O((h / r)^2)
+        lap = laplacian(lambda q: q.norm(dim=-1) - r, r * u, 2.0 / 512)
+        assert lap.numpy() == pytest.approx(2.0 / r, rel=tol)
+    a, k = 0.003, 2 * math.pi / 0.02              # a 0.3 % ripple of 2 % wavelength on a plane
+    x = torch.rand(200, 3, generator=rng, dtype=torch.float64) - 0.5
+    lap = laplacian(lambda q: q[:, 2] - a * torch.sin(k * q[:, 0]), x, 1e-4)
+    assert lap.double().numpy() == pytest.approx((a * k * k * torch.sin(k * x[:, 0])).numpy(), rel=1e-3, abs=1e-3)
+    assert float(curvature(lap)) == pytest.approx(float((a * k * k * torch.sin(k * x[:, 0])).abs().mean()), rel=1e-3)
+    assert float(curvature(laplacian(lambda q: q @ torch.tensor([0.6, 0.0, 0.8], dtype=q.dtype) - 0.1, x, 0.004))) < 1e-9
+
+
+def test_w_curvature_adds_the_term_in_both_phases(tmp_path):
+    from stages.sdf.train import curvature_h
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
+    on = _fit_steps(sc, Params(**{**QUICK, "w_curvature": 1e-3})).curve      # logged at steps 1, 11 and 18
+    off = _fit_steps(sc, Params(**QUICK)).curve
+    assert {c["phase"] for c in on if c.get("curvature", 0) > 0} == {"warm", "render"}, on
+    assert not any("curvature" in c for c in off)
+    assert curvature_h(Params(**QUICK)) == pytest.approx(2.0 / 32) and curvature_h(Params()) == pytest.approx(2.0 / 512)
+
+
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
     import importlib
     T = importlib.import_module("stages.sdf.train")   # the package re-exports the function train
