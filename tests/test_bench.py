@@ -272,3 +272,19 @@ def test_tsdf_peer_fuses_an_exact_sphere_at_its_radius(tmp_path):
     assert stats["views_fused"] == 8 and len(f) > 1000
     r = np.linalg.norm(v - WORLD_FROM_UNIT[:3, 3], axis=1) / 2.0          # back to unit-frame radius
     assert abs(float(np.median(r)) - sc["radius_unit"]) < 0.5 * 2.0 / 128, float(np.median(r))
+
+
+def test_sfm_pairs_confirms_true_matches_and_rejects_a_wrong_one():
+    from bench.sfm_pairs import confirmed, essential_from_cameras
+    from stages.common.cameras import look_at
+    K = np.array([[200.0, 0, 128], [0, 200.0, 128], [0, 0, 1]])
+    M1, M2 = look_at(np.array([2.5, 0.3, 0.4]), np.zeros(3)), look_at(np.array([1.2, 2.2, -0.5]), np.zeros(3))
+    X = np.random.default_rng(0).uniform(-0.5, 0.5, (30, 3))
+
+    def px(M):
+        c = X @ M[:3, :3].T + M[:3, 3]
+        return (c[:, :2] / c[:, 2:]) * 200.0 + 128.0
+    x1, x2 = px(M1), px(M2)
+    x2[0] += 6.0                                           # one match 6 px off (in general off its epipolar line)
+    ok = confirmed(x1, x2, K, essential_from_cameras(M1, M2))
+    assert ok[1:].all() and not ok[0]
