@@ -438,7 +438,8 @@ def test_demo_distractors(tmp_path):
 
 # The thin CSG objects fail (2026-12-20, two runs): chair 14-15 of 20, creature 11-13 and tower 17 registered
 # with no pose within 5 deg; their verified pairs' own relative poses are off too (chair at 40 views: median
-# 7 deg from GT on pairs the model poses right). Left as the target, not met.
+# 7 deg from GT on pairs the model poses right). `python -m bench.sfm_pairs chair tower creature` (2026-12-24): only
+# 3, 3 and 15 of 190 pairs carry 15 SIFT matches the exact cameras confirm (>= 19 needed; vase 42, bust 33).
 _THIN_FAILS = pytest.mark.xfail(reason="thin objects over the sphere: the cascade's models are wrong (issue 18)", strict=False)
 
 
