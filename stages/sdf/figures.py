@@ -18,7 +18,7 @@ def loss_figure(curve: list[dict], path: Path) -> dict:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    keys = [k for k in ("loss", "tsdf", "background", "color", "mask", "eikonal", "depth", "patch") if any(k in c for c in curve)]
+    keys = [k for k in ("loss", "tsdf", "background", "color", "mask", "eikonal", "depth", "patch", "curvature", "tsdf_hinge") if any(k in c for c in curve)]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     steps = [c["step"] for c in curve]
     for k in keys:

@@ -54,6 +54,8 @@ class Params:
     """Scale of the depth loss's Cauchy form as a share of the prior's depth (0 = the square of Eq. 12): an error beyond it pulls on the surface less and less, so a plane-sweep outlier cannot drag the density along its ray (the depth stage's own consistency tolerance, check_rel, is 0.01)."""
     w_mask: float = 0.1
     """Weight of the mask BCE (only with masks)."""
+    w_tsdf_hinge: float = 0.0
+    """Weight of the warm start's sign in the rendering phase, off its fused band (0 = off): where the fusion says free or solid beyond the truncation (the masks' carve, tsdf_open_free's unseen free space, the inside of a solid), f stays on that side, so the field cannot drift back into what no view looks at (an unseen bottom's extrusion, a lattice's holes) while the rendering losses refine the band."""
     w_curvature: float = 0.0
     """Weight of Neuralangelo's curvature term (0 = off): the mean |Laplacian of f| by central differences one finest-level cell apart, at eik_points points near the surface in both phases (the warm start's fused band, the rendered rays' expected surface points). It damps the cell-scale ripple the fine levels fit to depth noise; a smooth surface of curvature radius r costs 2 / r."""
     w_patch: float = 0.5

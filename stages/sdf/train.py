@@ -142,6 +142,19 @@ def warm_step(net: SDFNetwork, vol: TSDFVolume, data: RayData, p: Params, gen: t
     return terms
 
 
+def tsdf_hinge(net: SDFNetwork, fused: torch.Tensor | None, vol: TSDFVolume, p: Params, gen: torch.Generator,
+               dev: torch.device, bf16: bool) -> torch.Tensor:
+    """The sign of the warm start's fusion held off its fused band (f >= 0 where it says free, f <= 0
+    where solid: mean relu(-f sign(target))) at its points off the band, of warm_points / 8 drawn; the
+    band, and how far from it the surface settles, are left to the rendering."""
+    x, target, fused_target = warm_targets(vol, max(p.warm_points // 8, 1), gen, band_share=0.5)
+    off = ~(fused_target & (target.abs() < vol.trunc * 0.999))
+    x, target = x[off].to(dev), target[off].to(dev)
+    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+        f = net.sdf_only(fused, x).float()
+    return warm_loss(f, target, torch.zeros_like(target, dtype=torch.bool), vol.trunc, 0.0)
+
+
 def curvature_h(p: Params) -> float:
     """The curvature term's tap spacing: one cell of the finest plane level (unit frame)."""
     return 2.0 * RADIUS / max(p.fine + (p.plane_res,))
@@ -156,7 +169,7 @@ def curvature_term(net: SDFNetwork, fused: torch.Tensor | None, x: torch.Tensor,
 
 def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, dev: torch.device,
               anneal: float, occ: OccupancyGrid, bf16: bool,
-              patch: L.PatchViews | None) -> tuple[dict[str, torch.Tensor], float, torch.Tensor]:
+              patch: L.PatchViews | None, vol: TSDFVolume | None = None) -> tuple[dict[str, torch.Tensor], float, torch.Tensor]:
     """Loss terms of one rendering step -> (terms, batch PSNR, s)."""
     n_fg = int(round(p.rays * (1 - BG_FRACTION))) if data.bg_pool.numel() else p.rays
     fg_idx = data.fg_pool[torch.randint(0, data.fg_pool.numel(), (n_fg,), generator=gen)]
@@ -183,6 +196,8 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
         pred = r.depth_full_geo if net.background is not None else r.depth_t_geo
         cf = cf * r.hit * (cf >= p.depth_conf_min)        # no SDF depth off the sphere; no prior below the floor
         terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg], p.depth_robust_rel)
+    if p.w_tsdf_hinge > 0 and vol is not None:
+        terms["tsdf_hinge"] = tsdf_hinge(net, fused, vol, p, gen, dev, bf16)
     if p.w_curvature > 0:                               # at the expected surface point of opaque rays
         opaque = (r.opacity.detach() > 0.5).nonzero().squeeze(1)[:p.eik_points]
         x = o[opaque] + d[opaque] * r.depth_t.detach()[opaque, None]      # depth_t: opacity-normalised
@@ -207,7 +222,8 @@ def patch_loss(net: SDFNetwork, fused: torch.Tensor | None, data: RayData, p: Pa
 
 def weighted(terms: dict[str, torch.Tensor], p: Params) -> torch.Tensor:
     w = {"tsdf": 1.0, "color": 1.0, "background": 1.0, "mask": p.w_mask, "eikonal": p.w_eikonal, "depth": p.w_depth,
-         "patch": p.w_patch, "curvature": p.w_curvature}
+         "patch": p.w_patch, "curvature": p.w_curvature,
+         "tsdf_hinge": p.w_tsdf_hinge}
     return sum(w[k] * v for k, v in terms.items())
 
 
@@ -278,7 +294,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             terms, psnr, s = warm_step(net, vol, data, p, gen, dev, bf16), float("nan"), net.inv_s().detach()
         else:
             terms, psnr, s = neus_step(net, data, p, gen, dev, cos_anneal(step - warm, p, warm > 0), occ, bf16,
-                                       patch)
+                                       patch, vol)
         loss = weighted(terms, p)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -291,6 +291,26 @@ def test_w_curvature_adds_the_term_in_both_phases(tmp_path):
     assert curvature_h(Params(**QUICK)) == pytest.approx(2.0 / 32) and curvature_h(Params()) == pytest.approx(2.0 / 512)
 
 
+def test_w_tsdf_hinge_holds_the_fusions_sign_off_the_band_in_the_rendering_phase(tmp_path):
+    from stages.sdf import prepare_fit
+    from stages.sdf.train import tsdf_hinge
+    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
+    p = Params(**{**QUICK, "w_tsdf_hinge": 1.0, "warm_points": 4096})
+    curve = _fit_steps(sc, p).curve
+    assert [c["phase"] for c in curve if "tsdf_hinge" in c] == ["render", "render"], curve
+    s = prepare_fit(sc["images"], sc["cameras"], sc["depth"], sc["wavelet"], sc["masks"], None, p, log=lambda m: None)
+    gen = lambda: torch.Generator().manual_seed(0)
+
+    class Exact(torch.nn.Module):              # the sphere the fusion saw, radius 0.45 (unit frame)
+        def sdf_only(self, fused, x, r=0.45):
+            return x.norm(dim=-1) - r
+    cpu = torch.device("cpu")
+    assert float(tsdf_hinge(Exact(), None, s.vol, p, gen(), cpu, False)) < 0.01 * s.vol.trunc
+    flipped = float(tsdf_hinge(type("F", (), {"sdf_only": lambda self, f, x: 0.45 - x.norm(dim=-1)})(), None, s.vol, p,
+                               gen(), cpu, False))
+    assert flipped > 0.5 * s.vol.trunc
+
+
 def test_bf16_falls_back_to_fp32_with_a_log_line_where_the_device_has_none(tmp_path, monkeypatch):
     import importlib
     T = importlib.import_module("stages.sdf.train")   # the package re-exports the function train
