@@ -288,3 +288,12 @@ def test_sfm_pairs_confirms_true_matches_and_rejects_a_wrong_one():
     x2[0] += 6.0                                           # one match 6 px off (in general off its epipolar line)
     ok = confirmed(x1, x2, K, essential_from_cameras(M1, M2))
     assert ok[1:].all() and not ok[0]
+
+
+def test_bottom_bulge_splits_the_samples_at_the_gts_lowest_point_along_its_tallest_axis():
+    from bench.bottom_bulge import split_below
+    gt = np.array([[0, 0, -1.0], [0.3, 0.3, 1.0], [-0.3, -0.3, 0.5]])          # tallest along z, bottom at -1
+    pts = np.array([[0, 0, -1.2], [0, 0, -1.05], [0, 0, 0.0], [0.1, 0, 0.9]])
+    out = split_below(pts, np.array([4.0, 2.0, 0.5, 0.3]), gt)
+    assert out["axis"] == 2 and out["share_below"] == 0.5 and out["mean_below"] == 3.0
+    assert out["mean_other"] == pytest.approx(0.4) and out["depth_below"] == pytest.approx(0.2)
