@@ -1,8 +1,9 @@
 """How much of a fit's error lies under the object's unseen bottom? ``python -m bench.bottom_bulge RUN_DIR [RUN_DIR ...]``
 
-RUN_DIR is a scene's runs folder with GT. Samples the reconstruction as the evaluate stage does
-(area-uniform points, the stage's GT-mask cull, the mesh brought into the GT frame by the
-``gt_from_rec`` that evaluate wrote), takes each sample's point-to-triangle distance to the GT mesh
+RUN_DIR is a scene's runs folder with GT. Draws area-uniform random points on the reconstruction
+(brought into the GT frame by the ``gt_from_rec`` that evaluate wrote; evaluate's own sampler spaces
+its points instead, and no evaluation sphere crops them here), keeps those evaluate's GT-mask cull
+keeps, takes each sample's point-to-triangle distance to the GT mesh
 (clamped at 10 % of the GT radius), and splits the samples at the GT's lowest point along its tallest
 axis: the share below it and their mean distance against the others', in % of the radius. A closure of
 an unseen bottom that sags below the true one shows as a share of samples below with a large mean.

@@ -152,7 +152,7 @@ def tsdf_hinge(net: SDFNetwork, fused: torch.Tensor | None, vol: TSDFVolume, p: 
     x, target = x[off].to(dev), target[off].to(dev)
     with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
         f = net.sdf_only(fused, x).float()
-    return warm_loss(f, target, torch.zeros_like(target, dtype=torch.bool), vol.trunc, 0.0)
+    return torch.relu(-f * torch.sign(target)).mean()
 
 
 def curvature_h(p: Params) -> float:
