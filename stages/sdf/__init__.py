@@ -16,7 +16,9 @@ volume rendering refines it (render.py: samples where an occupancy grid says the
 alpha with learnable s; colour BCE, mask BCE with a quarter of the rays from background pixels,
 depth, Eikonal, optional SparseNeuS patch NCC). Beyond the sphere, rays see one learned colour or,
 for photos whose scene goes on outside it, a NeRF on the inverted sphere (background.py;
-``background: auto`` picks it from what the masks stage found). Training state is explicit (train.TrainState) and
+``background: auto`` picks it from what the masks stage found). After the fit, a colour refinement
+(``color_refine``, on by default with the background model) trains the colour head, colour-only
+appearance planes (model.AppearancePlanes) and the background on the frozen surface. Training state is explicit (train.TrainState) and
 checkpointed to ``ctx.checkpoint_dir``; a resumed run continues deterministically. Every
 ``holdout_every``-th view is held out of everything (photo, depth, wavelet features, TSDF) and
 rendered for PSNR figures.
@@ -250,14 +252,18 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
 def throughput(p: Params, st, warm: int, device: str) -> dict:
     """Samples per second of the rendering steps (forward + backward), from the loss curve's timing."""
     per_step = p.rays * (p.n_importance + p.n_extra) + p.eik_points
-    render_steps = max(st.step - warm, 0)
+    render_steps = min(max(st.step - warm, 0), p.iterations)
+    color_steps = max(st.step - warm - p.iterations, 0)
+    fit_seconds = st.train_seconds - st.color_seconds       # the SDF's own steps (warm start + rendering)
     return {"grad_samples_per_step": per_step, "coarse_samples_per_step": p.rays * p.n_coarse,
             "warm_points_per_step": p.warm_points, "warm_steps": warm, "render_steps": render_steps,
+            "color_steps": color_steps, "color_seconds": round(st.color_seconds, 2),
             "train_seconds": round(st.train_seconds, 2), "iterations": st.step,
             "iterations_per_s": round(st.step / max(st.train_seconds, 1e-9), 3),
-            "samples_per_s_fwd_bwd": round((per_step * render_steps + p.warm_points * warm) / max(st.train_seconds, 1e-9), 1),
+            "samples_per_s_fwd_bwd": round((per_step * render_steps + p.warm_points * warm) / max(fit_seconds, 1e-9), 1),
             "train_cpu_seconds": round(st.train_cpu_seconds, 2), "threads": torch.get_num_threads(), "device": device,
-            "note": "wall time of whole steps (sampling, U-Net, render, backward, Adam) on a possibly shared machine"}
+            "note": "wall time of whole steps (sampling, U-Net, render, backward, Adam) on a possibly shared machine; "
+                    "samples/s over the warm-start and rendering steps (the colour refinement's time is color_seconds)"}
 
 
 def export(net: SDFNetwork, data: RayData, p: Params, st, warm: int, world_from_unit, out_model: Path, out_figures: Path,

@@ -10,7 +10,8 @@ Pieces, all in the unit frame (the scene inside the unit sphere, planes over the
   they hold the detail the 64^2 triplane cannot;
 - ``SDFDecoder`` g (Eq. 8): MLP on [PE_6(x); triplane features; fine features] -> (sdf, feature),
   exact sphere init;
-- ``ColorHead``: MLP on (x, PE_4(view dir), normal, feature) -> RGB in (0, 1);
+- ``ColorHead``: MLP on (x, PE_4(view dir), normal, feature) -> RGB in (0, 1); after the fit, the colour
+  refinement adds ``AppearancePlanes`` (colour-only planes) to its logits;
 - beyond the sphere, a learned colour, or ``BackgroundNeRF`` (background.py) with ``background: nerf``.
 Ablations switch channels off (Cw = 0 for no_wavelet, no planes of any level for no_triplane).
 """
@@ -125,13 +126,39 @@ class ColorHead(nn.Module):
         dims = [3 + 3 + 6 * dir_freqs + 3 + feature_dim] + [hidden] * layers + [3]
         self.lins = nn.ModuleList([nn.Linear(dims[i], dims[i + 1]) for i in range(len(dims) - 1)])
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor, n: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    def logits(self, x: torch.Tensor, d: torch.Tensor, n: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """[N, 3] pre-sigmoid colour."""
         h = torch.cat([x, positional_encoding(d, self.dir_freqs), n, f], -1)
         for i, lin in enumerate(self.lins):
             h = lin(h)
             if i < len(self.lins) - 1:
                 h = F.relu(h)
-        return torch.sigmoid(h)
+        return h
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor, n: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.logits(x, d, n, f))
+
+
+class AppearancePlanes(nn.Module):
+    """Colour-only planes [3, C, R, R] and a small MLP on (their features, PE_4(view dir), normal) whose
+    output adds to the colour head's logits (TensoRF's appearance planes). They learn in the colour
+    refinement only, on the frozen surface, and the geometry never reads them: the colour head alone
+    sees the surface through the SDF's feature vector, which holds no pixel-scale texture. The output
+    layer starts at 0, so switching them on leaves every render as it was."""
+
+    def __init__(self, res: int, channels: int, dir_freqs: int, hidden: int):
+        super().__init__()
+        self.dir_freqs = dir_freqs
+        self.planes = nn.Parameter(torch.randn(3, channels, res, res) * 0.1)
+        self.hidden = nn.Linear(3 * channels + 3 + 6 * dir_freqs + 3, hidden)
+        self.out = nn.Linear(hidden, 3)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        """x [N, 3] unit frame, d [N, 3] unit, n [N, 3] -> logit offsets [N, 3]."""
+        h = torch.cat([sample_planes(self.planes, x), positional_encoding(d, self.dir_freqs), n], -1)
+        return self.out(F.relu(self.hidden(h)))
 
 
 class SDFNetwork(nn.Module):
@@ -178,6 +205,10 @@ class SDFNetwork(nn.Module):
         self.bg_color = nn.Parameter(torch.zeros(3))
         # beyond the sphere: a NeRF on the inverted sphere ("nerf"), else the constant colour alone
         self.background = BackgroundNeRF(p.bg_hidden, p.bg_layers, p.bg_freqs) if p.background == "nerf" else None
+        # built last, so a fit without it draws the same init as before; switched on by the colour refinement
+        self.appearance = AppearancePlanes(p.appearance_res, p.appearance_channels, p.dir_freqs, p.color_hidden) \
+            if (p.refine_steps and p.appearance_res) else None
+        self.register_buffer("appearance_on", torch.zeros((), dtype=torch.bool))
 
     # -- planes ----------------------------------------------------------------------------------
     def fused_planes(self) -> torch.Tensor | None:
@@ -210,13 +241,21 @@ class SDFNetwork(nn.Module):
         """x [N, 3] -> sdf [N] (unit-frame distance)."""
         return self.sdf_and_feature(fused, x)[:, 0]
 
+    def radiance(self, x: torch.Tensor, d: torch.Tensor, n: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """Colour [N, 3] in (0, 1) at x [N, 3] seen along d [N, 3] with normal n [N, 3] and SDF feature
+        f [N, feature_dim]: the colour head, plus the appearance planes once the refinement has switched them on."""
+        h = self.color.logits(x, d, n, f)
+        if self.appearance is not None and bool(self.appearance_on):
+            h = h + self.appearance(x, d, n)
+        return torch.sigmoid(h)
+
     def inv_s(self) -> torch.Tensor:
         """NeuS sharpness s = exp(10 * variance), clamped to [1, 1e4]."""
         return torch.exp(self.variance * 10.0).clamp(1.0, 1e4)
 
     def geometry_parameters(self) -> list[nn.Parameter]:
-        """Everything but the colour head and the background: the SDF, its planes and U-Net, and s."""
-        colour = {id(t) for m in (self.color, self.background) if m is not None for t in m.parameters()}
+        """Everything but the colour head, the appearance planes and the background: the SDF, its planes and U-Net, and s."""
+        colour = {id(t) for m in (self.color, self.background, self.appearance) if m is not None for t in m.parameters()}
         return [t for t in self.parameters() if id(t) not in colour and t is not self.bg_color]
 
     def param_groups(self, p: Params) -> list[dict]:
@@ -227,9 +266,13 @@ class SDFNetwork(nn.Module):
         geo = {id(t) for t in self.geometry_parameters()}
         ids = {id(t) for t in coarse + fine}
         other = [t for t in self.parameters() if id(t) not in ids and id(t) in geo]
-        colour = [t for t in self.parameters() if id(t) not in geo]
+        app = [self.appearance.planes] if self.appearance is not None else []
+        colour = [t for t in self.parameters() if id(t) not in geo and not any(t is a for a in app)]
         groups = [{"params": other, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "mlp", "geometry": True},
                   {"params": colour, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "color", "geometry": False}]
+        if app:
+            groups.append({"params": app, "lr": p.lr_appearance, "base_lr": p.lr_appearance, "name": "appearance",
+                           "geometry": False})
         if coarse:
             groups.append({"params": coarse, "lr": p.lr_planes, "base_lr": p.lr_planes, "name": "planes", "geometry": True})
         if fine:

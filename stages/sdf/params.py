@@ -112,6 +112,19 @@ class Params:
     """Hidden layers of the background NeRF's trunk."""
     bg_freqs: int = 6
     """Positional-encoding frequencies of the background's inverted-sphere coordinates (NeRF++ uses 10)."""
+    # -- colour refinement on the fitted surface -----------------------------------------------------
+    color_refine: Literal["auto", "on", "off"] = "auto"
+    """Colour steps after the fit, on the frozen surface (only the colour head, the appearance planes and the background learn): on, off, or auto: on with the background model (photos without masks, where the whole image is the target), off for masked objects (their product is the mesh)."""
+    color_steps: int = 300
+    """Steps of the colour refinement, when it is on (after ``iterations``; part of the fit's checkpointed counter)."""
+    color_rays: int = 2048
+    """Rays per colour step (cheap: no gradient reaches the SDF, so no second derivatives and no Eikonal points)."""
+    appearance_res: int = 512
+    """Resolution of the appearance planes (TensoRF-style colour-only triplane, 0 = none) that the colour refinement adds to the colour head: they hold texture at about pixel scale, which the SDF's 32-d feature vector does not."""
+    appearance_channels: int = 8
+    """Channels per appearance plane."""
+    lr_appearance: float = 1e-2
+    """Adam lr of the appearance planes."""
     # -- geometric warm start -----------------------------------------------------------------------
     warm_start: bool = True
     """Fit the SDF to a TSDF fused from the confident depth maps before volume rendering."""
@@ -190,6 +203,12 @@ class Params:
     def wavelet_fine(self) -> int:
         """Resolution of the fine wavelet splat level in use (0 = none)."""
         return self.wavelet_fine_res if self.use_wavelet else 0
+
+    @property
+    def refine_steps(self) -> int:
+        """Colour-refinement steps after the fit (0 = none); auto counts as on with the background NeRF."""
+        on = self.color_refine == "on" or (self.color_refine == "auto" and self.background == "nerf")
+        return self.color_steps if on else 0
 
     @property
     def fine(self) -> tuple[int, ...]:

@@ -169,12 +169,14 @@ def coarse_samples(o: torch.Tensor, d: torch.Tensor, near: torch.Tensor, far: to
 def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tensor, p: Params,
                 gen: torch.Generator | None, cos_anneal: float = 1.0, deterministic: bool = False,
                 need_graph: bool = True, extra_points: torch.Tensor | None = None,
-                occ: OccupancyGrid | None = None, bf16: bool = False) -> RenderOut:
+                occ: OccupancyGrid | None = None, bf16: bool = False, geometry_grad: bool = True) -> RenderOut:
     """Render rays o, d [N, 3] (unit frame, d unit length); ``extra_points`` [K, 3] get SDF gradients
-    too (for the Eikonal term). ``bf16``: the network runs under CPU/CUDA bfloat16 autocast."""
+    too (for the Eikonal term). ``bf16``: the network runs under CPU/CUDA bfloat16 autocast.
+    ``geometry_grad`` False: the SDF, its feature, the normals and s are constants of the graph (the
+    colour refinement: only the colour head, appearance planes and background get gradients)."""
     n = o.shape[0]
     near, far, hit = near_far_sphere(o, d, RADIUS)
-    inv_s = net.inv_s()
+    inv_s = net.inv_s() if geometry_grad else net.inv_s().detach()
     amp = torch.autocast(o.device.type, dtype=torch.bfloat16, enabled=bf16)
     with torch.no_grad():   # 1) coarse, gradient-free
         tc = coarse_samples(o, d, near, far, p.n_coarse, occ, gen, deterministic)
@@ -205,11 +207,14 @@ def render_rays(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tenso
                                                  need_graph, amp)
     if not second:
         grad = grad.detach()
+    if not geometry_grad:
+        out = out.detach()
+        sdf_flat = out[:, 0]
     sdf = sdf_flat.reshape(n, -1)
     dirs = d[:, None].expand(n, tm.shape[1], 3).reshape(-1, 3)
     normal = F.normalize(grad, dim=-1)
     with amp:
-        rgb = net.color(pts, dirs, normal, out[:, 1:])
+        rgb = net.radiance(pts, dirs, normal, out[:, 1:])
     rgb = rgb.float().reshape(n, -1, 3)
     true_cos = (dirs * grad).sum(-1).reshape(n, -1)
     iter_cos = -(F.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal) + F.relu(-true_cos) * cos_anneal)

@@ -1,7 +1,8 @@
 """The optimisation loop: explicit training state, checkpoint and resume, two phases on one counter.
 
 Steps ``[0, warm)`` are the geometric warm start (regression to the fused TSDF, warmstart.py), steps
-``[warm, warm + iterations)`` NeuS volume rendering. ``TrainState`` is exactly what a checkpoint
+``[warm, warm + iterations)`` NeuS volume rendering, and the ``refine_steps`` after them the colour
+refinement on the frozen surface (the appearance planes switched on). ``TrainState`` is exactly what a checkpoint
 holds: model + optimiser state dicts, the step, the RNG state of the one ``torch.Generator`` that
 draws every random number of the loop, the occupancy grid and the loss curve. The lr schedule, the
 coarse-to-fine level weights and the cos annealing are pure functions of the step. A checkpoint is
@@ -78,6 +79,7 @@ class TrainState:
     config_digest: str = ""
     train_seconds: float = 0.0
     train_cpu_seconds: float = 0.0
+    color_seconds: float = 0.0          # wall time of the colour-refinement steps (part of train_seconds)
 
 
 def config_digest(obj: dict) -> str:
@@ -207,6 +209,22 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
     return terms, psnr(rgb[fg].numpy(), r.color[fg].detach().float().cpu().numpy()), r.inv_s.detach()
 
 
+def color_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, dev: torch.device,
+               occ: OccupancyGrid, bf16: bool) -> tuple[dict[str, torch.Tensor], float]:
+    """Loss of one colour-refinement step -> ({"color": ...}, batch PSNR): ``color_rays`` rays of the
+    colour term's pool (every ray with a background model, else the foreground), rendered with the
+    surface as a constant, so only the colour head, the appearance planes and the background learn."""
+    pool = torch.cat([data.fg_pool, data.bg_pool]) if net.background is not None else data.fg_pool
+    idx = pool[torch.randint(0, pool.numel(), (p.color_rays,), generator=gen)]
+    o, d, _ = (a.to(dev) for a in rays_for(data, idx))
+    with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+        fused = net.fused_planes()
+    r = render_rays(net, fused, o, d, p, gen, 1.0, need_graph=False, occ=occ, bf16=bf16, geometry_grad=False)
+    rgb = data.rgb[idx].to(dev)
+    terms = {"color": (L.color_l1 if p.no_ce else L.color_bce)(r.color, rgb)}
+    return terms, psnr(rgb.cpu().numpy(), r.color.detach().float().cpu().numpy())
+
+
 def patch_loss(net: SDFNetwork, fused: torch.Tensor | None, data: RayData, p: Params, gen: torch.Generator,
                dev: torch.device, occ: OccupancyGrid, views: L.PatchViews) -> torch.Tensor:
     """SparseNeuS patch NCC on a batch of ``patch_rays`` foreground rays of its own, at the surface
@@ -257,7 +275,8 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
     gen = torch.Generator().manual_seed(p.seed)
     occ = OccupancyGrid(OCC_RES)
     warm = warm_steps(p, vol)
-    total = warm + p.iterations
+    refine_from = warm + p.iterations
+    total = refine_from + p.refine_steps
     st = load_checkpoint(ckpt_path) if ckpt_path else None
     if st is not None and st.config_digest == digest:
         net.load_state_dict(st.model)
@@ -278,7 +297,8 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
     t_start, c_start, t0 = time.perf_counter(), time.process_time(), time.perf_counter()
     for step in it:
         net.level_weights.copy_(level_weights(step, c2f_span, len(net.fine.levels)))
-        phase_step, phase_total = (step, warm) if step < warm else (step - warm, p.iterations)
+        phase_step, phase_total = (step, warm) if step < warm else \
+            (step - warm, p.iterations) if step < refine_from else (step - refine_from, p.refine_steps)
         geo_scale = 1.0
         if warm and step >= warm:
             geo_scale = p.render_geometry_lr * min(1.0, (step - warm + 1) / max(p.render_geometry_ramp, 1))
@@ -288,9 +308,13 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
         if step == warm and warm:
             with torch.no_grad():
                 net.variance.fill_(math.log(max(p.warm_inv_s, p.s_floor)) / 10.0)
-        if step >= warm and (step - warm) % OCC_EVERY == 0:
+        if warm <= step < refine_from and (step - warm) % OCC_EVERY == 0:   # the surface is frozen after
             refresh_occupancy(net, occ, dev, gen)
-        if step < warm:
+        t_step = time.perf_counter()
+        if step >= refine_from:
+            net.appearance_on.fill_(True)
+            (terms, psnr), s = color_step(net, data, p, gen, dev, occ, bf16), net.inv_s().detach()
+        elif step < warm:
             terms, psnr, s = warm_step(net, vol, data, p, gen, dev, bf16), float("nan"), net.inv_s().detach()
         else:
             terms, psnr, s = neus_step(net, data, p, gen, dev, cos_anneal(step - warm, p, warm > 0), occ, bf16,
@@ -306,9 +330,12 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             # scratch, without a warm start, needs a blunt s to find its surface first)
             with torch.no_grad():
                 net.variance.clamp_(min=math.log(p.s_floor) / 10.0)
+        if step >= refine_from:
+            st.color_seconds += time.perf_counter() - t_step
         st.step = step + 1
         if step % 10 == 0 or st.step == total:
-            st.curve.append({"step": st.step, "phase": "warm" if step < warm else "render", "loss": float(loss.detach()),
+            phase = "warm" if step < warm else "render" if step < refine_from else "color"
+            st.curve.append({"step": st.step, "phase": phase, "loss": float(loss.detach()),
                              "psnr": psnr, "s": float(s), **{k: float(v.detach()) for k, v in terms.items()}})
         if ckpt_path and (st.step % p.checkpoint_every == 0 or st.step == total):
             st.train_seconds += time.perf_counter() - t_start

@@ -142,7 +142,7 @@ class _Plane(torch.nn.Module):
     def sdf_and_feature(self, fused, x):
         return torch.stack([0.2 - x[:, 0], torch.zeros_like(x[:, 0])], -1)
 
-    def color(self, x, d, n, f):
+    def radiance(self, x, d, n, f):
         return torch.full_like(x, 0.5)
 
 
