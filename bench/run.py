@@ -554,7 +554,7 @@ def _write_scene_yaml(folder: Path, cfg: dict, what: str) -> None:
 
 def _copy_real(ctx: Ctx, name: str, spec: dict) -> Path:
     dst = ctx.bench_scenes / name
-    _copy_data(ctx.data / name, dst, spec.get("copy") or {})
+    _copy_data(ctx.data / spec.get("data", name), dst, spec.get("copy") or {})
     _write_scene_yaml(dst, spec.get("scene") or {}, "real-photo bench scene")
     return dst
 

@@ -111,3 +111,12 @@ real:
     copy: {"*_rgb.png": images, cameras.npz: cameras.npz}
     # DTU recipe: mesh faces that project outside a view's (dilated) mask are culled, as IDR/NeuS do
     scene: {poses: import, cameras: cameras.npz, params: {mesh: {cull_masks: "on", cull_dilate: 12, cull_share: 0.0}}}
+  # issue 17's photos without masks (``data``: the folder under BENCH_DATA when it is not the name)
+  dtu_scan24_nomask:
+    data: dtu_scan24_monosdf
+    copy: {"*_rgb.png": images, cameras.npz: cameras.npz}
+    scene: {poses: import, cameras: cameras.npz, params: {masks: {background: none}}}   # NeuS w/o mask
+  fox_512:
+    data: fox_instant_ngp
+    copy: {images: images, transforms.json: transforms.json}
+    scene: {poses: import, cameras: transforms.json, params: {ingest: {max_size: 512}}}
