@@ -154,6 +154,8 @@ class Params:
     """Which rendering losses move the NeuS sharpness s: all (NeuS), or the colour and patch terms only, s held constant in the mask and depth terms (they still shape the surface): their rays that disagree with it (a thin part not grown yet, a bad prior depth) otherwise blur s, and with it the whole surface (at the warm start's end on the tower they pushed s down, the colour was neutral)."""
     s_floor: float = 400.0
     """Lowest NeuS sharpness s in the rendering phase after a warm start (0 = none; a fit without one is not floored), where s also starts when above warm_inv_s: after each step a learned s below it is set back to it, while s still rises above it freely. A ray through a part t thick reaches at most 1 - sigmoid(-s t / 2) opacity: at 400 a part 2 % of the radius thick is 98 % opaque, at the s of about 100 the rendering losses otherwise drive it to, 73 %, and the fit erased the chair's spindles to make it so (2026-12-24: chair 1.130 -> 0.754 % over two seeds; creature, cow, tower, bunny, demo within +-5 %; the column 0.809 -> 0.914 %, one seed)."""
+    s_floor_nerf: float = 0.0
+    """s_floor in its place with the background model (``background: nerf``, photos without masks; 0 = no floor). There the floor held s up while the surface was still wrong (2026-12-24, one seed each, floor 400 against none: DTU scan24 without masks 18.12 -> 20.51 dB held out, demo_room 26.67 -> 27.57 dB and chamfer 0.480 -> 0.358 %, fox 20.26 -> 20.55 dB)."""
     # -- Table 3 ablation switches ------------------------------------------------------------------
     no_triplane: bool = False
     """Ablation: MLP on PE(x) only (no planes of any level, hence no wavelet planes)."""
@@ -203,6 +205,11 @@ class Params:
     def wavelet_fine(self) -> int:
         """Resolution of the fine wavelet splat level in use (0 = none)."""
         return self.wavelet_fine_res if self.use_wavelet else 0
+
+    @property
+    def floor_s(self) -> float:
+        """The floor on s that applies: s_floor, or s_floor_nerf with the background model."""
+        return self.s_floor_nerf if self.background == "nerf" else self.s_floor
 
     @property
     def refine_steps(self) -> int:

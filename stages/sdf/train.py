@@ -307,7 +307,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
                 (geo_scale if g["geometry"] else 1.0)
         if step == warm and warm:
             with torch.no_grad():
-                net.variance.fill_(math.log(max(p.warm_inv_s, p.s_floor)) / 10.0)
+                net.variance.fill_(math.log(max(p.warm_inv_s, p.floor_s)) / 10.0)
         if warm <= step < refine_from and (step - warm) % OCC_EVERY == 0:   # the surface is frozen after
             refresh_occupancy(net, occ, dev, gen)
         t_step = time.perf_counter()
@@ -326,10 +326,10 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             for t in held:
                 t.grad = None                               # Adam leaves a parameter without a gradient as it is
         opt.step()
-        if p.s_floor > 0 and warm and step >= warm:         # projected back onto s >= s_floor (a fit from
+        if p.floor_s > 0 and warm and step >= warm:         # projected back onto s >= the floor (a fit from
             # scratch, without a warm start, needs a blunt s to find its surface first)
             with torch.no_grad():
-                net.variance.clamp_(min=math.log(p.s_floor) / 10.0)
+                net.variance.clamp_(min=math.log(p.floor_s) / 10.0)
         if step >= refine_from:
             st.color_seconds += time.perf_counter() - t_step
         st.step = step + 1

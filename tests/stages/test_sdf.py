@@ -263,6 +263,13 @@ def test_s_floor_holds_s_at_or_above_it_through_the_rendering_phase(tmp_path):
         p = Params(**{**QUICK, "s_floor": floor, "warm_inv_s": 300.0, "lr_mlp": 0.05})
         s_end[floor] = [c["s"] for c in _fit_steps(sc, p).curve if c["phase"] == "render"]
     assert min(s_end[400.0]) >= 400.0 - 1e-3 and min(s_end[0.0]) < 400.0, s_end
+    # with the background model s_floor_nerf is the floor in its place
+    for nerf_floor in (0.0, 400.0):
+        p = Params(**{**QUICK, "background": "nerf", "s_floor": 400.0, "s_floor_nerf": nerf_floor,
+                      "warm_inv_s": 300.0, "lr_mlp": 0.05, "color_refine": "off"})
+        assert p.floor_s == nerf_floor and Params(**{**QUICK, "s_floor_nerf": nerf_floor}).floor_s == 400.0
+        s_nerf = [c["s"] for c in _fit_steps(sc, p).curve if c["phase"] == "render"]
+        assert (min(s_nerf) >= 400.0 - 1e-3) == (nerf_floor == 400.0), (nerf_floor, s_nerf)
     cold = Params(**{**QUICK, "s_floor": 400.0, "warm_start": False})    # from scratch: no floor
     assert max(c["s"] for c in _fit_steps(sc, cold).curve) < 100.0
 

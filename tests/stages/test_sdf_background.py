@@ -119,12 +119,14 @@ def test_pools_keep_rays_that_pass_the_sphere_by_only_with_a_background_model(tm
 
 def test_fit_with_the_background_nerf_runs_and_scores_the_whole_image(tmp_path):
     sc = make_sphere_scene(tmp_path / "scene", views=8, res=24)
-    p = Params(**{**QUICK, "background": "nerf", "bg_hidden": 16, "bg_layers": 1, "bg_samples": 4})
+    p = Params(**{**QUICK, "background": "nerf", "bg_hidden": 16, "bg_layers": 1, "bg_samples": 4,
+                  "color_steps": 4, "color_rays": 64, "appearance_res": 32})          # auto: refined with the NeRF
     idx = fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"], masks=None,
                   inpainted=None, out_model=tmp_path / "m", out_figures=tmp_path / "f", params=p, log=lambda s: None)
     assert idx["config"]["params"]["background"] == "nerf" and idx["heldout"]["region"] == "image"
     sd = torch.load(tmp_path / "m" / "model.pt", weights_only=False)["state_dict"]
     assert any(k.startswith("background.") for k in sd)
+    assert idx["throughput"]["color_steps"] == 4 and bool(sd["appearance_on"]) and "appearance.planes" in sd
 
 
 def _backdrop_masks(sc: dict) -> None:
