@@ -120,3 +120,10 @@ real:
     data: fox_instant_ngp
     copy: {images: images, transforms.json: transforms.json}
     scene: {poses: import, cameras: transforms.json, params: {ingest: {max_size: 512}}}
+  # the same with the sphere set by hand, as the README tells users to when sfm/figures/bounds.png cuts the
+  # object (the automatic one cuts the fox's head off at the ears): the automatic centre moved up 0.35 r, r x 1.3
+  fox_512_bounds:
+    data: fox_instant_ngp
+    copy: {images: images, transforms.json: transforms.json}
+    scene: {poses: import, cameras: transforms.json, bounds: {center: [0.0268, -0.0613, 0.6813], radius: 2.5946},
+            params: {ingest: {max_size: 512}}}
