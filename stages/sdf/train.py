@@ -209,13 +209,21 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
     return terms, psnr(rgb[fg].numpy(), r.color[fg].detach().float().cpu().numpy()), r.inv_s.detach()
 
 
+def draw_from_pools(a: torch.Tensor, b: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """n entries drawn uniformly from the concatenation of index pools a [A] and b [B] (A >= 1), without
+    building it (the pools hold every training pixel)."""
+    j = torch.randint(0, a.numel() + b.numel(), (n,), generator=gen)
+    idx = a[j.clamp(max=a.numel() - 1)]
+    return torch.where(j < a.numel(), idx, b[(j - a.numel()).clamp(min=0)]) if b.numel() else idx
+
+
 def color_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, dev: torch.device,
                occ: OccupancyGrid, bf16: bool) -> tuple[dict[str, torch.Tensor], float]:
     """Loss of one colour-refinement step -> ({"color": ...}, batch PSNR): ``color_rays`` rays of the
     colour term's pool (every ray with a background model, else the foreground), rendered with the
     surface as a constant, so only the colour head, the appearance planes and the background learn."""
-    pool = torch.cat([data.fg_pool, data.bg_pool]) if net.background is not None else data.fg_pool
-    idx = pool[torch.randint(0, pool.numel(), (p.color_rays,), generator=gen)]
+    bg = data.bg_pool if net.background is not None else data.bg_pool[:0]
+    idx = draw_from_pools(data.fg_pool, bg, p.color_rays, gen)
     o, d, _ = (a.to(dev) for a in rays_for(data, idx))
     with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
         fused = net.fused_planes()

@@ -44,6 +44,16 @@ def test_appearance_planes_start_silent_and_sit_outside_the_geometry():
     assert torch.equal(net.radiance(x * 0.5, d, n, f), off)
 
 
+def test_draw_from_pools_is_the_draw_from_their_concatenation():
+    from stages.sdf.train import draw_from_pools
+    a, b = torch.arange(5), torch.arange(100, 103)
+    got = draw_from_pools(a, b, 400, torch.Generator().manual_seed(3))
+    j = torch.randint(0, 8, (400,), generator=torch.Generator().manual_seed(3))
+    assert torch.equal(got, torch.cat([a, b])[j])                     # same draws, same entries
+    assert torch.equal(draw_from_pools(a, b[:0], 50, torch.Generator().manual_seed(1)),
+                       a[torch.randint(0, 5, (50,), generator=torch.Generator().manual_seed(1))])
+
+
 def test_refine_steps_follow_the_switch_and_auto_the_background_model():
     assert Params(color_refine="auto", background="nerf").refine_steps == 300
     assert Params(color_refine="auto", background="constant").refine_steps == 0
@@ -59,8 +69,8 @@ def test_refinement_holds_the_surface_and_s_while_the_colour_and_appearance_lear
     a = _fit_steps(sc, p, fit_end)
     b = _fit_steps(sc, p)
     assert b.step == fit_end + p.color_steps
-    assert [c["phase"] for c in b.curve if c["step"] > fit_end] == ["color"] * len([c for c in b.curve if c["step"] > fit_end])
-    assert any(c["phase"] == "color" for c in b.curve)
+    after = [c["phase"] for c in b.curve if c["step"] > fit_end]
+    assert after and set(after) == {"color"} and "color" not in {c["phase"] for c in a.curve}
     colour = [k for k in a.model if k.startswith(("color.", "appearance.", "bg_color"))]
     geometry = [k for k in a.model if k not in colour and a.model[k].is_floating_point()]
     assert "planes" in geometry and "variance" in geometry and "appearance.planes" in colour
