@@ -7,7 +7,9 @@ frame inside the bounding cube [-bound, bound]^3 with f limited to the bounding 
 ground runs out of the sphere, the inside region under it is closed by the sphere) are dropped
 again, so such a mesh ends open at the sphere as sdfstudio's or Neuralangelo's do; an object that
 lies inside the sphere is unchanged (``open_at_bound``). Coarse pass + exact values only near the surface, chunk by chunk
-(extract.py). Cleanup (cleanup.py): remove small components by diameter or keep the largest,
+(extract.py). For an object fit against its masks, what no camera observes at a usable angle and bulges
+out of its rim's plane (the closure of a bottom no camera saw, which the fit draws down to the visual
+hull's lowest point) is replaced by a flat closure over the rim (``fill_unobserved``; cavities stay). Cleanup (cleanup.py): remove small components by diameter or keep the largest,
 optional hole closing, quadric decimation to a face budget and Taubin smoothing; culling of the
 faces that the masks of several views see as background (on by default for an object fit against
 its masks: webs across gaps and the fattened side of thin parts; with one view and a dilation it is
@@ -28,7 +30,8 @@ from runner.context import StageContext, StageInputError
 from stages.common.cameras import cam_from_unit, read_camera_set
 from stages.common.io import FileIndex, MaskSet, read_mask, write_json, write_ply
 
-from .cleanup import cleanup, cull_by_masks, cull_unseen, drop_bound_cap, mesh_stats, normal_figures
+from .cleanup import (cleanup, cull_by_masks, cull_unseen, drop_bound_cap, fill_unobserved, mesh_stats,
+                      normal_figures)
 from .extract import bounded, sparse_marching_cubes
 
 __all__ = ["Params", "run", "make_mesh", "load_sdf"]
@@ -66,6 +69,12 @@ class Params:
     """Mask dilation in pixels before culling (DTU/IDR use about 12 at 1600 px)."""
     cull_unseen: Literal["auto", "on", "off"] = "auto"
     """Drop faces no camera sees (rendered into every view); auto: on where the sdf stage modelled a background (photos without outlining masks), off for masked objects."""
+    fill_unobserved: Literal["auto", "on", "off"] = "auto"
+    """Replace the regions no camera observes (the closure of an unseen bottom, which the fit draws down to the visual hull's lowest point) by a flat closure over their rim (bulges only, not cavities); auto: on for an object fit against its masks, off without masks or where the sdf stage modelled a background."""
+    observed_cos: float = 0.3
+    """A vertex counts as observed when some camera sees it (z-buffer) at cos(normal, view direction) >= this (0.3: within 72.5 degrees)."""
+    unobserved_min_share: float = 0.002
+    """Smallest area share of the mesh a connected unobserved region needs to be replaced (smaller ones: crevices, left alone)."""
     batch: int = 262144
     """Points per SDF evaluation batch."""
     threads: int = 0
@@ -107,14 +116,14 @@ def silhouettes(masks: Path) -> dict[str, np.ndarray]:
     return mk
 
 
-def mask_cull(v: np.ndarray, f: np.ndarray, cams: list, masks: Path, params: Params
+def mask_cull(v: np.ndarray, f: np.ndarray, cams: list, masks: Path, params: Params, keep: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """The stage's mask vote on a unit-frame mesh: faces with a vertex outside the (``cull_dilate``)
     silhouettes of ``cull_share`` of the views with a mask go -> (v, f, faces dropped, votes needed).
-    cams: [(id, K, cam_from_unit, W, H)]."""
+    keep [F] bool: faces exempt from the vote. cams: [(id, K, cam_from_unit, W, H)]."""
     mk = silhouettes(masks)
     votes = max(1, int(round(params.cull_share * sum(c[0] in mk for c in cams))))
-    return (*cull_by_masks(v, f, cams, mk, params.cull_dilate, votes), votes)
+    return (*cull_by_masks(v, f, cams, mk, params.cull_dilate, votes, keep), votes)
 
 
 def to_world(v: np.ndarray, f: np.ndarray, world_from_unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,9 +155,17 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
         if cap:
             log(f"mesh: dropped {cap} faces of the bounding sphere's cap (the scene leaves the sphere)")
     culled = unseen = 0
+    filled = (0, 0)
     cu = [(c.id, c.K, cam_from_unit(c.cam_from_world, wfu), c.width, c.height) for c in cams]   # unit frame
+    if (params.fill_unobserved == "on" or (params.fill_unobserved == "auto" and background != "nerf"
+                                           and masks is not None)) and len(f):
+        t = time.perf_counter()
+        v, f, *filled = fill_unobserved(v, f, cu, params.observed_cos, params.unobserved_min_share)
+        log(f"mesh: replaced {filled[0]} faces no camera observes by {filled[1]} over their rim "
+            f"({time.perf_counter() - t:.1f} s)")
     if (params.cull_masks == "on" or (params.cull_masks == "auto" and background != "nerf")) and masks is not None and len(f):
-        v, f, culled, votes = mask_cull(v, f, cu, masks, params)
+        fill = np.arange(len(f)) >= len(f) - filled[1]     # the fill is a guess inside the hull: no vote on it
+        v, f, culled, votes = mask_cull(v, f, cu, masks, params, fill)
         log(f"mesh: dropped {culled} faces outside the masks of >= {votes} views")
     if (params.cull_unseen == "on" or (params.cull_unseen == "auto" and background == "nerf")) and len(f):
         t = time.perf_counter()
@@ -164,7 +181,8 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     figs = normal_figures(vw, fw, [(c.id, c.K, c.cam_from_world, c.width, c.height) for c in cams], out_figures)
     write_json(out_figures / "index.json", {"schema": "figures", "figures": figs})
     idx = {"schema": "mesh", "file": "mesh.ply", "frame": "world", **st,
-           "extraction": {**ext, "raw": raw, "bound_cap_faces": cap, "culled_faces": culled, "unseen_faces": unseen, "seconds": round(t_mc, 2)},
+           "extraction": {**ext, "raw": raw, "bound_cap_faces": cap, "culled_faces": culled, "unseen_faces": unseen,
+                          "unobserved_faces": filled[0], "fill_faces": filled[1], "seconds": round(t_mc, 2)},
            "seconds": round(time.perf_counter() - t0, 2)}
     write_json(out_mesh / "index.json", idx)
     log(f"mesh: {st['vertices']} vertices, {st['faces']} faces, {st['components']} components, "
