@@ -98,6 +98,10 @@ rendered:
     data: mesh_armadillo
     copy: {armadillo.obj: armadillo.obj}
     scene: {mesh: armadillo.obj, up: y, views: 80, resolution: 512, elevation: [-20, 75], seed: 1}
+  mesh_bunny_band:
+    data: mesh_stanford_bunny
+    copy: {stanford-bunny.obj: bunny.obj}
+    scene: {mesh: bunny.obj, up: y, views: 80, resolution: 512, elevation: [-20, 75], seed: 1}
 
 # real photos: copied at run time from /work/shared/data (BENCH_DATA) into runs/_bench/scenes/NAME/
 real:
