@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.meshlab import arrays, meshset
-from stages.common.render import rasterize, render_normals
+from stages.common.render import rasterize, render_normals, vertex_normals
 
 
 def cleanup(v: np.ndarray, f: np.ndarray, keep_largest: bool = False, min_component_diameter: float = 0.0,
@@ -119,15 +119,6 @@ def cull_unseen(v: np.ndarray, f: np.ndarray, cams: list, depth_tol: float = 0.0
     return v2, f2, n_removed
 
 
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """[V, 3] unit area-weighted vertex normals (outward for an outward-wound mesh)."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v, dtype=np.float64)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / (np.linalg.norm(n, axis=1, keepdims=True) + 1e-30)
-
-
 def observation_cosine(v: np.ndarray, f: np.ndarray, cams: list, depth_tol: float = 0.01) -> np.ndarray:
     """[V] per vertex the best cosine between its outward normal and the direction to a camera that sees
     it (``visible_vertices``); -1 where no camera does. cams: [(id, K, cam_from_(mesh frame), W, H)]."""
@@ -152,7 +143,7 @@ def fill_unobserved(v: np.ndarray, f: np.ndarray, cams: list, cos_min: float = 0
     to the lowest point the visual hull allows; the flat closure is what an object standing on a
     table has there.
     v [V, 3], f [F, 3] (closed, outward wound); cams: [(id, K, cam_from_(mesh frame), W, H)].
-    -> (v, f, faces removed, faces added)."""
+    -> (v, f, faces removed, faces added); the added faces are f's last rows."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     if len(f) == 0:
