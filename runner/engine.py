@@ -279,6 +279,10 @@ class SceneRun:
         self.repo = Path(repo).resolve()
         self.scene: Scene = load_scene(self.repo, name, scenes_root)
         self.pipe: Pipeline = load_pipeline(self.repo, self.scene)
+        for stage in self.scene.config.get("params") or {}:   # a misspelt stage's params would be ignored
+            if stage not in self.pipe.stages:
+                raise SpecError(f"{self.scene.where.at('params', stage)}: params for unknown stage {stage!r}"
+                                f"{did_you_mean(stage, self.pipe.stages)}")
         self.profile = profile or self.scene.config.get("profile") or self.pipe.default_profile
         if self.profile not in self.pipe.profiles:
             raise SpecError(f"profile {self.profile!r} is not defined in pipeline.yaml profiles "

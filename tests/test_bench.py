@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bench.run import Ctx, _merge, _row_params, ablation_ordering, ablation_summary, fit_exponent, make_variant, md_table, run_pipeline
-from tests.runner.fake_repo import make_repo
+from tests.runner.fake_repo import PIPELINE, make_repo
 
 BUILTINS = """
 base:
@@ -19,8 +19,8 @@ base:
 """
 
 
-def _ctx(tmp_path):
-    repo = make_repo(tmp_path)
+def _ctx(tmp_path, pipeline: str = PIPELINE):
+    repo = make_repo(tmp_path, pipeline)
     (repo / "runner").mkdir()
     (repo / "runner" / "builtin_scenes.yaml").write_text(BUILTINS)
     return Ctx(repo, runs_root=tmp_path / "runs", scenes_root=tmp_path / "scenes", echo=lambda *a: None)
@@ -101,7 +101,9 @@ def test_masks_section_variants(tmp_path, monkeypatch):
     import yaml
 
     import bench.run as br
-    ctx = _ctx(tmp_path)
+    # the section sets params of a stage named masks (the runner refuses params for a stage it lacks)
+    masks = "  masks:\n    run: ./fake/c.py\n    inputs: {src: c.out}\n    outputs: {out: files}\n    params: {value: M}\n"
+    ctx = _ctx(tmp_path, PIPELINE.replace("profiles:", masks + "profiles:"))
     gt = tmp_path / "runs/base/ingest/gt"
     gt.mkdir(parents=True)
     cams = [{"id": f"v{i}", "width": 8, "height": 6, "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]],

@@ -89,3 +89,9 @@ def test_missing_module_is_skipped_with_clear_line(tmp_path):
     assert states == {"a": "ran", "b": "ran", "c": "not_implemented"}
     r = cli(tmp_path, "run", "s1", "--only", "c")
     assert r.returncode == 2 and "not implemented yet" in r.stderr
+
+
+def test_scene_yaml_params_for_unknown_stage_refused(tmp_path):
+    # a misspelt stage name under params would otherwise be ignored and every stage run with its defaults
+    msg = _err(tmp_path, scene_yaml="profile: quick\nparams:\n  cc:\n    count: 1\n")
+    assert msg.startswith("scenes/s1/scene.yaml:3:") and "unknown stage 'cc'" in msg and "did you mean 'c'" in msg
