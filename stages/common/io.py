@@ -116,7 +116,11 @@ class MaskSet:
     def outlines_object(self) -> bool:
         """Whether the foreground masks outline the object: the user's masks, a dark backdrop the masks
         stage found, or a mask_set that does not say. Where the stage found sky, a backdrop or nothing,
-        the scene goes on beyond the object: only the distractor masks are to be trusted."""
+        the scene goes on beyond the object: only the distractor masks are to be trusted. A mask_set that
+        says ``outlines_object`` (the masks stage: false for a dark backdrop too small to outline) is taken
+        at its word."""
+        if isinstance(self.raw.get("outlines_object"), bool):
+            return self.raw["outlines_object"]
         return self.raw.get("background") in (None, "dark", "user")
 
 

@@ -39,6 +39,8 @@ class Params:
     """DTU recipe: keep background components larger than this share of the image."""
     dark_hole_area: float = 5e-5
     """Dark holes (background components off the image border) at least this share of the image stay background: the gaps of chairs, handles, lattices (0 = the recipe: every small component is foreground; 5e-5 is 3 px at 256 x 256, 96 px at DTU's 1600 x 1200)."""
+    outline_min_share: float = 0.10
+    """A computed background under this share of all pixels does not outline the object (the object and its support fill the frame, as in DTU's 384 px crops, where the dark recipe finds 2.4 % in the corners): the mask_set says ``outlines_object: false``, so the sdf models the background and trains on every pixel (0 = a found background always outlines)."""
     dark_rim: float = 0.5
     """A silhouette pixel stays object when its grey is at least this share of the brightest object grey within 2 px: on a black backdrop, pixels the object covers at least half (0 = every pixel above dark_threshold)."""
     sky_bright: float = 0.55
@@ -151,10 +153,26 @@ def mask_scene(images_dir: Path, cameras_dir: Path, masks_out: Path, images_out:
         results.append(r)
     counts = [len(r.detections) for r in results]
     log.info("distractors per view: %s", counts)
+    share, outlines = outline_verdict(results, bgm_mode, params.outline_min_share)
+    if bgm_mode == "dark" and not outlines:
+        log.info("background: the dark backdrop covers %.1f %% of the pixels (< outline_min_share %.0f %%): "
+                 "the masks do not outline the object, the sdf will model the background", 100 * share,
+                 100 * params.outline_min_share)
     core.write_outputs(results, entries, images, masks_out, images_out, figures_out, bgm_mode, params.figure_views,
-                       {"source": "computed", "background": bgm_mode, "multiview": multiview, "detect": detect})
+                       {"source": "computed", "background": bgm_mode, "multiview": multiview, "detect": detect,
+                        "background_share": round(share, 5), "outlines_object": outlines})
     return {"source": "computed", "background": bgm_mode, "counts": counts, "multiview": multiview, "detect": detect,
-            "distractor_fraction": [float(r.distractor.mean()) for r in results]}
+            "distractor_fraction": [float(r.distractor.mean()) for r in results], "background_share": share,
+            "outlines_object": outlines}
+
+
+def outline_verdict(results: list, mode: str, min_share: float) -> tuple[float, bool]:
+    """(share of all pixels the background masks hold, whether the foreground masks outline the object):
+    only a dark backdrop outlines (sky and backdrops leave a scene around the object), and only when
+    it holds at least ``min_share`` of the pixels."""
+    px = sum(r.background.size for r in results)
+    share = float(sum(int(r.background.sum()) for r in results) / max(px, 1))
+    return share, mode == "dark" and share >= min_share
 
 
 def resolve_models(ctx: StageContext, params: Params) -> dict[str, Path | None]:

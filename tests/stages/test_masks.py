@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -323,6 +324,7 @@ def test_stage_end_to_end_on_the_synthetic_distractor_scene(tmp_path, synthetic)
     iidx = json.loads((out / "images" / "index.json").read_text())
     assert [e["id"] for e in midx["masks"]] == ids == [e["id"] for e in iidx["images"]]
     assert "K" in iidx["images"][0] and midx["background"] == "dark" and len(midx["distractors"]) == len(ids)
+    assert midx["outlines_object"] is True and midx["background_share"] >= 0.10   # the black backdrop around the object
     inter = union = fg_inter = fg_union = 0
     for k, i in enumerate(ids):
         d = read_mask(out / "masks" / f"{i}.distractors.png") > 127
@@ -360,6 +362,30 @@ def test_user_masks_override_everything(tmp_path):
     (scene / "my_masks" / "002.png").unlink()
     with pytest.raises(StageInputError, match=r"no user mask for 1 view\(s\) \(000002_rgb\)"):
         M.run(_ctx(tmp_path, scene, {"masks": "my_masks"}), M.Params())
+
+
+def test_a_dark_backdrop_in_a_corner_does_not_outline_the_object(tmp_path):
+    """DTU's 384 px crops: the object and its table fill the frame, the dark recipe finds a black corner
+    in a few views (2.4 % of the pixels there). Such masks do not outline the object: the mask_set says
+    so, and MaskSet.outlines_object (what the sdf and depth stages read) follows it."""
+    from stages.common.io import MaskSet
+    ims = [_textured(60, 80, k) for k in range(4)]
+    ims[0][:30, :40] = 0                                   # 25 % of one view, 6.25 % of all pixels
+    ids = [f"v{k}" for k in range(4)]
+    write_image_set(tmp_path / "images", ids, ims)
+    K = np.array([[60.0, 0, 40], [0, 60, 30], [0, 0, 1]])
+    write_camera_set(tmp_path / "cameras", [Camera(i, 80, 60, K, np.eye(4)) for i in ids], np.eye(4))
+    (tmp_path / "scene").mkdir()
+    M.run(_ctx(tmp_path), M.Params())
+    midx = json.loads((tmp_path / "out" / "masks" / "index.json").read_text())
+    assert midx["background"] == "dark"
+    assert 0.05 < midx["background_share"] < 0.075 and midx["outlines_object"] is False
+    assert read_mask(tmp_path / "out" / "masks" / "v0.png")[5, 5] == 0   # the corner is still background
+    assert not MaskSet.read(tmp_path / "out" / "masks").outlines_object
+    _validate(tmp_path / "out" / "masks", "mask_set")
+    shutil.rmtree(tmp_path / "out")
+    M.run(_ctx(tmp_path), M.Params(outline_min_share=0.05))   # the same corner, a lower bar
+    assert MaskSet.read(tmp_path / "out" / "masks").outlines_object
 
 
 def test_bad_inputs_fail_first_in_one_line(tmp_path):
