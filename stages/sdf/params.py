@@ -181,7 +181,7 @@ class Params:
     checkpoint_every: int = 100
     """Steps between checkpoints."""
     normal_grad: bool = False
-    """Let the losses reach the geometry through the normals at every ray sample too (NeuS cosine, colour head): second derivatives everywhere, ~3x the cost of a step; off, the Eikonal points carry them."""
+    """Let the losses reach the geometry through the normals at every ray sample too (NeuS cosine, colour head): second derivatives everywhere, ~3x the cost of a step; off, the Eikonal points carry them. A fit without a warm start needs it for its colours (the shading then shapes the surface); after the warm start it does not pay."""
     bf16: bool = False
     """Run the SDF and colour MLPs of the fit under bfloat16 autocast where the device has native bfloat16 (CPU AVX512-BF16 / AMX, CUDA; fp32 elsewhere): faster, less precise on thin parts; sums, the NeuS alpha, held-out renders and meshing stay fp32."""
     threads: int = 1
