@@ -162,13 +162,15 @@ def build_pixel_lookup(data: RayData, feats: dict[str, np.ndarray], band: float)
 def choose_background(p: Params, masks: Path | None) -> tuple[Params, str]:
     """Resolve ``background: auto`` -> (Params with constant | nerf, why). Constant where the masks are
     the user's, or a masks stage found a dark backdrop, or a mask_set does not say how it was made;
-    nerf without masks, or where the masks stage found none / sky / a backdrop (the scene goes on
-    outside the sphere)."""
+    nerf without masks, or where the masks stage found none / sky / a backdrop, or a dark backdrop too
+    small to outline the object (the scene goes on outside the sphere)."""
     if p.background != "auto":
         return p, f"{p.background} (set)"
     mset = MaskSet.read(masks) if masks is not None else None
     found = mset.raw.get("background") if mset is not None else "no masks"
     mode = "constant" if mset is not None and mset.outlines_object else "nerf"
+    if found == "dark" and mode == "nerf":
+        found = f"dark in {100 * float(mset.raw.get('background_share', 0.0)):.1f} % of the pixels, not an outline"
     return replace(p, background=mode), f"{mode} (auto: masks {found or 'given'})"
 
 

@@ -105,6 +105,10 @@ def test_auto_background_follows_the_masks(tmp_path):
         write_json(sc["masks"] / "index.json", {**idx, "background": found})
         q, why = choose_background(p, sc["masks"])
         assert q.background == want and found in why, (found, q.background, why)
+    write_json(sc["masks"] / "index.json", {**idx, "background": "dark", "background_share": 0.025,
+                                            "outlines_object": False})    # the masks stage: a backdrop in the corners
+    q, why = choose_background(p, sc["masks"])
+    assert q.background == "nerf" and "2.5 %" in why and "not an outline" in why, why
     assert choose_background(replace(p, background="constant"), None)[0].background == "constant"   # set wins
 
 
