@@ -134,7 +134,7 @@ def observation_cosine(v: np.ndarray, f: np.ndarray, cams: list, depth_tol: floa
 
 def fill_unobserved(v: np.ndarray, f: np.ndarray, cams: list, cos_min: float = 0.3, min_share: float = 0.002
                     ) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Replace the surface that no camera observes by the minimal surface over its rim. A vertex is
+    """Replace the surface that no camera observes by a flat closure over its rim. A vertex is
     observed when some camera sees it at cos(normal, view) >= cos_min (``observation_cosine``); the
     connected regions of faces with no observed vertex whose area is at least ``min_share`` of the
     mesh's and that bulge out of the plane of their rim (``bulges``: not cavities, not closed parts)
