@@ -137,7 +137,7 @@ def _params(overrides: dict):
 
 
 def run_stage(tmp: Path, images: Path, params) -> tuple[float, float, list, dict]:
-    """(wall seconds, process CPU seconds, cameras, camera_set index) of the sfm stage on an image_set folder."""
+    """(wall seconds, process CPU seconds, cameras, camera_set index + the stage's timings.json as "timings")."""
     import stages.sfm as sfm
     from runner.context import StageContext
     from stages.common.cameras import read_camera_set
@@ -146,6 +146,7 @@ def run_stage(tmp: Path, images: Path, params) -> tuple[float, float, list, dict
     sfm.run(ctx, params)
     wall, cpu = clock.wall(), clock.cpu()
     cams, _, cidx = read_camera_set(tmp / "out" / "cameras")
+    cidx["timings"] = json.loads((tmp / "out" / "timings.json").read_text())  # the stage's timings.json
     return wall, cpu, cams, cidx
 
 
@@ -178,10 +179,10 @@ def bench(name: str, max_side: int | None, bare: bool, overrides: dict, data_roo
         st = cidx["stats"]
         out = {"set": name, "images": len(names), "image_size": [idx["images"][0]["width"], idx["images"][0]["height"]],
                "params": kw, "registered": len(cams), "unregistered": cidx["unregistered"],
-               "tries": [(a["step"], a["registered"], a["seconds"]) for a in st["attempts"]],
+               "tries": [(a["step"], a["registered"], cidx["timings"]["tries_s"][a["step"]]) for a in st["attempts"]],
                "mean_reprojection_error_px": st["mean_reprojection_error_px"], "points": st["points"],
                "bounds": cidx["bounds"], "stage_wall_s": walls, "stage_cpu_s": cpus,
-               "step_s": {k: v for k, v in st.items() if k.endswith("_s")},
+               "step_s": {k: v for k, v in cidx["timings"].items() if k.endswith("_s") and k != "tries_s"},
                **pose_summary(cams, gt)}
         if bare:
             out["bare_pycolmap"] = bares

@@ -3,6 +3,7 @@ no paths of its own (``ctx.checkpoint_dir`` survives an interrupted run of the s
 the runner reports as one line (no traceback) are here too."""
 from __future__ import annotations
 
+import json
 import logging
 import operator
 import os
@@ -80,6 +81,7 @@ class StageContext:
     progress_every_s: float = 10.0
     console: IO[str] | None = None
     repo: Path | None = None
+    stage_dir: Path | None = None        # the folder the outputs are published in (None: timings only logged)
 
     def __post_init__(self) -> None:
         self.log = self.log or logging.getLogger(f"stage.{self.stage}")
@@ -109,6 +111,18 @@ class StageContext:
         p = self.outputs[name]
         p.mkdir(parents=True, exist_ok=True)
         return p
+
+    def write_timings(self, seconds: Mapping[str, Any]) -> None:
+        """How long the stage's parts took, into ``<stage>/timings.json`` beside the receipt (merged with
+        what the stage wrote before). It is no artifact: outputs hold what was computed, not how long it
+        took, so a rerun that computes the same bytes keeps its downstream cached."""
+        self.log.info("timings %s", json.dumps(dict(seconds), sort_keys=True))
+        if self.stage_dir is None:
+            return
+        path = Path(self.stage_dir) / "timings.json"
+        old = json.loads(path.read_text()) if path.exists() else {}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({**old, **seconds}, indent=1, sort_keys=True) + "\n")
 
     def param_path(self, value: str, what: str) -> Path:
         """A path param resolved by ``resolve_param_path``; refused in one line when it does not exist."""
@@ -153,7 +167,7 @@ class StageContext:
                           config=MappingProxyType(dict(scene_config or {})))
         outs = {n: tmp / "out" / n for n in outputs}
         (ck := tmp / "checkpoints").mkdir(parents=True, exist_ok=True)
-        return cls(stage, scene, dict(inputs or {}), outs, ck, progress_every_s=5.0)
+        return cls(stage, scene, dict(inputs or {}), outs, ck, progress_every_s=5.0, stage_dir=tmp / "out")
 
 
 def pick_device(allow_gpu: bool) -> str:

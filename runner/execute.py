@@ -89,13 +89,13 @@ def _run_command(job: Job, log: logging.Logger) -> str | None:
     return f"command {argv[0]} exited with code {rc}" if rc != 0 else None
 
 
-def _run_module(job: Job, log: logging.Logger, console: IO[str]) -> None:
+def _run_module(job: Job, log: logging.Logger, console: IO[str], scratch: Path) -> None:
     mod = import_stage(job.kind, job.target, job.stage)
     params = build(getattr(mod, "Params", None), job.params)
     scene = SceneInfo(job.scene, Path(job.scene_dir), MappingProxyType(job.scene_config), job.profile)
     ctx = StageContext(job.stage, scene, {k: (Path(v) if v else None) for k, v in job.inputs.items()},
                        {k: Path(v) for k, v in job.outputs.items()}, Path(job.checkpoint_dir), pick_device(job.gpu),
-                       log=log, receipts=job.receipts, console=console, repo=Path(job.repo))
+                       log=log, receipts=job.receipts, console=console, repo=Path(job.repo), stage_dir=scratch)
     log.info("start (device %s, params %s)", ctx.device, json.dumps(job.params, sort_keys=True))
     mod.run(ctx, params)
     log.info("finished")
@@ -106,7 +106,7 @@ def main(job_path: str) -> int:
     sys.path.insert(0, job.repo)   # the stage's own imports (a custom repo's packages)
     log, console = _route_output(scratch / "log.txt", job.stage)
     try:
-        cause = _run_command(job, log) if job.kind == "command" else _run_module(job, log, console)
+        cause = _run_command(job, log) if job.kind == "command" else _run_module(job, log, console, scratch)
     except BaseException as e:  # noqa: BLE001 - every failure is reported as one line (+ traceback in the log)
         log.error("%s", e if isinstance(e, StageInputError) else traceback.format_exc())
         cause = _cause(e)

@@ -99,11 +99,11 @@ def run_depth(p: Params, images: Path, cameras: Path, points: Path, masks: Path 
         extra.update(info)
     else:  # Params' Literal already refuses this; kept for direct callers
         raise ValueError(f"unknown depth backend {p.backend!r}")
-    extra["seconds"] = round(time.monotonic() - t0, 3)
+    seconds = time.monotonic() - t0  # logged, not in the index: a rerun of the same depth writes the same bytes
     idx = write_depth_set(out, views, depths, confs, stats, extra)
     write_figures(figures, views, depths, confs, p.figure_views)
     cov = [s.get("coverage") for s in stats if s.get("coverage") is not None]
-    log.info("depth (%s): %d views in %.1fs%s", p.backend, len(views), extra["seconds"],
+    log.info("depth (%s): %d views in %.1fs%s", p.backend, len(views), seconds,
              f", mean coverage {np.mean(cov):.1%}" if cov else "")
     return idx
 

@@ -182,9 +182,9 @@ def make_mesh(model: Path, cameras: Path, masks: Path | None, out_mesh: Path, ou
     write_json(out_figures / "index.json", {"schema": "figures", "figures": figs})
     idx = {"schema": "mesh", "file": "mesh.ply", "frame": "world", **st,
            "extraction": {**ext, "raw": raw, "bound_cap_faces": cap, "culled_faces": culled, "unseen_faces": unseen,
-                          "unobserved_faces": filled[0], "fill_faces": filled[1], "seconds": round(t_mc, 2)},
-           "seconds": round(time.perf_counter() - t0, 2)}
+                          "unobserved_faces": filled[0], "fill_faces": filled[1]}}  # timings: the log
     write_json(out_mesh / "index.json", idx)
     log(f"mesh: {st['vertices']} vertices, {st['faces']} faces, {st['components']} components, "
-        f"watertight {st['watertight']}; marching cubes {t_mc:.1f}s ({ext['evaluated_points']} SDF points)")
+        f"watertight {st['watertight']}; marching cubes {t_mc:.1f}s ({ext['evaluated_points']} SDF points), "
+        f"{time.perf_counter() - t0:.1f}s in all")
     return idx

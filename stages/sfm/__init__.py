@@ -84,7 +84,7 @@ class Params:
     num_threads: int = -1
     """pycolmap threads (-1: all cores)."""
     seed: int = 0
-    """pycolmap random seed (mapping)."""
+    """pycolmap random seed: mapping, and the RANSAC of each pair's verification (so matching does not depend on threads or resumes)."""
 
 
 def _intrinsics(cfg) -> np.ndarray | None:
@@ -167,3 +167,4 @@ def run(ctx: StageContext, params: Params) -> None:
     out = Outputs(ctx.output("images"), ctx.output("cameras"), ctx.output("points"), ctx.output("figures"))
     write_outputs(images, index, posed, out,
                   BoundsOptions(params.bounds_from, params.bounds_margin, params.bounds_percentile, user), ctx.log)
+    ctx.write_timings(posed.timings)

@@ -256,7 +256,7 @@ def _learned_database(folder: Path, image_dir: Path, groups: Sequence[CameraGrou
             pairs = [(names[i], names[j]) for i, j in edges]
         readers = [(g.names, colmap.reader_options(g, opts, image_dir)) for g in groups]
         n = learned.build_database(db, image_dir, [x for g in groups for x in g.names], readers, plan.learned,
-                                   pairs, opts.num_threads)
+                                   pairs, opts.num_threads, opts.seed)
         colmap.mark_done(folder, "learned")
         timings["learned_s"] = time.perf_counter() - t
         log.info("learned features and matches of %d pairs in %.1fs", n, timings["learned_s"])
@@ -365,7 +365,8 @@ def _finish(work: Path, names: list[str], tries: list[tuple[Attempt, list, Path]
     graph = colmap.pair_graph(db) if att.registered < len(names) and db.exists() else colmap.PairGraph()
     (work / "cascade.json").write_text(json.dumps({"attempts": [asdict(a) for a, _, _ in tries], "chosen": best,
                                                    "graph": asdict(graph), "timings": timings}) + "\n")
-    return _result(rec, names, [a for a, _, _ in tries], best, graph, timings)
+    # the model read back, as a resumed run reads it: the same points in the same order, the same sums
+    return _result(pycolmap.Reconstruction(str(work / "model")), names, [a for a, _, _ in tries], best, graph, timings)
 
 
 def _resume(work: Path, names: list[str]) -> SfmResult:

@@ -99,6 +99,9 @@ def extract(db: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmO
     eo.sift.domain_size_pooling = opts.domain_size_pooling
     eo.sift.estimate_affine_shape = opts.estimate_affine_shape
     eo.num_threads = opts.num_threads
+    pycolmap.Database.open(db).close()  # import_images wants the tables in place
+    for g in groups:  # image ids in name order first: the extractor's threads would number them as they finish
+        pycolmap.import_images(db, image_dir, pycolmap.CameraMode.SINGLE, list(g.names), reader_options(g, opts, image_dir))
     for g in groups:
         pycolmap.extract_features(db, image_dir, image_names=list(g.names), camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=reader_options(g, opts, image_dir), extraction_options=eo,
@@ -134,6 +137,10 @@ def _matching_options(opts: SfmOptions) -> tuple[pycolmap.FeatureMatchingOptions
     vo = pycolmap.TwoViewGeometryOptions()
     vo.ransac.max_error = opts.verify_max_error
     vo.ransac.min_inlier_ratio = opts.verify_min_inlier_ratio
+    # seeded per pair: with pycolmap's -1 each matcher thread's RANSAC draws continue from the pairs
+    # that thread verified before, so the inliers (and the poses) depended on the thread count and,
+    # after a kill mid-matching, on which pairs the resumed run had left to do (0.85 deg, soak demo)
+    vo.ransac.random_seed = opts.seed
     return mo, vo
 
 

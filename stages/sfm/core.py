@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +52,7 @@ class Posed:
     stats: dict
     source: str
     fixed_unit: np.ndarray | None = None
+    timings: dict = field(default_factory=dict)   # seconds per step: for timings.json, never in an artifact
 
 
 def camera_groups(images: ImageSet, intrinsics: np.ndarray | None = None) -> list[colmap.CameraGroup]:
@@ -117,14 +118,19 @@ def sfm_poses(images: Path, index: ImageSet, work: Path, opts: colmap.SfmOptions
         M[:3] = im.cam_from_world().matrix()
         entries[by_name[im.name]] = (copy.copy(im.camera), M)  # a copy: im.camera dies with rec
     pts = list(rec.points3D.values())
+    attempts = [{**{k: v for k, v in asdict(a).items() if k != "seconds"},
+                 "refine": {k: v for k, v in a.refine.items() if not k.endswith("_s")}} for a in res.attempts]
     stats = {"registered": k, "images": n, "model_sizes": res.model_sizes, "points": len(pts),
              "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
              "mean_track_length": float(rec.compute_mean_track_length()) if pts else 0.0,
-             "options": asdict(opts), "attempts": [asdict(a) for a in res.attempts],
-             "chosen_try": res.attempts[res.chosen].step, "pair_graph": asdict(res.graph), **res.timings}
+             "options": {k: v for k, v in asdict(opts).items() if k != "num_threads"},  # how it ran, not what
+             "attempts": attempts, "chosen_try": res.attempts[res.chosen].step,
+             "pair_graph": asdict(res.graph), **{k: v for k, v in res.timings.items() if not k.endswith("_s")}}
+    timings = {**{k: v for k, v in res.timings.items() if k.endswith("_s")},
+               "tries_s": {a.step: a.seconds for a in res.attempts}}
     return Posed(entries, sorted(by_name[nm] for nm in res.unregistered),
                  np.array([p.xyz for p in pts]).reshape(-1, 3), np.array([p.color for p in pts], np.uint8).reshape(-1, 3),
-                 np.array([p.track.length() for p in pts], np.int32), stats, "sfm")
+                 np.array([p.track.length() for p in pts], np.int32), stats, "sfm", timings=timings)
 
 
 def import_poses(images: Path, index: ImageSet, camera_file: Path, work: Path, opts: colmap.SfmOptions,

@@ -61,10 +61,10 @@ def match(model: OnnxModel, a: tuple, b: tuple, size_a: tuple[int, int], size_b:
 
 
 def build_database(db: Path, image_dir: Path, names: Sequence[str], readers: Sequence[tuple],
-                   models: LearnedModels, pairs: Sequence[tuple[str, str]] | None, threads: int = 2) -> int:
+                   models: LearnedModels, pairs: Sequence[tuple[str, str]] | None, threads: int = 2, seed: int = 0) -> int:
     """Images (one camera per ``readers`` group: (names, ImageReaderOptions)), learned keypoints and
     matches into ``db``, then pycolmap's geometric verification; returns the number of matched pairs.
-    ``pairs``: image-name pairs to match (None: all)."""
+    ``pairs``: image-name pairs to match (None: all); ``seed``: the verification's RANSAC seed."""
     fm, mm = load(models, threads)
     pycolmap.Database.open(db).close()  # import_images wants the tables in place
     for group, ro in readers:
@@ -85,5 +85,7 @@ def build_database(db: Path, image_dir: Path, names: Sequence[str], readers: Seq
         d.close()
     path = Path(db).with_name("learned_pairs.txt")
     path.write_text("".join(f"{a} {b}\n" for a, b in todo))
-    pycolmap.verify_matches(db, path)
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.random_seed = seed  # per pair, as in colmap._matching_options
+    pycolmap.verify_matches(db, path, vo)
     return len(todo)

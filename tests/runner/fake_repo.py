@@ -37,6 +37,7 @@ def run(ctx, params):
     if params.fail:
         raise ValueError("fake failure requested")
     (out / "index.json").write_text(json.dumps({"schema": "files", "files": ["x.txt"]}))
+    ctx.write_timings({"finished_at_s": time.time()})  # differs every run; no artifact holds it
 '''
 
 PIPELINE = '''

@@ -39,6 +39,18 @@ def test_upstream_rerun_with_identical_bytes_leaves_downstream_cached(tmp_path):
     assert d0 == d1
 
 
+def test_timings_lie_beside_the_receipt_and_leave_the_digests_alone(tmp_path):
+    """ctx.write_timings goes to <stage>/timings.json, published with the stage but no artifact: a rerun
+    whose timings differ (they always do) still has the same output digest, so downstream stays cached."""
+    make_repo(tmp_path)
+    run_all(tmp_path)
+    t0 = json.loads((tmp_path / "runs/s1/a/timings.json").read_text())["finished_at_s"]
+    states, _ = run_all(tmp_path, force=["a"])
+    assert states == {"a": "ran", "b": "cached", "c": "cached"}
+    t1 = json.loads((tmp_path / "runs/s1/a/timings.json").read_text())["finished_at_s"]
+    assert t1 > t0 and not list((tmp_path / "runs/s1/a/out").glob("timings.json"))
+
+
 def test_code_change_reruns_that_stage(tmp_path):
     repo = make_repo(tmp_path)
     run_all(tmp_path)

@@ -213,7 +213,10 @@ def test_synthetic_demo_poses_and_resume(tmp_path):
     assert (ck / "database.db").exists() and (ck / "extract.done").exists()
     shutil.rmtree(tmp_path / "out")
     cams2, _, cidx2, wall2 = run_stage(tmp_path, tmp_path / "in", sfm.Params(num_threads=2))
-    assert "extract_s" not in cidx2["stats"] and "match_s" not in cidx2["stats"] and wall2 < wall
+    timings = json.loads((tmp_path / "out" / "timings.json").read_text())
+    assert "extract_s" not in timings and "match_s" not in timings and "cascade_s" in timings and wall2 < wall
+    assert not [k for k in cidx2["stats"] if k.endswith("_s")], "timings belong in timings.json, not the camera_set"
+    assert cidx2 == cidx, "a resumed sfm writes the same camera_set index"
     np.testing.assert_allclose(cams2[0].cam_from_world, cams[0].cam_from_world, atol=1e-12)
 
 
@@ -308,3 +311,38 @@ def test_bounds_figure_draws_the_outline(tmp_path):
     im = cv2.imread(str(tmp_path / "b.png"))[..., ::-1]
     blue = (im[..., 2] > 200) & (im[..., 0] < 100)
     assert blue.sum() > 200 and im.shape[1] == 4 * 324
+
+
+def _digests(out: Path) -> dict[str, str]:
+    from runner.files import folder_digest
+    return {n: folder_digest(out / n)[0] for n in OUTS}
+
+
+def test_the_same_bytes_with_any_thread_count_and_after_a_half_done_match(tmp_path):
+    """Image ids in name order (not as the extractor's threads finish) and each pair's verification
+    seeded on its own: 1 and 2 threads give the same published bytes, and so does a run that finds the
+    matching half done (a kill mid-matching; the resume's RANSAC draws used to continue elsewhere:
+    0.85 deg on the soak demo)."""
+    from bench.sfm import synthetic_image_set
+    synthetic_image_set(tmp_path / "in", "vase", 16, 192, 0)
+    ref = None
+    for k, threads in enumerate((1, 2, 2)):
+        run = tmp_path / f"r{k}"
+        if k == 2:  # the 2-thread run's database with every other pair's matches gone, as a kill leaves it
+            shutil.copytree(tmp_path / "r1" / "checkpoints", run / "checkpoints")
+            ck = run / "checkpoints" / "colmap"
+            shutil.rmtree(ck / "tries"); shutil.rmtree(ck / "model"); (ck / "cascade.json").unlink()
+            for f in ck.glob("match*.done"):
+                f.unlink()
+            import pycolmap
+            d = pycolmap.Database.open(ck / "database.db")
+            ids, _ = d.read_two_view_geometries()
+            for p in list(ids)[::2]:
+                a, b = pycolmap.pair_id_to_image_pair(p)
+                d.delete_matches(a, b); d.delete_inlier_matches(a, b)
+            d.close()
+        cams, _, _, _ = run_stage(run, tmp_path / "in", sfm.Params(num_threads=threads))
+        assert len(cams) >= 15
+        got = _digests(run / "out")
+        ref = ref or got
+        assert got == ref, f"run {k} ({threads} threads{', resumed mid-matching' if k == 2 else ''}) differs"

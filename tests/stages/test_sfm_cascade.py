@@ -401,8 +401,13 @@ def synthetic_input(tmp: Path, obj: str, views: int, res: int, seed: int, **kw) 
     return synthetic_image_set(tmp / "in", obj, views, res, seed, **kw)[1]
 
 
-def _line(name: str, k: int, n: int, e: dict, stats: dict, tail: str) -> str:
-    tries = ", ".join(f"{a['step']} {a['registered']} ({a['seconds']:.0f} s)" for a in stats["attempts"])
+def _timings(tmp: Path) -> dict:
+    """The sfm run's timings.json (no artifact holds timings)."""
+    return json.loads((Path(tmp) / "out" / "timings.json").read_text())
+
+
+def _line(name: str, k: int, n: int, e: dict, stats: dict, tail: str, timings: dict) -> str:
+    tries = ", ".join(f"{a['step']} {a['registered']} ({timings['tries_s'][a['step']]:.0f} s)" for a in stats["attempts"])
     return (f"\n[{name}] registered {k}/{n}, {e['within_5deg']} within 5 deg of GT, median rot "
             f"{e['median_rot_deg']:.3f} deg (max {e['max_rot_deg']:.1f}), tries: {tries}; kept {stats['chosen_try']}, {tail}")
 
@@ -411,7 +416,7 @@ def report(name: str, tmp: Path, gt: dict[str, Camera], params: sfm.Params) -> t
     """Run the stage; print and return (registered, pose summary, camera_set index, wall s)."""
     cams, _, idx, wall = run_stage(tmp, tmp / "in", params)
     e = pose_summary(cams, gt)
-    print(_line(name, len(cams), len(gt), e, idx["stats"], f"wall {wall:.0f} s"))
+    print(_line(name, len(cams), len(gt), e, idx["stats"], f"wall {wall:.0f} s", _timings(tmp)))
     return len(cams), e, idx, wall
 
 
@@ -454,7 +459,7 @@ def test_every_object_at_20_views_over_the_sphere(tmp_path, obj):
 def _stage_in_child(tmp: str, params: sfm.Params, q) -> None:
     t = time.perf_counter()
     cams, _, idx, _ = run_stage(Path(tmp), Path(tmp) / "in", params)
-    q.put((time.perf_counter() - t, [(c.id, c.cam_from_world.tolist()) for c in cams], idx["stats"]))
+    q.put((time.perf_counter() - t, [(c.id, c.cam_from_world.tolist()) for c in cams], idx["stats"], _timings(tmp)))
 
 
 @pytest.mark.slow
@@ -469,12 +474,12 @@ def test_unordered_hundreds_of_views(tmp_path, views):
     q = mp.get_context("spawn").Queue()
     p = mp.get_context("spawn").Process(target=_stage_in_child, args=(str(tmp_path), sfm.Params(num_threads=2), q))
     p.start()
-    wall, cams, stats = q.get()
+    wall, cams, stats, timings = q.get()
     p.join()
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     cams = [Camera(i, 256, 256, gt[i].K, np.array(M)) for i, M in cams]
     e = pose_summary(cams, gt)
     print(_line(f"bust {views} unordered views 256 px", len(cams), views, e, stats,
-                f"matching {stats['options']['matching']}; sfm wall {wall:.0f} s (extract {stats.get('extract_s', 0):.0f} s, "
-                f"match {stats.get('match_s', 0):.0f} s), peak memory {peak_mb:.0f} MB"))
+                f"matching {stats['options']['matching']}; sfm wall {wall:.0f} s (extract {timings.get('extract_s', 0):.0f} s, "
+                f"match {timings.get('match_s', 0):.0f} s), peak memory {peak_mb:.0f} MB", timings))
     assert len(cams) >= 0.98 * views and e["within_5deg"] >= 0.98 * views
