@@ -129,7 +129,9 @@ def test_import_transforms_fox_subset(tmp_path, shared_data):
             np.testing.assert_allclose(b.K, a.K, atol=1e-9)
     v, _, attrs = read_ply(tmp_path / "out/points/points.ply")
     assert idx["stats"]["points_source"] == "triangulated" and len(v) > 100 and attrs["track_length"].min() >= 2
-    assert idx["bounds"]["points_inside_share"] > 0.8
+    # the points hold the room around the fox, so auto bounds take the object the photos frame
+    # (since issue 17; this slow test still asked for the points sphere's > 80 % and failed: 61 %)
+    assert idx["bounds"]["method"] == "object" and 0.5 < idx["bounds"]["points_inside_share"] < 0.9
 
 
 def test_import_dtu_npz_honours_scale_mat(tmp_path, shared_data):
