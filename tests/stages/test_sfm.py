@@ -326,7 +326,7 @@ def test_the_same_bytes_with_any_thread_count_and_after_a_half_done_match(tmp_pa
     matching half done (a kill mid-matching; the resume's RANSAC draws used to continue elsewhere:
     0.85 deg on the soak demo)."""
     from bench.sfm import synthetic_image_set
-    synthetic_image_set(tmp_path / "in", "vase", 16, 192, 0)
+    synthetic_image_set(tmp_path / "in", "vase", 24, 256, 0)  # the soak's scene: the first try registers all
     ref = None
     for k, threads in enumerate((1, 2, 2)):
         run = tmp_path / f"r{k}"
@@ -344,7 +344,7 @@ def test_the_same_bytes_with_any_thread_count_and_after_a_half_done_match(tmp_pa
                 d.delete_matches(a, b); d.delete_inlier_matches(a, b)
             d.close()
         cams, _, _, _ = run_stage(run, tmp_path / "in", sfm.Params(num_threads=threads))
-        assert len(cams) >= 15
+        assert len(cams) >= 23
         got = _digests(run / "out")
         ref = ref or got
         assert got == ref, f"run {k} ({threads} threads{', resumed mid-matching' if k == 2 else ''}) differs"
