@@ -73,6 +73,8 @@ class Params:
     """Fail when fewer than this share of the images register (>= 0.5: also when they split into two comparable models)."""
     bounds_from: Literal["auto", "points", "cameras"] = "auto"
     """Bounding sphere: auto (the points' sphere, or the object the photos frame where the points hold the room), trimmed sparse points, or around the cameras' look-at point."""
+    bounds_frame: Literal["long", "mean"] = "long"
+    """Auto bounds of an object in a room: the sphere the photos frame reaches the image's long-side margin (long) or the mean of the two margins (mean, smaller: it cut the fox's ears and snout)."""
     bounds_margin: float = 1.25
     """Bounding radius multiplier."""
     bounds_percentile: float = 2.0
@@ -166,5 +168,5 @@ def run(ctx: StageContext, params: Params) -> None:
         posed = sfm_poses(images, index, work, opts, params.min_registered_fraction, _intrinsics(cfg), plan, ctx.log)
     out = Outputs(ctx.output("images"), ctx.output("cameras"), ctx.output("points"), ctx.output("figures"))
     write_outputs(images, index, posed, out,
-                  BoundsOptions(params.bounds_from, params.bounds_margin, params.bounds_percentile, user), ctx.log)
+                  BoundsOptions(params.bounds_from, params.bounds_margin, params.bounds_percentile, user, params.bounds_frame), ctx.log)
     ctx.write_timings(posed.timings)

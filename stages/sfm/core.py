@@ -39,6 +39,7 @@ class BoundsOptions:
     margin: float = 1.25
     percentile: float = 2.0
     user: dict | None = None
+    frame: str = "long"
 
 
 @dataclass
@@ -193,7 +194,7 @@ def write_outputs(images: Path, index: ImageSet, posed: Posed, out: Outputs, bou
         e["K"] = c.K.tolist()
     write_json(Path(out.images) / "index.json", img_idx)
     b = compute_bounds(cams, posed.points, posed.track, method=bounds.method, margin=bounds.margin,
-                       percentile=bounds.percentile, user=bounds.user, fixed=posed.fixed_unit)
+                       percentile=bounds.percentile, user=bounds.user, fixed=posed.fixed_unit, frame=bounds.frame)
     log.info("%d cameras (%s); bounding sphere r=%.4g (%s), %.0f%% of sparse points inside", len(cams), posed.source,
              b.radius, b.method, 100 * (b.inside_share if b.inside_share == b.inside_share else 0))
     extra = {"source": posed.source, "unregistered": posed.unregistered, "bounds": b.report(), "stats": posed.stats,

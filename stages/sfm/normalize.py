@@ -13,8 +13,10 @@ distance of the trimmed points from it (or half the median camera distance witho
 surroundings instead (a camera inside it, or a radius over ``HOLDS_ROOM`` x the framed radius: photos
 of a statue in a room, a fox on a shelf), the sphere of the object of interest: centred where the
 view axes converge (``look_at_point``), with the radius that the photos frame there (the median over
-views of the sphere about the centre reaching the mean of the horizontal and vertical image margins), shrunk to ``margin`` x
-the 95th-percentile distance of the sparse points within it where they lie closer.
+views of the sphere about the centre reaching the image's long-side margin, ``frame: long``; or the mean
+of the horizontal and vertical margins, ``frame: mean``, which cut the fox's ears and snout in its portrait
+photos), shrunk to ``margin`` x the 95th-percentile distance of the sparse points within it where they
+lie closer. Whether the points' sphere holds the room is judged with the mean margins either way.
 ``world_from_unit`` maps x_unit -> centre + radius * x_unit (no rotation).
 """
 from __future__ import annotations
@@ -83,10 +85,11 @@ def _share_inside(points: np.ndarray, center: np.ndarray, radius: float) -> floa
 HOLDS_ROOM = 1.5   # a points sphere this many times the framed radius holds the surroundings
 
 
-def framed_radius(cams: Sequence[Camera], center: np.ndarray) -> float:
+def framed_radius(cams: Sequence[Camera], center: np.ndarray, side: str = "mean") -> float:
     """Median over views of the sphere about ``center`` [3] that the photo frames: distance x sin(angle from
-    the centre's ray to the image border, the mean of the horizontal and the vertical margin, so a tall
-    statue in a portrait photo or a fountain in a landscape one is held); 0 where it is behind or outside."""
+    the centre's ray to the image border); 0 where it is behind or outside. ``side``: which margin, the
+    mean of the horizontal and the vertical one (``mean``) or the larger (``long``: the long side's for a
+    centred object, the extent a photographer fills with a tall statue in a portrait photo)."""
     out = []
     for c in cams:
         x = c.cam_from_world[:3, :3] @ center + c.cam_from_world[:3, 3]
@@ -95,7 +98,7 @@ def framed_radius(cams: Sequence[Camera], center: np.ndarray) -> float:
             continue
         u, v = (c.K @ (x / x[2]))[:2]
         mx, my = min(u, c.width - u), min(v, c.height - v)
-        margin_px = 0.5 * (mx + my) if min(mx, my) > 0 else 0.0   # between the short side's and the long side's
+        margin_px = (max(mx, my) if side == "long" else 0.5 * (mx + my)) if min(mx, my) > 0 else 0.0
         if margin_px <= 0:
             out.append(0.0)
             continue
@@ -105,10 +108,12 @@ def framed_radius(cams: Sequence[Camera], center: np.ndarray) -> float:
     return float(np.median(out)) if out else 0.0
 
 
-def _object_of_interest(cams: Sequence[Camera], pts: np.ndarray, margin: float) -> tuple[np.ndarray, float]:
-    """Centre where the view axes converge, radius framed by the photos there (see the module docstring)."""
+def _object_of_interest(cams: Sequence[Camera], pts: np.ndarray, margin: float,
+                        frame: str = "long") -> tuple[np.ndarray, float]:
+    """Centre where the view axes converge, radius framed by the photos there (``framed_radius`` with
+    ``side=frame``; see the module docstring)."""
     c = look_at_point(cams)
-    r = framed_radius(cams, c)
+    r = framed_radius(cams, c, frame)
     if r <= 0:
         r = 0.5 * float(np.median([np.linalg.norm(cam.center - c) for cam in cams]))
     near = pts[np.linalg.norm(pts - c, axis=1) < r] if len(pts) else pts
@@ -119,7 +124,7 @@ def _object_of_interest(cams: Sequence[Camera], pts: np.ndarray, margin: float) 
 
 def compute_bounds(cams: Sequence[Camera], points: np.ndarray | None, track: np.ndarray | None, *,
                    method: str = "auto", margin: float = 1.25, percentile: float = 2.0, min_track: int = 3,
-                   user: dict | None = None, fixed: np.ndarray | None = None) -> Bounds:
+                   user: dict | None = None, fixed: np.ndarray | None = None, frame: str = "long") -> Bounds:
     """Bounds of the scene (see the module docstring). ``user``: scene.yaml ``bounds: {center, radius}``
     (wins); ``fixed``: a similarity from the camera file (cameras.npz scale_mat), used when no user bounds."""
     pts = np.zeros((0, 3)) if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -144,7 +149,7 @@ def compute_bounds(cams: Sequence[Camera], points: np.ndarray | None, track: np.
         if method == "points" or not holds:
             return Bounds(c, r, "points", _share_inside(pts, c, r))
     if method == "auto" and len(cams) >= 2:
-        c, r = _object_of_interest(cams, good, margin)
+        c, r = _object_of_interest(cams, good, margin, frame)
         return Bounds(c, r, "object", _share_inside(pts, c, r))
     c = look_at_point(cams)
     if len(good) >= 20:

@@ -285,6 +285,20 @@ def test_framed_radius_and_outline_of_a_centred_sphere():
     assert sphere_outline(cams[0], cams[0].center, 0.5) is None         # the camera inside the sphere
 
 
+def test_framed_radius_of_portrait_photos_reaches_their_long_side():
+    """Portrait photos (144 x 256) of a centred object: ``long`` frames the sphere that reaches the top and
+    bottom margins (the tall object a photographer fills the frame with), ``mean`` one between that and
+    the side margins' (the fox's ears and snout stuck out of it); square photos give both the same."""
+    from stages.sfm.normalize import framed_radius
+    sq = _orbit(4, dist=3.0)
+    tall = [Camera(c.id, 144, 256, np.array([[c.K[0, 0], 0, 72.0], [0, c.K[1, 1], 128.0], [0, 0, 1]]),
+                   c.cam_from_world) for c in sq]
+    f = tall[0].K[0, 0]
+    assert framed_radius(tall, np.zeros(3), "long") == pytest.approx(3.0 * np.sin(np.arctan2(128.0, f)), rel=1e-6)
+    assert framed_radius(tall, np.zeros(3), "mean") == pytest.approx(3.0 * np.sin(np.arctan2(100.0, f)), rel=1e-6)
+    assert framed_radius(sq, np.zeros(3), "long") == pytest.approx(framed_radius(sq, np.zeros(3), "mean"))
+
+
 def test_auto_bounds_find_the_object_when_the_points_hold_the_room():
     """An object (ball r = 1) on a table in a room (walls at 6): the points' sphere holds the room; auto
     bounds centre on the object where the views converge, with the radius the photos frame."""
