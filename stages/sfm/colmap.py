@@ -99,12 +99,13 @@ def extract(db: Path, image_dir: Path, groups: Sequence[CameraGroup], opts: SfmO
     eo.sift.domain_size_pooling = opts.domain_size_pooling
     eo.sift.estimate_affine_shape = opts.estimate_affine_shape
     eo.num_threads = opts.num_threads
+    readers = [reader_options(g, opts, image_dir) for g in groups]  # (a focal prior reads an image)
     pycolmap.Database.open(db).close()  # import_images wants the tables in place
-    for g in groups:  # image ids in name order first: the extractor's threads would number them as they finish
-        pycolmap.import_images(db, image_dir, pycolmap.CameraMode.SINGLE, list(g.names), reader_options(g, opts, image_dir))
-    for g in groups:
+    for g, ro in zip(groups, readers):  # image ids in name order first: the extractor's threads number them as they finish
+        pycolmap.import_images(db, image_dir, pycolmap.CameraMode.SINGLE, list(g.names), ro)
+    for g, ro in zip(groups, readers):
         pycolmap.extract_features(db, image_dir, image_names=list(g.names), camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader_options(g, opts, image_dir), extraction_options=eo,
+                                  reader_options=ro, extraction_options=eo,
                                   device=pycolmap.Device.auto)
 
 
