@@ -161,6 +161,8 @@ def _database(folder: Path, image_dir: Path, groups: Sequence[CameraGroup], opts
     done = f"match_{opts.matching}_{opts.retrieval_neighbors}_{opts.sequential_overlap}"
     if not colmap.is_done(folder, "match") or (opts.matching != "exhaustive" and not colmap.is_done(folder, done)):
         t = time.perf_counter()
+        if not colmap.is_done(folder, "match"):  # a run killed mid-matching: match every pair again, as a fresh run
+            colmap.clear_matches(db)              # does (pycolmap resuming the pairs left gave other poses)
         colmap.match(db, opts, folder)
         colmap.mark_done(folder, "match")
         colmap.mark_done(folder, done)

@@ -145,6 +145,16 @@ def _matching_options(opts: SfmOptions) -> tuple[pycolmap.FeatureMatchingOptions
     return mo, vo
 
 
+def clear_matches(db: Path) -> None:
+    """Drop every pair's matches and verified geometry from ``db`` (the features stay)."""
+    d = pycolmap.Database.open(db)
+    try:
+        d.clear_matches()
+        d.clear_two_view_geometries()
+    finally:
+        d.close()
+
+
 def match(db: Path, opts: SfmOptions, work: Path | None = None) -> None:
     """Match and verify image pairs into ``db`` (``work``: where retrieval keeps its vocabulary tree)."""
     mo, vo = _matching_options(opts)
