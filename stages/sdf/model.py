@@ -30,12 +30,14 @@ from .wavelet_lookup import PixelWavelet, empty_pixel_lookup
 
 
 def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
-    """[N, 3] -> [N, 3 + 6 freqs]: x, sin(2^k x), cos(2^k x) (NeRF encoding, no pi)."""
-    out = [x]
-    for k in range(freqs):
-        out.append(torch.sin(x * (2.0 ** k)))
-        out.append(torch.cos(x * (2.0 ** k)))
-    return torch.cat(out, -1)
+    """[N, 3] -> [N, 3 + 6 freqs]: x, sin(2^k x), cos(2^k x) (NeRF encoding, no pi), k = 0 .. freqs - 1.
+    One sin and one cos over all frequencies (the same products 2^k x, so the same values as a loop)."""
+    if freqs == 0:
+        return x
+    scale = (2.0 ** torch.arange(freqs, dtype=x.dtype, device=x.device))[:, None]   # [F, 1]
+    xs = x[:, None, :] * scale                                                     # [N, F, 3]
+    sc = torch.stack([torch.sin(xs), torch.cos(xs)], 2)                            # [N, F, 2, 3]
+    return torch.cat([x, sc.reshape(x.shape[0], 6 * freqs)], -1)
 
 
 def softplus100(x: torch.Tensor) -> torch.Tensor:
@@ -107,14 +109,25 @@ class SDFDecoder(nn.Module):
             self.last.bias[0] = 0.0
         self.radius = radius
 
-    def forward(self, x: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
-        """x [N, 3] unit frame; feat [N, feat_in] -> [N, 1 + feature_dim] (column 0 = sdf)."""
+    def hidden_state(self, x: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """x [N, 3] unit frame; feat [N, feat_in] -> the last hidden layer [N, hidden]."""
         h = torch.cat([positional_encoding(x, self.pe_freqs), feat], -1)
         for lin in self.lins:
             h = softplus100(lin(h))
-        out = self.last(h)
+        return h
+
+    def forward(self, x: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """x [N, 3] unit frame; feat [N, feat_in] -> [N, 1 + feature_dim] (column 0 = sdf)."""
+        out = self.last(self.hidden_state(x, feat))
         sphere = torch.linalg.vector_norm(x, dim=-1, keepdim=True) - self.radius
         return torch.cat([out[:, :1] + sphere, out[:, 1:]], -1)
+
+    def sdf(self, x: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """Column 0 of ``forward`` alone -> [N]: only the output layer's sdf row is multiplied (the
+        gradient-free surface searches, the Eikonal points and the warm start need no feature)."""
+        h = self.hidden_state(x, feat)
+        out = F.linear(h, self.last.weight[:1], self.last.bias[:1])[:, 0]
+        return out + (torch.linalg.vector_norm(x, dim=-1) - self.radius)
 
 
 class ColorHead(nn.Module):
@@ -239,7 +252,7 @@ class SDFNetwork(nn.Module):
 
     def sdf_only(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
         """x [N, 3] -> sdf [N] (unit-frame distance)."""
-        return self.sdf_and_feature(fused, x)[:, 0]
+        return self.sdf.sdf(x, self.features(fused, x))
 
     def radiance(self, x: torch.Tensor, d: torch.Tensor, n: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """Colour [N, 3] in (0, 1) at x [N, 3] seen along d [N, 3] with normal n [N, 3] and SDF feature
@@ -327,4 +340,4 @@ class ExportedSDF(nn.Module):
         if self.has_pixel:
             feats.append(self.pixel(x))
         feat = torch.cat(feats, -1) if len(feats) > 0 else x.new_zeros(x.shape[0], 0)
-        return self.decoder(x, feat)[:, 0]
+        return self.decoder.sdf(x, feat)

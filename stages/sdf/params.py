@@ -64,6 +64,8 @@ class Params:
     """k of the k x k patches of the patch loss."""
     patch_rays: int = 1024
     """Foreground rays per step for the patch loss, a batch of their own: their surface points come from gradient-free samples and one Newton step, so each costs one SDF evaluation with gradients."""
+    patch_samples: int = 16
+    """Gradient-free samples per patch ray where its surface point is searched, drawn as the coarse pass draws its own (through the occupied cells). On the demo's fitted field (s 400, 8,192 rays) 16 put 97.1 % of the rays at the crossing that 128 find (98.7 % find one), 32 (n_coarse, the number before) 98.0 %, at twice the cost."""
     # -- representation -----------------------------------------------------------------------------
     plane_res: int = 64
     """Resolution R of the paper's triplane (3 x R x R x C), the level fused with the wavelet planes by the U-Net."""

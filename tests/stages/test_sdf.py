@@ -892,7 +892,7 @@ def test_surface_points_are_the_first_hit_and_carry_the_gradient():
     d = torch.nn.functional.normalize(torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, 0.02], [0.0, 1.0, 0.0]]), dim=-1)
     occ = OccupancyGrid(64)
     occ.refresh(lambda x: net.sdf_only(None, x), band=0.05)
-    t, n, ok = surface_points(net, None, o, d, Params(n_coarse=32), occ, torch.Generator().manual_seed(0))
+    t, n, ok = surface_points(net, None, o, d, Params(), occ, torch.Generator().manual_seed(0))
     assert ok.tolist() == [True, True, False]                     # the third ray misses the ball
     b = (o * d).sum(-1)
     t_true = -b - torch.sqrt(b * b - (o * o).sum(-1) + 0.25)
@@ -901,3 +901,19 @@ def test_surface_points_are_the_first_hit_and_carry_the_gradient():
     assert torch.allclose(n[:2], q / q.norm(dim=-1, keepdim=True), atol=1e-4)
     t[:2].sum().backward()                                         # d t / d b: a larger ball is met earlier
     assert float(net.b.grad) < 0
+
+
+def test_positional_encoding_is_the_nerf_encoding_and_the_sdf_row_is_column_0():
+    from stages.sdf.model import positional_encoding
+    x = torch.randn(500, 3)
+    ref = torch.cat([x] + [f(x * 2.0 ** k) for k in range(6) for f in (torch.sin, torch.cos)], -1)
+    assert torch.equal(positional_encoding(x, 6), ref)                 # x, sin 2^k x, cos 2^k x, k = 0..5
+    assert torch.equal(positional_encoding(x, 0), x)
+    net = SDFNetwork(Params(plane_res=16, fine_levels=(32,), unet_base=4), 0)
+    with torch.no_grad():
+        net.sdf.last.weight.normal_(0.0, 0.1)                          # a field other than the init sphere
+        fused = net.fused_planes()
+        q = torch.rand(500, 3) * 2 - 1
+        full = net.sdf_and_feature(fused, q)
+        assert torch.allclose(net.sdf_only(fused, q), full[:, 0], atol=1e-6)
+        assert torch.allclose(ExportedSDF(net)(q), full[:, 0], atol=1e-6)
