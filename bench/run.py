@@ -172,8 +172,8 @@ def collect(ctx: Ctx, name: str, bench: bool = False) -> dict:
     out["total_stage_s"] = round(sum((v.get("duration_s") or 0) for v in stages.values()), 1)
     sidx = sr.folder.output_dir("sdf", "model") / "index.json"
     if sidx.is_file():
-        si = json.loads(sidx.read_text())
-        thr = si.get("throughput") or {}
+        tpath = sr.folder.stage_dir("sdf") / "timings.json"      # how fast it ran: beside the receipt
+        thr = json.loads(tpath.read_text()) if tpath.is_file() else {}
         out["sdf_samples_per_s"] = thr.get("samples_per_s_fwd_bwd")
         out["sdf_iterations_per_s"] = thr.get("iterations_per_s")
         out["sdf_iterations"] = sr.keys.params("sdf").get("iterations") if sr.available("sdf") else None

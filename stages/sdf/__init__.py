@@ -53,7 +53,8 @@ def run(ctx: StageContext, params: Params) -> None:
     fit_sdf(images=ctx.input("images"), cameras=ctx.input("cameras"), depth=ctx.input("depth"),
             wavelet=ctx.input("wavelet"), masks=ctx.optional_input("masks"), inpainted=ctx.optional_input("inpainted"),
             out_model=ctx.output("model"), out_figures=ctx.output("figures"), params=params,
-            checkpoint_dir=ctx.checkpoint_dir, device=ctx.device, log=ctx.log.info, progress=ctx.progress)
+            checkpoint_dir=ctx.checkpoint_dir, device=ctx.device, log=ctx.log.info, progress=ctx.progress,
+            timings=ctx.write_timings)
 
 
 # -- inputs ---------------------------------------------------------------------------------------
@@ -187,6 +188,7 @@ class FitSetup:
     wavelet_info: dict
     tsdf_info: dict
     summary: str                  # one log line
+    seconds: dict                 # how long the wavelet projection and the TSDF fusion took (timings, no artifact)
 
 
 def prepare_fit(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
@@ -226,16 +228,18 @@ def prepare_fit(images: Path, cameras: Path, depth: Path | None, wavelet: Path |
                f"TSDF {'of ' + str(vol.views) + ' views in ' + format(t_tsdf, '.1f') + ' s' if vol else 'none'}, "
                f"background {bg_note}")
     return FitSetup(p, data, world_from_unit, net, vol, digest,
-                    {"views": len(feats), "selected": selected, "scales": scale_note, "projection_seconds": round(t_proj, 2)},
-                    {"views": vol.views if vol else 0, "seconds": round(t_tsdf, 2),
-                     "observed_share": vol.observed_share if vol else 0.0}, summary)
+                    {"views": len(feats), "selected": selected, "scales": scale_note},
+                    {"views": vol.views if vol else 0, "observed_share": vol.observed_share if vol else 0.0}, summary,
+                    {"projection_s": round(t_proj, 2), "tsdf_s": round(t_tsdf, 2)})
 
 
 def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
             inpainted: Path | None, out_model: Path, out_figures: Path, params: Params,
             checkpoint_dir: Path | None = None, device: str = "cpu", log=print, progress=None,
-            stop_after: int | None = None) -> dict:
-    """Fit the SDF and write the sdf_model + figures artifacts. Returns the sdf_model index."""
+            stop_after: int | None = None, timings=None) -> dict:
+    """Fit the SDF and write the sdf_model + figures artifacts. Returns the sdf_model index; how long it
+    took goes to ``timings`` (a callable taking a dict, e.g. ``StageContext.write_timings``), not into
+    the artifacts, so a rerun that fits the same weights publishes the same bytes."""
     t_all = time.perf_counter()
     s = prepare_fit(images, cameras, depth, wavelet, masks, inpainted, params, log)
     ckpt = Path(checkpoint_dir) / "sdf_train.pt" if checkpoint_dir else None
@@ -243,33 +247,41 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
     st = train(s.net, s.data, s.params, s.vol, ckpt, s.digest, device, log, progress, stop_after)
     s.net.cpu().eval()
     idx = export(s.net, s.data, s.params, st, warm_steps(s.params, s.vol), s.world_from_unit, Path(out_model),
-                 Path(out_figures), s.wavelet_info, s.tsdf_info, device)
-    idx["stage_seconds"] = round(time.perf_counter() - t_all, 1)
+                 Path(out_figures), s.wavelet_info, s.tsdf_info)
     write_json(Path(out_model) / "index.json", idx)
-    log(f"sdf: done {st.step} steps in {st.train_seconds:.0f}s ({idx['throughput']['samples_per_s_fwd_bwd']:.0f} "
+    t = throughput(st, idx["budget"], device)
+    t.update(s.seconds, stage_s=round(time.perf_counter() - t_all, 1))
+    if timings is not None:
+        timings(t)
+    log(f"sdf: done {st.step} steps in {st.train_seconds:.0f}s ({t['samples_per_s_fwd_bwd']:.0f} "
         f"samples/s fwd+bwd), held-out mean PSNR {idx['heldout'].get('mean_psnr')}")
     return idx
 
 
-def throughput(p: Params, st, warm: int, device: str) -> dict:
-    """Samples per second of the rendering steps (forward + backward), from the loss curve's timing."""
-    per_step = p.rays * (p.n_importance + p.n_extra) + p.eik_points
-    render_steps = min(max(st.step - warm, 0), p.iterations)
-    color_steps = max(st.step - warm - p.iterations, 0)
+def budget(p: Params, st, warm: int) -> dict:
+    """What the fit computed: samples per step and steps of each phase."""
+    return {"grad_samples_per_step": p.rays * (p.n_importance + p.n_extra) + p.eik_points,
+            "coarse_samples_per_step": p.rays * p.n_coarse, "patch_search_samples_per_step": p.patch_rays * p.patch_samples,
+            "warm_points_per_step": p.warm_points, "warm_steps": warm,
+            "render_steps": min(max(st.step - warm, 0), p.iterations),
+            "color_steps": max(st.step - warm - p.iterations, 0), "iterations": st.step}
+
+
+def throughput(st, b: dict, device: str) -> dict:
+    """How fast the fit ran (the stage's timings.json): samples per second forward + backward over the
+    warm-start and rendering steps, from the loop's wall clock."""
     fit_seconds = st.train_seconds - st.color_seconds       # the SDF's own steps (warm start + rendering)
-    return {"grad_samples_per_step": per_step, "coarse_samples_per_step": p.rays * p.n_coarse,
-            "warm_points_per_step": p.warm_points, "warm_steps": warm, "render_steps": render_steps,
-            "color_steps": color_steps, "color_seconds": round(st.color_seconds, 2),
-            "train_seconds": round(st.train_seconds, 2), "iterations": st.step,
+    samples = b["grad_samples_per_step"] * b["render_steps"] + b["warm_points_per_step"] * b["warm_steps"]
+    return {"samples_per_s_fwd_bwd": round(samples / max(fit_seconds, 1e-9), 1),
             "iterations_per_s": round(st.step / max(st.train_seconds, 1e-9), 3),
-            "samples_per_s_fwd_bwd": round((per_step * render_steps + p.warm_points * warm) / max(fit_seconds, 1e-9), 1),
-            "train_cpu_seconds": round(st.train_cpu_seconds, 2), "threads": torch.get_num_threads(), "device": device,
+            "train_s": round(st.train_seconds, 2), "color_s": round(st.color_seconds, 2),
+            "train_cpu_s": round(st.train_cpu_seconds, 2), "threads": torch.get_num_threads(), "device": device,
             "note": "wall time of whole steps (sampling, U-Net, render, backward, Adam) on a possibly shared machine; "
-                    "samples/s over the warm-start and rendering steps (the colour refinement's time is color_seconds)"}
+                    "samples/s over the warm-start and rendering steps (the colour refinement's time is color_s)"}
 
 
 def export(net: SDFNetwork, data: RayData, p: Params, st, warm: int, world_from_unit, out_model: Path, out_figures: Path,
-           wavelet_info: dict, tsdf_info: dict, device: str) -> dict:
+           wavelet_info: dict, tsdf_info: dict) -> dict:
     """Write model.pt, the TorchScript SDF, the curve and the figures; return the sdf_model index."""
     from .figures import heldout_figures, loss_figure
     out_model.mkdir(parents=True, exist_ok=True); out_figures.mkdir(parents=True, exist_ok=True)
@@ -288,4 +300,4 @@ def export(net: SDFNetwork, data: RayData, p: Params, st, warm: int, world_from_
             "frame": "unit", "bound_radius": RADIUS,
             "config": {"params": asdict(p), "wavelet": wavelet_info, "tsdf": tsdf_info},
             "world_from_unit": np.asarray(world_from_unit).tolist(), "heldout": heldout,
-            "throughput": throughput(p, st, warm, device), "final": st.curve[-1] if st.curve else {}}
+            "budget": budget(p, st, warm), "final": st.curve[-1] if st.curve else {}}

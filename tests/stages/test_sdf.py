@@ -192,7 +192,21 @@ def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):
     run(ctx, p)
     idx_a = read_index(ctx.output("model"))
     assert idx_a["schema"] == "sdf_model" and idx_a["heldout"]["ids"] == ["v02", "v06"]
-    assert set(idx_a["heldout"]["psnr"]) == {"v02", "v06"} and idx_a["throughput"]["samples_per_s_fwd_bwd"] > 0
+    assert set(idx_a["heldout"]["psnr"]) == {"v02", "v06"} and idx_a["budget"]["render_steps"] == p.iterations
+    timed = json.loads((ctx.stage_dir / "timings.json").read_text())       # how fast: beside, not inside
+    assert timed["samples_per_s_fwd_bwd"] > 0 and timed["stage_s"] > 0 and "tsdf_s" in timed
+
+    def keys(o):
+        return [k for k, v in o.items() for k in [k, *keys(v)]] if isinstance(o, dict) else \
+            [k for v in o for k in keys(v)] if isinstance(o, list) else []
+    clock = [k for k in keys({k: v for k, v in idx_a.items() if k != "config"})    # (config: the params)
+             if (k in timed and k != "note") or k.endswith("seconds")]
+    assert not clock, clock
+    from runner.files import folder_digest                # so a refit publishes the same bytes, and what
+    ctx2 = StageContext.for_test(tmp_path / "a2", inputs={**ins, "inpainted": None}, outputs=["model", "figures"])
+    run(ctx2, p)                                          # reads it (the mesh) stays cached
+    for out in ("model", "figures"):
+        assert folder_digest(ctx.output(out))[0] == folder_digest(ctx2.output(out))[0], out
     assert (ctx.output("model") / "sdf.pt").exists()
     from data_schemas.payload import check_artifact
     check_artifact(ctx.output("model"), "sdf_model", "sdf.model")

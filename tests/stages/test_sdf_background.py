@@ -130,7 +130,7 @@ def test_fit_with_the_background_nerf_runs_and_scores_the_whole_image(tmp_path):
     assert idx["config"]["params"]["background"] == "nerf" and idx["heldout"]["region"] == "image"
     sd = torch.load(tmp_path / "m" / "model.pt", weights_only=False)["state_dict"]
     assert any(k.startswith("background.") for k in sd)
-    assert idx["throughput"]["color_steps"] == 4 and bool(sd["appearance_on"]) and "appearance.planes" in sd
+    assert idx["budget"]["color_steps"] == 4 and bool(sd["appearance_on"]) and "appearance.planes" in sd
 
 
 def _backdrop_masks(sc: dict) -> None:

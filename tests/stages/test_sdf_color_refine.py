@@ -91,7 +91,7 @@ def test_resume_inside_the_refinement_matches_uninterrupted(tmp_path):
     args = dict(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"],
                 masks=sc["masks"], inpainted=None, params=p, log=lambda s: None)
     idx = fit_sdf(out_model=tmp_path / "a", out_figures=tmp_path / "af", **args)
-    assert idx["throughput"]["color_steps"] == 6 and idx["throughput"]["render_steps"] == p.iterations
+    assert idx["budget"]["color_steps"] == 6 and idx["budget"]["render_steps"] == p.iterations
     ck = tmp_path / "ck"; ck.mkdir()
     fit_sdf(out_model=tmp_path / "b1", out_figures=tmp_path / "b1f", checkpoint_dir=ck, stop_after=22, **args)
     assert torch.load(ck / "sdf_train.pt", weights_only=False)["step"] == 20   # a checkpoint inside the refinement
