@@ -2,9 +2,10 @@
 
 Cell layout everywhere (``grid_sample`` with ``align_corners=False`` and border padding): plane k of
 resolution R covers [-1, 1]^2 of its two axes (xy, xz, yz; the first named axis is the width), cell
-i spans [-1 + 2i/R, -1 + 2(i+1)/R] and its value sits at the cell centre. ``sample_planes`` is the
-one lookup (training, export, gradient-free passes); ``grid_sample``'s kernels, double backward
-included, measured 1.6-2x faster here than the same bilinear rule written as gathers.
+i spans [-1 + 2i/R, -1 + 2(i+1)/R] and its value sits at the cell centre. ``plane_parts`` (and
+``sample_planes``, its parts concatenated) is the one lookup (training, export, gradient-free passes);
+``grid_sample``'s kernels, double backward included, measured 1.6-2x faster here than the same
+bilinear rule written as gathers.
 """
 from __future__ import annotations
 
@@ -21,11 +22,18 @@ def plane_coords(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([x[:, [0, 1]], x[:, [0, 2]], x[:, [1, 2]]], 0)          # the PLANE_AXES order
 
 
-def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Bilinear lookups. planes [3, C, R, R]; x [N, 3] unit frame in [-1, 1] -> [N, 3C] (xy, xz, yz)."""
+def plane_parts(planes: torch.Tensor, x: torch.Tensor) -> list[torch.Tensor]:
+    """Bilinear lookups. planes [3, C, R, R]; x [N, 3] unit frame in [-1, 1] -> [N, C] per plane (xy, xz,
+    yz), strided views of grid_sample's [3, C, 1, N] output: ``torch.cat`` with the other parts reads
+    them once (a reshape first would copy them twice)."""
     f = F.grid_sample(planes, plane_coords(x)[:, None], mode="bilinear", padding_mode="border",
                       align_corners=False)                                   # [3, C, 1, N]
-    return f[:, :, 0].permute(2, 0, 1).reshape(x.shape[0], planes.shape[0] * planes.shape[1])
+    return [f[k, :, 0].t() for k in range(planes.shape[0])]
+
+
+def sample_planes(planes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookups. planes [3, C, R, R]; x [N, 3] unit frame in [-1, 1] -> [N, 3C] (xy, xz, yz)."""
+    return torch.cat(plane_parts(planes, x), -1)
 
 
 def standardise_channels(x: torch.Tensor, keep: torch.Tensor, zero_outside: bool = True) -> torch.Tensor:
@@ -96,16 +104,20 @@ class FineLevels(nn.Module):
     def out_dim(self) -> int:
         return (1 if self.product else 3) * self.channels * len(self.levels)
 
-    def forward(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
-        """x [N, 3] -> [N, L 3 C] (level-major, then plane), or [N, L C] with ``product`` (K-Planes'
-        Hadamard product of the three planes, minus 1 so an untrained level reads ~0); weights [L]."""
+    def parts(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """x [N, 3] -> per level [N, C] for each of xy, xz, yz, or one [N, C] with ``product`` (K-Planes' Hadamard
+        product of the three planes, minus 1 so an untrained level reads ~0); weights [L]."""
         out = []
         for i, pl in enumerate(self.planes):
-            f = sample_planes(pl, x)
+            f = plane_parts(pl, x)
             if self.product:
-                f3 = f.view(x.shape[0], 3, self.channels)
-                f = f3[:, 0] * f3[:, 1] * f3[:, 2] - 1.0
-            out.append(f if weights is None else f * weights[i].to(f.dtype))
+                f = [f[0] * f[1] * f[2] - 1.0]
+            out += f if weights is None else [g * weights[i].to(g.dtype) for g in f]
+        return out
+
+    def forward(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+        """x [N, 3] -> [N, L 3 C] (level-major, then plane), or [N, L C] with ``product``: ``parts`` concatenated."""
+        out = self.parts(x, weights)
         return torch.cat(out, -1) if out else x.new_zeros(x.shape[0], 0)
 
     def level_planes(self) -> list[torch.Tensor]:
