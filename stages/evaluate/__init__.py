@@ -72,7 +72,8 @@ class Params:
 
 def run(ctx: StageContext, params: Params) -> None:
     optional = {n: ctx.optional_input(n) for n in ("mesh", "cameras", "depth", "sdf", "masks")}
-    evaluate(ctx.input("gt"), ctx.output("metrics"), ctx.output("figures"), params=params, log=ctx.log, **optional)
+    evaluate(ctx.input("gt"), ctx.output("metrics"), ctx.output("figures"), params=params, log=ctx.log,
+             timings=ctx.write_timings, **optional)
 
 
 @dataclass(frozen=True)
@@ -185,10 +186,12 @@ def _geometry(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundT
 
 def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Params(), log=None,
              mesh: Path | None = None, cameras: Path | None = None, depth: Path | None = None,
-             sdf: Path | None = None, masks: Path | None = None) -> dict:
-    """Compute and write metrics.json (+ figures); returns the metrics dict."""
+             sdf: Path | None = None, masks: Path | None = None, timings=None) -> dict:
+    """Compute and write metrics.json (+ figures); returns the metrics dict. How long the parts took goes
+    to ``timings`` (a callable taking a dict, e.g. ``StageContext.write_timings``), not into metrics.json,
+    so an evaluation of the same inputs publishes the same bytes."""
     t_start = time.monotonic()
-    timings: dict[str, float] = {}
+    seconds: dict[str, float] = {}
     truth = read_ground_truth(gt)
     m: dict[str, Any] = {"schema": "metrics", "has_gt": truth.mesh is not None, **{k: None for k in GEOMETRY_KEYS},
                          "tau_rel": params.tau_rel, "radius": truth.radius, "pose": None, "depth": None, "crop": None,
@@ -200,7 +203,7 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
     if mode != "none":
         t0 = time.monotonic()
         gt_from_rec, inliers = camera_alignment(pairs)
-        timings["align_cameras_s"] = time.monotonic() - t0
+        seconds["align_cameras_s"] = time.monotonic() - t0
         m["alignment"] = {"mode": mode, "camera_inliers": int(inliers.sum()), "cameras_matched": len(pairs)}
     if pairs:
         m["pose"] = pose_errors(pairs, gt_from_rec, truth.radius)
@@ -210,10 +213,10 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
         if mode == "cameras+icp":
             t0 = time.monotonic()
             gt_from_rec, m["alignment"]["icp"] = _refine_by_icp(params, rec, truth, gt_from_rec)
-            timings["icp_s"] = time.monotonic() - t0
+            seconds["icp_s"] = time.monotonic() - t0
         t0 = time.monotonic()
         geo, arrays = _geometry(params, rec, truth, masks, est_cams, gt_from_rec)
-        timings["geometry_s"] = time.monotonic() - t0
+        seconds["geometry_s"] = time.monotonic() - t0
         m.update(geo)
         if (raised := geo["sampling"]["spacing_raised"]) is not None:
             m["notes"].append(f"sampling spacing raised from {raised['from']:.4g} to {raised['to']:.4g} "
@@ -228,8 +231,6 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
         m["depth"] = depth_metrics(ds, truth.index, to_gt, params.depth_conf_min)
     if sdf is not None and (held := FileIndex.read(sdf, "sdf_model", "weights").fields.get("heldout")):
         m["heldout"], m["psnr"] = held, held.get("mean_psnr")
-    timings["total_s"] = time.monotonic() - t_start
-    m["timings"] = timings
     m = _finite(m)
     Path(metrics_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(metrics_dir) / "metrics.json", m)
@@ -240,6 +241,8 @@ def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Pa
     write_figures(figures_dir, arrays, m, up, truth.center)
     if log:
         log.info("metrics: %s", {k: m[k] for k in GEOMETRY_KEYS})
+    if timings is not None:
+        timings({k: round(v, 3) for k, v in {**seconds, "total_s": time.monotonic() - t_start}.items()})
     return m
 
 

@@ -222,6 +222,13 @@ def test_stage_on_posed_scene_aligns_and_scores_perfectly(tmp_path):
     figs = json.loads((tmp_path / "out/figures/index.json").read_text())["figures"]
     assert {g["file"] for g in figs} >= {"distance_hist.png", "error_points.png", "pose_errors.png"}
     assert all((tmp_path / "out/figures" / g["file"]).stat().st_size > 1000 for g in figs)
+    took = json.loads((tmp_path / "out/timings.json").read_text())        # how long: beside, not inside
+    assert {"icp_s", "geometry_s", "total_s"} <= set(took) and "timings" not in m
+    from runner.files import folder_digest                 # the same inputs: the same bytes (the report stays cached)
+    ctx2 = StageContext.for_test(tmp_path / "again", inputs=inputs, outputs=["metrics", "figures"])
+    run(ctx2, Params(spacing_rel=0.02, icp_points=3000))
+    for out in ("metrics", "figures"):
+        assert folder_digest(ctx.output(out))[0] == folder_digest(ctx2.output(out))[0], out
 
 
 def test_depth_block_measures_prior_noise(tmp_path):
