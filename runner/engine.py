@@ -217,7 +217,9 @@ class Executor:
     def _spawn(self, job_path: Path) -> tuple[int, float]:
         """(exit code, peak memory MB) of ``python -m runner.execute JOB``."""
         code_root, repo = str(Path(__file__).resolve().parents[1]), str(self.sr.repo)
-        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ,   # spinning OpenMP threads stall when cores are shared
+        env = {"OMP_WAIT_POLICY": "PASSIVE",                 # spinning OpenMP threads stall when cores are shared
+               "PYTHONHASHSEED": "0",                        # set and dict-of-set orders the same in every run (a
+               **os.environ,                                 # TorchScript archive lists a module's constants so)
                "PYTHONPATH": os.pathsep.join(filter(None, [code_root, repo, os.environ.get("PYTHONPATH")]))}
         proc = subprocess.Popen([sys.executable, "-m", "runner.execute", str(job_path)], cwd=repo,
                                 env=env, preexec_fn=_die_with_parent)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from tests.runner.fake_repo import make_repo, run_all, scene_run
 
 
@@ -49,6 +51,25 @@ def test_timings_lie_beside_the_receipt_and_leave_the_digests_alone(tmp_path):
     assert states == {"a": "ran", "b": "cached", "c": "cached"}
     t1 = json.loads((tmp_path / "runs/s1/a/timings.json").read_text())["finished_at_s"]
     assert t1 > t0 and not list((tmp_path / "runs/s1/a/out").glob("timings.json"))
+
+
+def test_a_stage_iterating_a_set_publishes_the_same_bytes_on_a_rerun(tmp_path):
+    """String hashing is salted per process unless PYTHONHASHSEED is set: a stage that writes a set in its
+    iteration order (as torch.jit.save writes a module's constants) would publish other bytes on every
+    rerun, and rerun everything downstream. The runner starts stages with a fixed seed."""
+    import os
+    if "PYTHONHASHSEED" in os.environ:
+        pytest.skip("PYTHONHASHSEED is set in this environment: the stages inherit it")
+    repo = make_repo(tmp_path)
+    src = (repo / "fake/a.py").read_text().replace(
+        '"files": ["x.txt"]}', '"files": ["x.txt"], "order": list({f"name{i}" for i in range(32)})}')
+    (repo / "fake/a.py").write_text(src)
+    run_all(tmp_path)
+    d0 = json.loads((tmp_path / "runs/s1/a/_stage.json").read_text())["outputs"]["out"]["digest"]
+    for _ in range(2):
+        states, _ = run_all(tmp_path, force=["a"])
+        assert states == {"a": "ran", "b": "cached", "c": "cached"}
+        assert json.loads((tmp_path / "runs/s1/a/_stage.json").read_text())["outputs"]["out"]["digest"] == d0
 
 
 def test_code_change_reruns_that_stage(tmp_path):
