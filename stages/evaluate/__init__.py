@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 
@@ -186,7 +186,8 @@ def _geometry(params: Params, rec: tuple[np.ndarray, np.ndarray], truth: GroundT
 
 def evaluate(gt: Path, metrics_dir: Path, figures_dir: Path, params: Params = Params(), log=None,
              mesh: Path | None = None, cameras: Path | None = None, depth: Path | None = None,
-             sdf: Path | None = None, masks: Path | None = None, timings=None) -> dict:
+             sdf: Path | None = None, masks: Path | None = None,
+             timings: Callable[[dict], None] | None = None) -> dict:
     """Compute and write metrics.json (+ figures); returns the metrics dict. How long the parts took goes
     to ``timings`` (a callable taking a dict, e.g. ``StageContext.write_timings``), not into metrics.json,
     so an evaluation of the same inputs publishes the same bytes."""

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, replace
+from typing import Callable
 from pathlib import Path
 
 import numpy as np
@@ -236,7 +237,7 @@ def prepare_fit(images: Path, cameras: Path, depth: Path | None, wavelet: Path |
 def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | None, masks: Path | None,
             inpainted: Path | None, out_model: Path, out_figures: Path, params: Params,
             checkpoint_dir: Path | None = None, device: str = "cpu", log=print, progress=None,
-            stop_after: int | None = None, timings=None) -> dict:
+            stop_after: int | None = None, timings: Callable[[dict], None] | None = None) -> dict:
     """Fit the SDF and write the sdf_model + figures artifacts. Returns the sdf_model index; how long it
     took goes to ``timings`` (a callable taking a dict, e.g. ``StageContext.write_timings``), not into
     the artifacts, so a rerun that fits the same weights publishes the same bytes."""
