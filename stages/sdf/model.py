@@ -242,7 +242,9 @@ class SDFNetwork(nn.Module):
         return fz
 
     def feature_parts(self, fused: torch.Tensor | None, x: torch.Tensor) -> list[torch.Tensor]:
-        """x [N, 3] -> the parts of ``features``, in its order (the decoder concatenates them once)."""
+        """x [N, 3] -> the decoder's feature parts [N, *], in order: the fused triplane's three planes (C + Cw
+        each), each fine level's (C_fine each, or one product), the fine splat (3 (Cw + 1)), the pixel lookup
+        (Cw + 1); the decoder concatenates them once with the encoding."""
         parts = []
         if fused is not None:
             parts += plane_parts(fused, x)
@@ -253,11 +255,6 @@ class SDFNetwork(nn.Module):
         if self.pixel.out_dim > 0:
             parts.append(self.pixel(x))
         return parts
-
-    def features(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
-        """x [N, 3] -> [N, 3 (C + Cw) + 3 C_fine L (+ 3 (Cw + 1) fine splat) (+ Cw + 1 pixel lookup)]."""
-        parts = self.feature_parts(fused, x)
-        return torch.cat(parts, -1) if parts else x.new_zeros(x.shape[0], 0)
 
     def sdf_and_feature(self, fused: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
         """x [N, 3] unit frame -> [N, 1 + feature_dim]."""

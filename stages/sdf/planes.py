@@ -115,11 +115,6 @@ class FineLevels(nn.Module):
             out += f if weights is None else [g * weights[i].to(g.dtype) for g in f]
         return out
 
-    def forward(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
-        """x [N, 3] -> [N, L 3 C] (level-major, then plane), or [N, L C] with ``product``: ``parts`` concatenated."""
-        out = self.parts(x, weights)
-        return torch.cat(out, -1) if out else x.new_zeros(x.shape[0], 0)
-
     def level_planes(self) -> list[torch.Tensor]:
         """The levels as detached [3, C, R, R] tensors (for the export)."""
         return [pl.detach() for pl in self.planes]

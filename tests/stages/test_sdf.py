@@ -590,11 +590,11 @@ def test_fine_levels_read_each_level_like_grid_sample():
             pl.normal_()
     x = torch.rand(200, 3) * 2.2 - 1.1
     w = torch.tensor([1.0, 0.5, 0.25])
-    got = fl(x, w).reshape(200, 3, 3, 3)                                   # [N, L, plane, C]
+    got = torch.cat(fl.parts(x, w), -1).reshape(200, 3, 3, 3)              # [N, L, plane, C]
     for i, pl in enumerate(fl.level_planes()):
         want = sample_planes(pl, x).reshape(200, 3, 3) * w[i]
         assert torch.allclose(got[:, i], want, atol=1e-5), i
-    assert fl(torch.zeros(0, 3), w).shape == (0, 27)             # an empty batch (no_eikonal's warm step)
+    assert torch.cat(fl.parts(torch.zeros(0, 3), w), -1).shape == (0, 27)   # an empty batch (no_eikonal's warm step)
 
 
 def test_export_equals_network_with_fine_levels(tmp_path):

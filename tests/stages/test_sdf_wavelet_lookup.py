@@ -104,7 +104,8 @@ def test_variants_start_as_the_sphere_and_export_the_same_field(tmp_path, kw):
     x = torch.rand(300, 3) * 1.2 - 0.6
     with torch.no_grad():
         f, f0 = net.sdf_only(net.fused_planes(), x), base.sdf_only(base.fused_planes(), x)
-    extra = net.features(net.fused_planes(), x).shape[1] - base.features(base.fused_planes(), x).shape[1]
+    width = lambda m: sum(g.shape[1] for g in m.feature_parts(m.fused_planes(), x))
+    extra = width(net) - width(base)
     assert extra == {"pixel": 5, "splat+pixel": 12 + 5}.get(kw.get("wavelet_lookup"), 12 + 3 * 5)   # 3 x Cw on the triplane
     assert torch.allclose(f, f0, atol=2e-3)                                   # same init: the new weights start 0
     with torch.no_grad():
