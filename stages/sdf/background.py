@@ -6,6 +6,12 @@ street. ``BackgroundNeRF`` is a small NeRF over the inverted-sphere coordinates 
 4-D box, so a fixed number of samples, evenly spaced in 1 / |x|, covers it. Along each ray the SDF's
 colour is composited in front of the background's: C = C_sdf + (1 - opacity_sdf) C_bg, with C_bg the
 NeRF's own alpha composite, closed by the learned constant colour where its transmittance is left.
+
+With ``plane_res`` the trunk also reads, in the colour refinement, a triplane over the contracted
+coordinates (mip-NeRF 360's contraction, halved: |x| = 1 lands at radius 0.5, infinity at 1), as
+K-Planes and TensoRF model an unbounded scene: a 6-frequency encoding blurs a wallpaper or a brick
+wall, which 512^2 planes hold at about a texel per two pixels of a 512 px photo for the part of the
+room just behind the sphere.
 """
 from __future__ import annotations
 
@@ -15,11 +21,20 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .planes import sample_planes
+
 
 def inverted_sphere(x: torch.Tensor) -> torch.Tensor:
     """x [N, 3] (|x| >= 1, unit frame) -> [N, 4]: (x / |x|, 1 / |x|); points inside are clamped to |x| = 1."""
     r = x.norm(dim=-1, keepdim=True).clamp_min(1.0)
     return torch.cat([x / r, 1.0 / r], -1)
+
+
+def contract(x: torch.Tensor) -> torch.Tensor:
+    """x [N, 3] (unit frame) -> [N, 3] in the unit ball: (1 - 1 / (2 |x|)) x / |x| for |x| >= 1 (the
+    sphere at radius 0.5, infinity at 1); points inside (never sampled) map to x / 2."""
+    r = x.norm(dim=-1, keepdim=True).clamp_min(1.0)
+    return x / r * (1.0 - 0.5 / r)
 
 
 def _encode(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -31,9 +46,15 @@ def _encode(x: torch.Tensor, freqs: int) -> torch.Tensor:
 
 
 class BackgroundNeRF(nn.Module):
-    """density + colour over inverted-sphere coordinates: sigma(PE(x', 1/r)), rgb(feature, PE(dir))."""
+    """density + colour over inverted-sphere coordinates: sigma(PE(x', 1/r)), rgb(feature, PE(dir)).
 
-    def __init__(self, hidden: int, layers: int, pos_freqs: int = 6, dir_freqs: int = 4):
+    With ``plane_res`` > 0, texture planes over the contracted coordinates add to the trunk's first
+    pre-activation through a layer that starts at 0. They are read only once ``planes_on`` is set (the
+    colour refinement switches them on with the object's appearance planes), so the fit's geometry
+    phases are the same computation with or without them, and switching them on changes no render."""
+
+    def __init__(self, hidden: int, layers: int, pos_freqs: int = 6, dir_freqs: int = 4, plane_res: int = 0,
+                 plane_channels: int = 8):
         super().__init__()
         self.pos_freqs, self.dir_freqs = pos_freqs, dir_freqs
         dims = [4 * (1 + 2 * pos_freqs)] + [hidden] * layers
@@ -41,12 +62,23 @@ class BackgroundNeRF(nn.Module):
         self.sigma = nn.Linear(hidden, 1)
         self.rgb = nn.Sequential(nn.Linear(hidden + 3 * (1 + 2 * dir_freqs), hidden // 2), nn.ReLU(),
                                  nn.Linear(hidden // 2, 3))
+        # built last, so the MLP draws the same init with or without them
+        self.planes = self.plane_in = None
+        if plane_res:
+            self.planes = nn.Parameter(torch.randn(3, plane_channels, plane_res, plane_res) * 0.1)
+            self.plane_in = nn.Linear(3 * plane_channels, hidden)
+            nn.init.zeros_(self.plane_in.weight)
+            nn.init.zeros_(self.plane_in.bias)
+            self.register_buffer("planes_on", torch.zeros((), dtype=torch.bool))
 
     def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x [N, 3] unit frame (outside the sphere), d [N, 3] unit -> sigma [N] (>= 0), rgb [N, 3] in (0, 1)."""
         h = _encode(inverted_sphere(x), self.pos_freqs)
-        for lin in self.trunk:
-            h = F.relu(lin(h))
+        for i, lin in enumerate(self.trunk):
+            h = lin(h)
+            if i == 0 and self.planes is not None and bool(self.planes_on):
+                h = h + self.plane_in(sample_planes(self.planes, contract(x)))
+            h = F.relu(h)
         sigma = F.softplus(self.sigma(h)[:, 0] - 1.0)
         rgb = torch.sigmoid(self.rgb(torch.cat([h, _encode(d, self.dir_freqs)], -1)))
         return sigma, rgb

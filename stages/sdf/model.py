@@ -225,7 +225,8 @@ class SDFNetwork(nn.Module):
         self.variance = nn.Parameter(torch.tensor(0.3))
         self.bg_color = nn.Parameter(torch.zeros(3))
         # beyond the sphere: a NeRF on the inverted sphere ("nerf"), else the constant colour alone
-        self.background = BackgroundNeRF(p.bg_hidden, p.bg_layers, p.bg_freqs) if p.background == "nerf" else None
+        self.background = BackgroundNeRF(p.bg_hidden, p.bg_layers, p.bg_freqs, plane_res=p.bg_plane_res,
+                                         plane_channels=p.bg_plane_channels) if p.background == "nerf" else None
         # built last, so a fit without it draws the same init as before; switched on by the colour refinement
         self.appearance = AppearancePlanes(p.appearance_res, p.appearance_channels, p.dir_freqs, p.color_hidden) \
             if (p.refine_steps and p.appearance_res) else None
@@ -272,6 +273,13 @@ class SDFNetwork(nn.Module):
             h = h + self.appearance(x, d, n)
         return torch.sigmoid(h)
 
+    def texture_on(self) -> None:
+        """Switch on what only the colour refinement trains: the appearance planes and the background's
+        texture planes (both start silent, so no render changes at the switch)."""
+        self.appearance_on.fill_(True)
+        if self.background is not None and self.background.planes is not None:
+            self.background.planes_on.fill_(True)
+
     def inv_s(self) -> torch.Tensor:
         """NeuS sharpness s = exp(10 * variance), clamped to [1, 1e4]."""
         return torch.exp(self.variance * 10.0).clamp(1.0, 1e4)
@@ -290,6 +298,8 @@ class SDFNetwork(nn.Module):
         ids = {id(t) for t in coarse + fine}
         other = [t for t in self.parameters() if id(t) not in ids and id(t) in geo]
         app = [self.appearance.planes] if self.appearance is not None else []
+        if self.background is not None and self.background.planes is not None:
+            app.append(self.background.planes)         # the background's texture planes: the appearance planes' lr
         colour = [t for t in self.parameters() if id(t) not in geo and not any(t is a for a in app)]
         groups = [{"params": other, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "mlp", "geometry": True},
                   {"params": colour, "lr": p.lr_mlp, "base_lr": p.lr_mlp, "name": "color", "geometry": False}]

@@ -114,6 +114,10 @@ class Params:
     """Hidden layers of the background NeRF's trunk."""
     bg_freqs: int = 6
     """Positional-encoding frequencies of the background's inverted-sphere coordinates (NeRF++ uses 10)."""
+    bg_plane_res: int = 512
+    """Resolution of texture planes over the background's contracted coordinates, read by its trunk in the colour refinement (0 = the MLP alone): they hold a room's texture, which the encoding blurs; the fit's geometry phases never read them."""
+    bg_plane_channels: int = 8
+    """Channels per background plane."""
     # -- colour refinement on the fitted surface -----------------------------------------------------
     color_refine: Literal["auto", "on", "off"] = "auto"
     """Colour steps after the fit, on the frozen surface (only the colour head, the appearance planes and the background learn): on, off, or auto: on with the background model (photos without masks, where the whole image is the target), off for masked objects (their product is the mesh)."""

@@ -320,7 +320,7 @@ def train(net: SDFNetwork, data: RayData, p: Params, vol: TSDFVolume | None, ckp
             refresh_occupancy(net, occ, dev, gen)
         t_step = time.perf_counter()
         if step >= refine_from:
-            net.appearance_on.fill_(True)
+            net.texture_on()
             (terms, psnr), s = color_step(net, data, p, gen, dev, occ, bf16), net.inv_s().detach()
         elif step < warm:
             terms, psnr, s = warm_step(net, vol, data, p, gen, dev, bf16), float("nan"), net.inv_s().detach()

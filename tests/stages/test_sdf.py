@@ -180,7 +180,7 @@ def test_homography_maps_plane_point_between_cameras():
 # -- end to end ---------------------------------------------------------------------------------------
 QUICK = dict(iterations=12, rays=64, n_coarse=16, n_importance=8, n_extra=4, eik_points=32, plane_res=16,
              unet_base=8, hidden=32, color_hidden=32, feature_dim=8, holdout_every=4, heldout_scale=0.5,
-             checkpoint_every=4, threads=1, fine_levels=(32,), warm_steps=6, warm_points=512, tsdf_voxels=32)
+             checkpoint_every=4, threads=1, fine_levels=(32,), warm_steps=6, warm_points=512, tsdf_voxels=32, bg_plane_res=32)
 
 
 def test_sdf_stage_runs_and_resume_matches_uninterrupted(tmp_path):

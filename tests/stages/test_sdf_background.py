@@ -8,7 +8,7 @@ import torch
 
 from stages.common.io import read_index, write_json
 from stages.sdf import Params, choose_background, fit_sdf
-from stages.sdf.background import (BackgroundNeRF, inverted_sphere, render_background, sample_inverse,
+from stages.sdf.background import (BackgroundNeRF, contract, inverted_sphere, render_background, sample_inverse,
                                    start_distance)
 from stages.sdf.model import SDFNetwork
 from stages.sdf.rays import build_pools, load_inputs, near_far_sphere
@@ -29,6 +29,79 @@ def test_inverted_sphere_maps_the_outside_into_the_unit_ball():
     assert torch.allclose(y[0], torch.tensor([1.0, 0, 0, 0.5]))
     assert torch.allclose(y[1], torch.tensor([0, -1.0, 0, 0.1]))
     assert torch.allclose(y[2], torch.tensor([0.3, 0.4, 0.0, 1.0]))    # inside: clamped to |x| = 1
+
+
+def test_contraction_keeps_the_direction_and_maps_the_outside_into_the_shell_half_to_one():
+    x = torch.tensor([[1.0, 0, 0], [0, -2.0, 0], [0, 0, 1e6], [0.3, 0.4, 0.0]])
+    y = contract(x)
+    assert torch.allclose(y[0], torch.tensor([0.5, 0, 0]))              # the sphere: radius 0.5
+    assert torch.allclose(y[1], torch.tensor([0, -0.75, 0]))            # 1 - 1 / (2 * 2)
+    assert torch.allclose(y[2], torch.tensor([0, 0, 1.0]), atol=1e-6)   # infinity: radius 1
+    assert torch.allclose(y[3], torch.tensor([0.15, 0.2, 0.0]))       # inside (never sampled): x / 2
+
+
+def test_background_planes_hold_a_fine_texture_the_encoding_blurs():
+    """A wall of fine stripes 2 units away: the MLP with planes over the contracted coordinates fits it
+    to well under half the MLP alone's error in the same steps."""
+    losses = {}
+    for res in (0, 128):
+        gen = torch.Generator().manual_seed(3)
+        torch.manual_seed(0)
+        bg = BackgroundNeRF(32, 2, plane_res=res, plane_channels=4)
+        planes = [bg.planes] if bg.planes is not None else []
+        if planes:
+            bg.planes_on.fill_(True)
+        opt = torch.optim.Adam([{"params": [t for t in bg.parameters() if not any(t is q for q in planes)], "lr": 5e-3},
+                                {"params": planes, "lr": 1e-2}])
+        for _ in range(200):
+            o = torch.zeros(512, 3)
+            o[:, 2] = -2.5
+            u = torch.rand(512, 2, generator=gen) * 2 - 1                  # a wall at z = 2 seen from z = -2.5
+            d = torch.nn.functional.normalize(torch.cat([u * 2.25, torch.full((512, 1), 4.5)], -1), dim=-1)
+            _, far, hit = near_far_sphere(o, d, 1.0)
+            x = o + d * (4.5 / d[:, 2:3])
+            target = (0.5 + 0.4 * torch.sign(torch.sin(12.0 * x[:, :1]))).expand(512, 3)
+            col = render_background(bg, o, d, start_distance(o, d, far, hit), 8, torch.full((3,), 0.5), gen, False)
+            loss = ((col - target) ** 2).mean()
+            opt.zero_grad(); loss.backward(); opt.step()
+        losses[res] = float(loss.detach())
+    assert losses[128] < 0.5 * losses[0], losses
+
+
+def test_the_network_builds_the_background_planes_the_params_ask_for():
+    net = SDFNetwork(Params(**{**QUICK, "background": "nerf", "bg_plane_res": 24, "bg_plane_channels": 3}), 4)
+    bg = net.background
+    assert bg.planes.shape == (3, 3, 24, 24) and bg.dir_freqs == 4 and bg.pos_freqs == Params().bg_freqs
+    groups = {g["name"]: g for g in net.param_groups(net.params)}
+    assert any(t is bg.planes for t in groups["appearance"]["params"])
+    assert not any(t is bg.planes for t in net.geometry_parameters())
+    assert SDFNetwork(Params(**{**QUICK, "background": "nerf", "bg_plane_res": 0}), 4).background.planes is None
+    # silent until the refinement switches them on, and the switch changes nothing at first
+    gen = torch.Generator().manual_seed(0)
+    o, d = _rays(64, gen)
+    _, far, hit = near_far_sphere(o, d, 1.0)
+    t0 = start_distance(o, d, far, hit)
+    off = render_background(bg, o, d, t0, 6, torch.zeros(3), None, True)
+    net.texture_on()
+    assert bool(bg.planes_on) and bool(net.appearance_on)
+    assert torch.equal(render_background(bg, o, d, t0, 6, torch.zeros(3), None, True), off)
+
+
+def test_background_planes_leave_the_geometry_of_the_fit_as_it_was(tmp_path):
+    """They act in the colour refinement only: the SDF's weights after a fit with them are those without."""
+    sc = make_sphere_scene(tmp_path / "scene", views=8, res=24)
+    sds = {}
+    for res in (0, 16):
+        p = Params(**{**QUICK, "background": "nerf", "bg_hidden": 16, "bg_layers": 1, "bg_samples": 4,
+                      "color_steps": 3, "color_rays": 64, "appearance_res": 16, "bg_plane_res": res})
+        fit_sdf(images=sc["images"], cameras=sc["cameras"], depth=sc["depth"], wavelet=sc["wavelet"], masks=None,
+                inpainted=None, out_model=tmp_path / f"m{res}", out_figures=tmp_path / f"f{res}", params=p,
+                log=lambda s: None)
+        sds[res] = torch.load(tmp_path / f"m{res}" / "model.pt", weights_only=False)["state_dict"]
+    geometry = [k for k in sds[0] if k.startswith(("sdf.", "planes", "fine.", "unet.", "variance"))]
+    assert len(geometry) > 5 and all(torch.equal(sds[0][k], sds[16][k]) for k in geometry)
+    assert bool(sds[16]["background.planes_on"]) and sds[16]["background.plane_in.weight"].abs().sum() > 0
+    assert not torch.equal(sds[0]["background.trunk.0.weight"], sds[16]["background.trunk.0.weight"])  # refined
 
 
 def test_background_samples_run_outward_evenly_in_inverse_distance():
