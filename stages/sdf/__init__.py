@@ -262,7 +262,7 @@ def fit_sdf(images: Path, cameras: Path, depth: Path | None, wavelet: Path | Non
 def budget(p: Params, st, warm: int) -> dict:
     """What the fit computed: samples per step and steps of each phase."""
     return {"grad_samples_per_step": p.rays * (p.n_importance + p.n_extra) + p.eik_points,
-            "coarse_samples_per_step": p.rays * p.n_coarse, "patch_search_samples_per_step": p.patch_rays * p.patch_samples,
+            "coarse_samples_per_step": p.rays * p.n_coarse, "patch_search_samples_per_step": p.patch_rays * p.search_samples,
             "warm_points_per_step": p.warm_points, "warm_steps": warm,
             "render_steps": min(max(st.step - warm, 0), p.iterations),
             "color_steps": max(st.step - warm - p.iterations, 0), "iterations": st.step}

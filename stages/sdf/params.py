@@ -65,7 +65,9 @@ class Params:
     patch_rays: int = 1024
     """Foreground rays per step for the patch loss, a batch of their own: their surface points come from gradient-free samples and one Newton step, so each costs one SDF evaluation with gradients."""
     patch_samples: int = 16
-    """Gradient-free samples per patch ray where its surface point is searched, drawn as the coarse pass draws its own (through the occupied cells). On the demo's fitted field (s 400, 8,192 rays) 16 put 97.1 % of the rays at the crossing that 128 find (98.7 % find one), 32 (n_coarse, the number before) 98.0 %, at twice the cost."""
+    """Gradient-free samples per patch ray where its surface point is searched, drawn as the coarse pass draws its own (through the occupied cells). On the demo's fitted field (s 400, 8,192 rays) 16 put 97.1 % of the rays at the crossing that 128 find (98.7 % find one), 32 (n_coarse, the number before) 98.0 %, at twice the cost. With the background model patch_samples_nerf applies instead."""
+    patch_samples_nerf: int = 32
+    """patch_samples in its place with the background model (``background: nerf``, photos without masks), whose rays cross a sphere full of table, floor and room rather than one object on black: DTU scan24 without masks 17.39 dB held out at 16 samples (s fell to 26 and the renders were a fog), 20.34 dB at 32 (2026-12-24, one fit each on the same upstream)."""
     # -- representation -----------------------------------------------------------------------------
     plane_res: int = 64
     """Resolution R of the paper's triplane (3 x R x R x C), the level fused with the wavelet planes by the U-Net."""
@@ -216,6 +218,11 @@ class Params:
     def floor_s(self) -> float:
         """The floor on s that applies: s_floor, or s_floor_nerf with the background model."""
         return self.s_floor_nerf if self.background == "nerf" else self.s_floor
+
+    @property
+    def search_samples(self) -> int:
+        """The patch rays' surface-search samples that apply: patch_samples, or patch_samples_nerf with the background model."""
+        return self.patch_samples_nerf if self.background == "nerf" else self.patch_samples
 
     @property
     def refine_steps(self) -> int:

@@ -269,13 +269,13 @@ def eikonal_gradients(net, fused, pts: torch.Tensor, sample_grad: torch.Tensor |
 def surface_points(net, fused: torch.Tensor | None, o: torch.Tensor, d: torch.Tensor, p: Params,
                    occ: OccupancyGrid | None, gen: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where rays o, d [B, 3] first enter the surface, differentiably (IDR-style): the first sign change
-    of ``patch_samples`` gradient-free samples drawn as the coarse pass draws its own, linearly
+    of ``p.search_samples`` gradient-free samples drawn as the coarse pass draws its own, linearly
     interpolated, then one Newton step t = t0 - f(q0) / (d . grad f(q0)) whose f carries the graph.
     Returns t [B] (ray distance), unit normals [B, 3] (detached) and a mask [B] of rays that found a
     front-facing crossing."""
     near, far, hit = near_far_sphere(o, d, RADIUS)
     with torch.no_grad():
-        ts = coarse_samples(o, d, near, far, p.patch_samples, occ, gen, False)
+        ts = coarse_samples(o, d, near, far, p.search_samples, occ, gen, False)
         f = net.sdf_only(fused.detach() if fused is not None else None, (o[:, None] + d[:, None] * ts[..., None]).reshape(-1, 3))
         f = f.float().reshape(ts.shape)
         change = (f[:, :-1] > 0) & (f[:, 1:] <= 0)

@@ -917,6 +917,21 @@ def test_surface_points_are_the_first_hit_and_carry_the_gradient():
     assert float(net.b.grad) < 0
 
 
+def test_the_surface_search_draws_patch_samples_or_with_the_background_model_patch_samples_nerf(monkeypatch):
+    import stages.sdf.render as R
+    drawn = []
+    real = R.coarse_samples
+    monkeypatch.setattr(R, "coarse_samples", lambda o, d, near, far, n, *a, **k: drawn.append(n) or real(o, d, near, far, n, *a, **k))
+    net = _BallNet(0.5)
+    o, d = torch.tensor([[0.0, -2.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0]])
+    for bg, want in (("constant", 7), ("nerf", 11)):
+        p = Params(patch_samples=7, patch_samples_nerf=11, background=bg)
+        assert p.search_samples == want
+        t, _, ok = R.surface_points(net, None, o, d, p, None, torch.Generator().manual_seed(0))
+        assert drawn[-1] == want and bool(ok[0]) and abs(float(t[0]) - 1.5) < 1e-3
+    assert Params(background="nerf").search_samples == 32 and Params(background="constant").search_samples == 16
+
+
 def test_positional_encoding_is_the_nerf_encoding_and_the_sdf_row_is_column_0():
     from stages.sdf.model import positional_encoding
     x = torch.randn(500, 3)
