@@ -116,8 +116,8 @@ class Params:
     """Hidden layers of the background NeRF's trunk."""
     bg_freqs: int = 6
     """Positional-encoding frequencies of the background's inverted-sphere coordinates (NeRF++ uses 10)."""
-    bg_plane_res: int = 512
-    """Resolution of texture planes over the background's contracted coordinates, read by its trunk in the colour refinement (0 = the MLP alone): they hold a room's texture, which the encoding blurs; the fit's geometry phases never read them."""
+    bg_plane_res: int = 0
+    """Resolution of texture planes over the background's contracted coordinates, read by its trunk in the colour refinement only (0 = none, the MLP alone; the fit's geometry phases never read them). At 512, one fit each on the same geometry (2026-12-24): fox 21.337 -> 21.412 dB, demo_room 27.348 -> 27.334 dB, so they are off by default; read in every phase they sharpened the fox's wallpaper (background pixels 21.13 -> 21.51 dB) but changed the fit's surface."""
     bg_plane_channels: int = 8
     """Channels per background plane."""
     # -- colour refinement on the fitted surface -----------------------------------------------------
