@@ -299,3 +299,16 @@ def test_bottom_bulge_splits_the_samples_at_the_gts_lowest_point_along_its_talle
     out = split_below(pts, np.array([4.0, 2.0, 0.5, 0.3]), gt)
     assert out["axis"] == 2 and out["share_below"] == 0.5 and out["mean_below"] == 3.0
     assert out["mean_other"] == pytest.approx(0.4) and out["depth_below"] == pytest.approx(0.2)
+
+
+def test_error_heights_splits_the_samples_and_the_chamfer_sum_by_height_over_the_gts_lowest_point():
+    from bench.error_heights import height_bands
+    gt = np.array([[0, 0, -1.0], [0.3, 0.3, 1.0], [-0.3, -0.3, 0.5]])          # tallest along z, lowest at -1
+    pts = np.array([[0, 0, -1.2], [0, 0, -0.995], [0, 0, 0.0], [0.1, 0, 0.9], [0, 0, 0.2]])
+    dist = np.array([0.06, 0.02, 0.01, 0.01, 0.5])                              # the last one an outlier
+    rows = height_bands(pts, dist, gt, radius=2.0, max_dist=0.2, edges=(-np.inf, 0.01, 0.55, np.inf))
+    # heights over z = -1 in radii: -0.1, 0.0025 | 0.5 | 0.95, 0.6 (the outlier)
+    assert [r["share"] for r in rows] == [pytest.approx(0.4), pytest.approx(0.2), pytest.approx(0.4)]
+    assert rows[0]["mean_rel"] == pytest.approx(2.0) and rows[0]["sum_share"] == pytest.approx(0.8)
+    assert rows[1]["sum_share"] == pytest.approx(0.1) and rows[1]["outliers"] == 0
+    assert rows[2]["mean_rel"] == pytest.approx(0.5) and rows[2]["outliers"] == 1 and rows[2]["sum_share"] == pytest.approx(0.1)
