@@ -67,17 +67,6 @@ def mask_bce(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return F.binary_cross_entropy(opacity.clamp(1e-3, 1 - 1e-3), mask)
 
 
-def depth_opacity_bce(opacity: torch.Tensor, t_prior: torch.Tensor, far: torch.Tensor, known: torch.Tensor,
-                      margin: float) -> torch.Tensor:
-    """The depth prior as a one-sided mask: BCE of the opacity [N] toward 1 on the ``known`` [N] bool rays
-    (a confident prior that meets the sphere) whose prior ray distance t_prior [N] ends ``margin`` or more
-    before the sphere's exit ``far`` [N]; 0 without any. Rays the prior sees through are left to the other
-    terms (asking them for opacity 0 erased the demo_room vase's rim, where the prior sees past it)."""
-    inside = (known & (t_prior < far - margin)).to(opacity.dtype)
-    bce = -torch.log(opacity.clamp(1e-3, 1 - 1e-3))
-    return (inside * bce).sum() / inside.sum().clamp_min(1.0)
-
-
 def mask_l1(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (opacity - mask).abs().mean()
 

@@ -54,10 +54,6 @@ class Params:
     """Scale of the depth loss's Cauchy form as a share of the prior's depth (0 = the square of Eq. 12): an error beyond it pulls on the surface less and less, so a plane-sweep outlier cannot drag the density along its ray (the depth stage's own consistency tolerance, check_rel, is 0.01)."""
     w_mask: float = 0.1
     """Weight of the mask BCE (only with masks)."""
-    w_depth_opacity: float = 0.0
-    """With a background model: weight of a BCE on the SDF's opacity inside the sphere toward 1, on rays whose prior depth (confidence >= tsdf_conf_min) ends inside the sphere by depth_opacity_margin or more (0 = off): the depth prior as a one-sided mask, so the background cannot paint a surface the prior puts inside the sphere (a table under the object)."""
-    depth_opacity_margin: float = 0.05
-    """How far before the sphere's exit (unit frame, the sphere's radius 1) the prior's depth must end for w_depth_opacity to ask for opacity 1."""
     w_tsdf_hinge: float = 0.0
     """Weight of the warm start's sign in the rendering phase, off its fused band (0 = off): where the fusion says free or solid beyond the truncation (the masks' carve, tsdf_open_free's unseen free space, the inside of a solid), f stays on that side, so the field cannot drift back into what no view looks at (an unseen bottom's extrusion, a lattice's holes) while the rendering losses refine the band."""
     w_curvature: float = 0.0

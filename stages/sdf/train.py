@@ -198,12 +198,6 @@ def neus_step(net: SDFNetwork, data: RayData, p: Params, gen: torch.Generator, d
         pred = r.depth_full_geo if net.background is not None else r.depth_t_geo
         cf = cf * r.hit * (cf >= p.depth_conf_min)        # no SDF depth off the sphere; no prior below the floor
         terms["depth"] = L.depth_mse((pred * zc)[fg], data.depth[idx].to(dev)[fg], cf[fg], p.depth_robust_rel)
-    if net.background is not None and data.depth is not None and p.w_depth_opacity > 0 and not p.no_depth:
-        z, cf = data.depth[idx].to(dev), data.conf[idx].to(dev) if data.conf is not None else None
-        known = r.hit & (z > 0) & (cf >= p.tsdf_conf_min if cf is not None else True)
-        far = near_far_sphere(o, d, RADIUS)[1]
-        terms["depth_opacity"] = L.depth_opacity_bce(r.opacity_geo, z / zc.clamp_min(1e-6), far, known,
-                                                     p.depth_opacity_margin)
     if p.w_tsdf_hinge > 0 and vol is not None:
         terms["tsdf_hinge"] = tsdf_hinge(net, fused, vol, p, gen, dev, bf16)
     if p.w_curvature > 0:                               # at the expected surface point of opaque rays
@@ -255,7 +249,7 @@ def patch_loss(net: SDFNetwork, fused: torch.Tensor | None, data: RayData, p: Pa
 def weighted(terms: dict[str, torch.Tensor], p: Params) -> torch.Tensor:
     w = {"tsdf": 1.0, "color": 1.0, "background": 1.0, "mask": p.w_mask, "eikonal": p.w_eikonal, "depth": p.w_depth,
          "patch": p.w_patch, "curvature": p.w_curvature,
-         "tsdf_hinge": p.w_tsdf_hinge, "depth_opacity": p.w_depth_opacity}
+         "tsdf_hinge": p.w_tsdf_hinge}
     return sum(w[k] * v for k, v in terms.items())
 
 

@@ -2,7 +2,6 @@
 the auto choice from the masks, that the NeRF learns what a constant colour cannot, and a fit with it."""
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import torch
@@ -300,32 +299,3 @@ def test_warm_start_fits_the_background_on_rays_that_pass_the_sphere_by(tmp_path
     q = replace(p, background="constant")
     assert "background" not in warm_step(SDFNetwork(q, 4), vol, data, q, torch.Generator().manual_seed(0),
                                          torch.device("cpu"), False)
-
-
-def test_depth_opacity_asks_for_a_surface_where_the_prior_ends_inside_the_sphere():
-    """The prior as a one-sided mask: toward 1 where it ends before the exit by the margin; nothing where
-    it ends near or beyond the exit, nor where it is not known."""
-    from stages.sdf.losses import depth_opacity_bce
-    far = torch.full((5,), 2.0)
-    t = torch.tensor([1.0, 1.97, 3.0, 1.0, 0.5])
-    known = torch.tensor([True, True, True, False, True])
-    op = torch.tensor([0.9, 0.5, 0.2, 0.01, 0.6])
-    got = float(depth_opacity_bce(op, t, far, known, 0.05))
-    want = -(math.log(0.9) + math.log(0.6)) / 2                       # rays 0 and 4 only
-    assert abs(got - want) < 1e-6
-    assert float(depth_opacity_bce(op, t, far, known & False, 0.05)) == 0.0
-
-
-def test_w_depth_opacity_adds_the_term_only_with_a_background_model(tmp_path):
-    from stages.sdf.train import train
-    sc = make_sphere_scene(tmp_path / "scene", views=6, res=16)
-    curves = {}
-    for bg in ("nerf", "constant"):
-        p = Params(**{**QUICK, "background": bg, "bg_hidden": 16, "bg_layers": 1, "bg_samples": 4,
-                      "w_depth_opacity": 0.1, "color_refine": "off"})
-        from stages.sdf import prepare_fit
-        s = prepare_fit(sc["images"], sc["cameras"], sc["depth"], sc["wavelet"], None, None, p, log=lambda m: None)
-        curves[bg] = train(s.net, s.data, s.params, s.vol, None, s.digest, log=lambda m: None).curve
-    on = [c["depth_opacity"] for c in curves["nerf"] if c["phase"] == "render"]
-    assert on and all(math.isfinite(v) and v > 0 for v in on), curves["nerf"]
-    assert not any("depth_opacity" in c for c in curves["constant"])
