@@ -17,11 +17,17 @@ from pathlib import Path
 import numpy as np
 
 
+def gt_bottom(gt_vertices: np.ndarray) -> tuple[int, float]:
+    """The GT's tallest axis (its up, for the objects the renderer stands on a table) and its lowest
+    coordinate along it: gt_vertices [V, 3] -> (axis, lowest)."""
+    up = int(np.argmax(np.ptp(gt_vertices, 0)))
+    return up, float(gt_vertices[:, up].min())
+
+
 def split_below(points: np.ndarray, dist: np.ndarray, gt_vertices: np.ndarray) -> dict:
     """points [N, 3] and their distances [N] (any unit) against the GT's lowest point along its tallest
     axis -> {axis, share_below, mean_below, mean_other, depth_below (how far under it the lowest lies)}."""
-    up = int(np.argmax(np.ptp(gt_vertices, 0)))
-    low = float(gt_vertices[:, up].min())
+    up, low = gt_bottom(gt_vertices)
     below = points[:, up] < low
     return {"axis": up, "share_below": float(below.mean()),
             "mean_below": float(dist[below].mean()) if below.any() else None,

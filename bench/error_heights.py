@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.bottom_bulge import gt_bottom
+
 EDGES = (-np.inf, 0.01, 0.05, 0.15, 0.4, 0.7, 1.0, 1.5, np.inf)   # height above the GT's lowest point, GT radii
 
 
@@ -28,8 +30,8 @@ def height_bands(points: np.ndarray, dist: np.ndarray, gt_vertices: np.ndarray, 
     the GT's lowest point along its tallest axis), share (of the N samples), mean_rel (% of the radius,
     over those under max_dist; None when none), sum_share (of the sum under max_dist), outliers (count
     at or over max_dist)."""
-    up = int(np.argmax(np.ptp(gt_vertices, 0)))
-    h = (points[:, up] - float(gt_vertices[:, up].min())) / radius
+    up, low = gt_bottom(gt_vertices)
+    h = (points[:, up] - low) / radius
     keep = dist < max_dist
     total = float(dist[keep].sum())
     rows = []
